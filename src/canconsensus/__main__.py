@@ -1,0 +1,5 @@
+"""``python -m canconsensus``."""
+
+from canconsensus.cli.main import main
+
+raise SystemExit(main())

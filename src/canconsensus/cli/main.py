@@ -1,0 +1,54 @@
+"""Entry point: parses the subcommand and turns every known error into one line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+import can
+
+from .. import __version__
+from ..errors import CanConsensusError
+from . import dbc_cmd, design_cmd, node_cmd, replay_cmd, run_cmd, sweep_cmd
+
+LOG = logging.getLogger("canconsensus")
+
+SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, node_cmd, replay_cmd, sweep_cmd)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="canconsensus",
+        description="Quantized leader-following consensus over CAN, co-simulated on python-can.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in SUBCOMMANDS:
+        module.add_subparser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("canconsensus: interrupted", file=sys.stderr)
+        return 130
+    except (CanConsensusError, can.CanError, OSError, argparse.ArgumentError) as exc:
+        if args.debug:
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"canconsensus {args.command}: error: {message}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

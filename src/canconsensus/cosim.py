@@ -1,0 +1,273 @@
+"""The lockstep co-simulation: nodes that talk only through CAN frames.
+
+* :func:`run_cosim` runs every node in this process over python-can
+  (``virtual`` by default), polling them in a fixed order, so the same
+  scenario gives the same frames in the same order every time.
+* :func:`run_node` runs one node on its own (one OS process per node; see
+  :mod:`canconsensus.processes`), blocking on its bus.
+* :func:`assemble` turns the nodes' results (what each node recorded of its
+  own quantities) into the run's trajectory after the run. No node ever
+  reads another node's objects while the run goes on.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from .dbc import FrameCodec, build_database
+from .errors import CanConsensusError, NodeTimeoutError
+from .nodes.base import BACKBONE, PLANT_BUS, Node
+from .nodes.controller import make_agent_node
+from .nodes.logger import LoggerNode
+from .nodes.plant import PlantNode
+from .reference import RunResult
+from .scenario import Scenario
+from .trajectory import Trajectory
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["BusConfig", "assemble", "make_node", "run_cosim", "run_node"]
+
+_run_ids = itertools.count()
+
+
+@dataclass
+class BusConfig:
+    """How to open a node's buses: a python-can interface and one or two channels."""
+
+    interface: str = "virtual"
+    channel: str | None = None
+    plant_channel: str | None = None
+    bitrate: int | None = None
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def resolved(self, scenario: Scenario) -> BusConfig:
+        """Fill in channel names (unique per run for the in-process virtual bus)."""
+        channel = self.channel
+        if channel is None:
+            channel = f"canconsensus-{os.getpid()}-{next(_run_ids)}"
+        plant_channel = self.plant_channel
+        if scenario.plant_io == "separate" and plant_channel is None:
+            plant_channel = f"{channel}-plant"
+        return BusConfig(self.interface, channel, plant_channel, self.bitrate, dict(self.kwargs))
+
+    def open(self, channel: str) -> can.BusABC:
+        kwargs: dict[str, Any] = dict(self.kwargs)
+        if self.interface == "virtual":
+            kwargs.setdefault("preserve_timestamps", True)
+            kwargs.setdefault("rx_queue_size", 0)
+        if self.bitrate is not None:
+            kwargs["bitrate"] = self.bitrate
+        return can.Bus(interface=self.interface, channel=channel, **kwargs)
+
+    def open_for(self, scenario: Scenario) -> dict[str, can.BusABC]:
+        buses = {BACKBONE: self.open(str(self.channel))}
+        if scenario.plant_io == "separate":
+            buses[PLANT_BUS] = self.open(str(self.plant_channel))
+        return buses
+
+
+def make_node(
+    role: str,
+    agent: int | None,
+    scenario: Scenario,
+    codec: FrameCodec,
+    buses: Mapping[str, can.BusABC],
+    *,
+    realtime: bool = False,
+    log_paths: Sequence[Path] = (),
+    dbc_text: str | None = None,
+) -> Node:
+    if role == "plant":
+        return PlantNode(scenario, codec, buses, realtime=realtime)
+    if role == "leader":
+        return make_agent_node(0, scenario, codec, buses, realtime=realtime)
+    if role == "follower":
+        if agent is None or not 1 <= agent <= scenario.n_followers:
+            raise CanConsensusError(
+                f"follower: give an ID in 1..{scenario.n_followers}, got {agent!r}"
+            )
+        return make_agent_node(agent, scenario, codec, buses, realtime=realtime)
+    if role == "logger":
+        return LoggerNode(
+            scenario, codec, buses, realtime=realtime, log_paths=log_paths, dbc_text=dbc_text
+        )
+    raise CanConsensusError(f"unknown node role {role!r}: plant, leader, follower or logger")
+
+
+def _node_roles(scenario: Scenario) -> list[tuple[str, int | None]]:
+    return [
+        ("plant", None),
+        ("leader", None),
+        *[("follower", i) for i in range(1, scenario.n_followers + 1)],
+        ("logger", None),
+    ]
+
+
+def run_cosim(
+    scenario: Scenario,
+    *,
+    bus: BusConfig | None = None,
+    realtime: bool = False,
+    log_paths: Sequence[Path] = (),
+    max_idle_rounds: int = 1000,
+) -> tuple[RunResult, dict[str, Any]]:
+    """Every node in this process, in deterministic lockstep; (result, node results)."""
+    config = (bus or BusConfig()).resolved(scenario)
+    db = build_database(scenario)
+    codec = FrameCodec(db, scenario)
+    text = str(db.as_dbc_string())
+    nodes: list[Node] = []
+    try:
+        for role, agent in _node_roles(scenario):
+            nodes.append(
+                make_node(role, agent, scenario, codec, config.open_for(scenario),
+                          realtime=realtime, log_paths=log_paths, dbc_text=text)
+            )
+        _drive(nodes, max_idle_rounds)
+        results = {_key(n): n.result() for n in nodes}
+    finally:
+        for node in nodes:
+            node.shutdown()
+    mode = "virtual" if config.interface == "virtual" else config.interface
+    return assemble(scenario, results, mode), results
+
+
+def _key(node: Node) -> str:
+    agent = getattr(node, "agent", None)
+    return f"{node.role}_{agent}" if node.role == "follower" else node.role
+
+
+def _drive(nodes: Sequence[Node], max_idle_rounds: int) -> None:
+    """Poll every node's buses in a fixed order until every node is done."""
+    polls: list[tuple[Node, can.BusABC, bool]] = [
+        (node, bus, isinstance(node, LoggerNode)) for node in nodes for bus in node.unique_buses()
+    ]
+    workers = [n for n in nodes if not isinstance(n, LoggerNode)]
+    ranks = sorted({n.deadline_rank for n in workers})
+    nodes[0].start()
+    idle = 0
+    while True:
+        progressed = False
+        for node, bus, is_logger in polls:
+            while (msg := bus.recv(0)) is not None:
+                progressed = True
+                if is_logger:
+                    node.receive(msg, bus)  # type: ignore[attr-defined]
+                else:
+                    node.handle(msg)
+        if progressed:
+            idle = 0
+            continue
+        if all(n.done for n in workers):
+            return
+        # Nothing in flight: whoever waits has missed frames. Controllers first.
+        for rank in ranks:
+            if any(n.on_deadline() for n in workers if n.deadline_rank == rank and not n.done):
+                break
+        else:
+            idle += 1
+            if idle > max_idle_rounds:
+                waiting = ", ".join(_key(n) for n in workers if not n.done)
+                raise NodeTimeoutError(f"lockstep stalled: {waiting} wait for frames that never come")
+
+
+def run_node(
+    node: Node,
+    *,
+    step_timeout: float = 2.0,
+    idle_timeout: float = 30.0,
+) -> dict[str, Any]:
+    """Run one node on its own buses until done (one OS process per node)."""
+    buses = node.unique_buses()
+    is_logger = isinstance(node, LoggerNode)
+    node.start()
+    last_frame = time.monotonic()
+    # With two buses, alternate short waits; with one, block up to the deadline.
+    slice_s = step_timeout if len(buses) == 1 else 0.002
+    waited = 0.0
+    while not node.done:
+        got = False
+        for bus in buses:
+            msg = bus.recv(slice_s)
+            if msg is None:
+                continue
+            got = True
+            if is_logger:
+                node.receive(msg, bus)  # type: ignore[attr-defined]
+            else:
+                node.handle(msg)
+        now = time.monotonic()
+        if got:
+            last_frame = now
+            waited = 0.0
+            continue
+        waited += slice_s * len(buses)
+        if now - last_frame > idle_timeout:
+            raise NodeTimeoutError(f"{_key(node)}: no frame for {idle_timeout:g} s")
+        if waited >= step_timeout * (1 + node.deadline_rank) and node.waiting():
+            waited = 0.0
+            node.on_deadline()
+    return node.result()
+
+
+def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode: str) -> RunResult:
+    """The run's trajectory from what each node recorded of its own quantities."""
+    plant = results["plant"]
+    steps = len(plant["t"])
+    n_agents = scenario.graph.n_agents
+    traj = Trajectory.empty(steps, n_agents)
+    traj.t[:] = plant["t"]
+    traj.k[:] = plant["k"]
+    traj.beta[:] = plant["beta"]
+    traj.phase[:] = plant["phase"]
+    traj.x1[:] = plant["x1"]
+    traj.x2[:] = plant["x2"]
+    traj.m1[:] = plant["m1"]
+    traj.m2[:] = plant["m2"]
+    traj.qu[:] = plant["qu"]
+    for i in range(1, n_agents):
+        u = results[f"follower_{i}"]["u"]
+        traj.u[: len(u), i] = u
+    agents = [results["leader"]] + [results[f"follower_{i}"] for i in range(1, n_agents)]
+    counters = {
+        "saturated_steps": int(plant.get("saturated_steps", 0)),
+        "state_saturations": sum(int(a["state_saturations"]) for a in agents),
+        "input_saturations": sum(int(a.get("input_saturations", 0)) for a in agents),
+        "force_limited_steps": int(plant["force_limited_steps"]),
+        "sensor_clamped": int(plant["sensor_clamped"]),
+        "frames_missing": sum(int(r["frames_missing"]) for r in results.values()),
+        "frames_late": sum(int(r["frames_late"]) for r in results.values()),
+    }
+    return RunResult(scenario, mode, traj, counters)
+
+
+def jitter_summary(sync_wall: Sequence[float], period: float) -> dict[str, float]:
+    """Real-time pacing: SYNC period jitter |actual period - h| (p50, p99, max), seconds."""
+    t = np.asarray(sync_wall, dtype=float)
+    if t.size < 2:
+        return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    jitter = np.abs(np.diff(t) - period)
+    return {
+        "p50": float(np.percentile(jitter, 50)),
+        "p99": float(np.percentile(jitter, 99)),
+        "max": float(jitter.max()),
+    }
+
+
+def write_node_result(path: Path, result: Mapping[str, Any]) -> None:
+    """A node's result as JSON (floats round-trip exactly through repr)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result), encoding="utf-8")
+    tmp.replace(path)

@@ -1,0 +1,368 @@
+"""The CAN face of a scenario: DBC generation and loading (cantools), frames in and out.
+
+Message set (11-bit IDs; a lower ID wins arbitration):
+
+=========  ===========  ==========================================================
+ID         name         content
+=========  ===========  ==========================================================
+0x080      SYNC         step counter (16 bit) and the zoom epoch beta (CANopen SYNC)
+0x100 + i  STATE_i      agent i's state codewords, beta, saturation flag, counter
+0x200 + i  CMD_i        follower i's input codeword k q(u_i/k), beta, flag, counter
+0x300 + i  SENSOR_i     hanging point i's measured position and velocity, counter
+=========  ===========  ==========================================================
+
+SYNC opens a step and outranks everything. STATE outranks CMD and SENSOR:
+it is the consensus traffic of the backbone, while CMD and SENSOR are plant
+I/O that a site keeps local (``plant_io = "separate"`` puts them on a
+second bus). Every frame of step n carries ``n mod 16`` in a 4-bit counter,
+so a receiver files each frame under its step whatever order the bus
+delivers them in, and tells a late frame from a current one.
+
+The DBC is the single source of truth at run time: nodes encode and decode
+every frame through the cantools message objects built (or loaded) here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.conversion import BaseConversion
+
+from .errors import DbcError
+from .scenario import Scenario
+
+__all__ = [
+    "CMD_BASE",
+    "SENSOR_BASE",
+    "STATE_BASE",
+    "SYNC_ID",
+    "FrameCodec",
+    "build_database",
+    "dbc_text",
+    "load_database",
+    "message_class",
+]
+
+SYNC_ID = 0x080
+STATE_BASE = 0x100
+CMD_BASE = 0x200
+SENSOR_BASE = 0x300
+COUNTER_BITS = 4
+COUNTER_MOD = 1 << COUNTER_BITS
+BETA_BITS = 8
+SYNC_COUNTER_BITS = 16
+
+PLANT = "PLANT"
+LEADER = "LEADER"
+LOGGER = "LOGGER"
+
+
+def agent_node(i: int) -> str:
+    return LEADER if i == 0 else f"FOLLOWER_{i}"
+
+
+def message_class(arbitration_id: int) -> str:
+    """SYNC, STATE, CMD or SENSOR by ID range; OTHER for anything else."""
+    if arbitration_id == SYNC_ID:
+        return "SYNC"
+    for base, name in ((STATE_BASE, "STATE"), (CMD_BASE, "CMD"), (SENSOR_BASE, "SENSOR")):
+        if base <= arbitration_id < base + 0x100:
+            return name
+    return "OTHER"
+
+
+class _Layout:
+    """Little-endian signals packed from bit 0 upwards."""
+
+    def __init__(self) -> None:
+        self.start = 0
+        self.signals: list[Signal] = []
+
+    def add(
+        self,
+        name: str,
+        length: int,
+        *,
+        signed: bool,
+        comment: str,
+        receivers: list[str],
+        scale: float = 1.0,
+        unit: str | None = None,
+        is_float: bool = False,
+    ) -> None:
+        if signed and not is_float:
+            lo, hi = -(1 << (length - 1)), (1 << (length - 1)) - 1
+        elif is_float:
+            lo, hi = None, None
+        else:
+            lo, hi = 0, (1 << length) - 1
+        minimum = None if lo is None else lo * scale
+        maximum = None if hi is None else hi * scale
+        self.signals.append(
+            Signal(
+                name,
+                self.start,
+                length,
+                "little_endian",
+                is_signed=signed,
+                conversion=BaseConversion.factory(scale=scale, offset=0, is_float=is_float),
+                minimum=minimum,
+                maximum=maximum,
+                unit=unit,
+                comment=comment,
+                receivers=sorted(receivers),
+            )
+        )
+        self.start += length
+
+    @property
+    def length(self) -> int:
+        """The smallest DLC that holds every signal."""
+        return max(1, math.ceil(self.start / 8))
+
+
+def _counter(lay: _Layout, prefix: str, receivers: list[str]) -> None:
+    lay.add(f"{prefix}_CNT", COUNTER_BITS, signed=False, receivers=receivers,
+            comment="Step counter modulo 16: the SYNC step this frame belongs to.")
+
+
+def build_database(scenario: Scenario) -> Database:
+    """The DBC of a scenario, built with cantools' database objects."""
+    s = scenario
+    n_agents = s.graph.n_agents
+    followers = [agent_node(i) for i in range(1, n_agents)]
+    agents = [agent_node(i) for i in range(n_agents)]
+    sensor_consumers = {i: [agent_node(i), LOGGER] for i in range(n_agents)}
+    q = s.make_quantizer()
+    nodes = [
+        Node(PLANT, comment="Plant simulator of every hanging point; SYNC master and zoom "
+             "coordinator (it owns virtual time)."),
+        Node(LEADER, comment="Controller of hanging point 0, the leader (constant speed)."),
+        *[Node(f, comment=f"Distributed controller of hanging point {f.split('_')[1]}.")
+          for f in followers],
+        Node(LOGGER, comment="Records every frame and measures bits on the wire."),
+    ]
+    messages: list[Message] = []
+
+    lay = _Layout()
+    everyone = [*agents, LOGGER]
+    lay.add("SYNC_COUNTER", SYNC_COUNTER_BITS, signed=False, receivers=everyone,
+            comment="Control step counter, wraps at 65536. SYNC opens step n at t = n h.")
+    lay.add("SYNC_BETA", BETA_BITS, signed=True, receivers=everyone,
+            comment="Zoom epoch beta of this step: k = k0 * pi**beta.")
+    messages.append(Message(SYNC_ID, "SYNC", lay.length, lay.signals, senders=[PLANT],
+                            comment="Opens a control step (highest priority).", cycle_time=None))
+
+    for j in range(n_agents):
+        lay = _Layout()
+        rx = sorted({agent_node(i) for i in s.graph.out_neighbours(j)} | {LOGGER, PLANT})
+        p = f"STATE_{j}"
+        if s.state_coding == "float32":
+            lay.add(f"{p}_POS", 32, signed=True, is_float=True, unit="m", receivers=rx,
+                    comment=f"Position of agent {j}, IEEE single (float32 baseline).")
+            lay.add(f"{p}_VEL", 32, signed=True, is_float=True, unit="m/s", receivers=rx,
+                    comment=f"Velocity of agent {j}, IEEE single (float32 baseline).")
+        else:
+            c = s.differential
+            lay.add(f"{p}_BETA", BETA_BITS, signed=True, receivers=rx,
+                    comment="Zoom epoch the codewords were encoded with.")
+            lay.add(f"{p}_SAT", 1, signed=False, receivers=rx,
+                    comment="1 when an innovation saturated its codeword (asks for zoom-out).")
+            _counter(lay, p, rx)
+            lay.add(f"{p}_POS", c.position_bits, signed=True, receivers=rx,
+                    comment=f"Position innovation codeword of agent {j}: (x1 - prediction) / "
+                    f"(k * {c.position_step!r} m), differential coding.")
+            lay.add(f"{p}_VEL", c.velocity_bits, signed=True, receivers=rx,
+                    comment=f"Velocity innovation codeword of agent {j}: (x2 - prediction) / "
+                    f"(k * {c.velocity_step!r} m/s), differential coding.")
+        messages.append(Message(STATE_BASE + j, p, lay.length, lay.signals,
+                                senders=[agent_node(j)],
+                                comment=f"State of agent {j} for its neighbours."))
+
+    for i in range(1, n_agents):
+        lay = _Layout()
+        rx = [PLANT, LOGGER]
+        p = f"CMD_{i}"
+        lay.add(f"{p}_BETA", BETA_BITS, signed=True, receivers=rx,
+                comment="Zoom epoch the command was quantized with.")
+        lay.add(f"{p}_SAT", 1, signed=False, receivers=rx,
+                comment="1 when u_i lay beyond the quantizer range k M (asks for zoom-out).")
+        _counter(lay, p, rx)
+        lay.add(f"{p}_Q", q.bits, signed=True, receivers=rx,
+                comment=f"Level index of k q(u_{i}/k), {s.quantizer_kind} quantizer "
+                f"({q.max_index} levels each side); the plant decodes it with k.")
+        messages.append(Message(CMD_BASE + i, p, lay.length, lay.signals, senders=[agent_node(i)],
+                                comment=f"Quantized input (acceleration) of follower {i}."))
+
+    for i in range(n_agents):
+        lay = _Layout()
+        rx = sensor_consumers[i]
+        p = f"SENSOR_{i}"
+        _counter(lay, p, rx)
+        lay.add(f"{p}_POS", s.sensor_position_bits, signed=True,
+                scale=s.sensor_position_resolution, unit="m", receivers=rx,
+                comment=f"Measured position of hanging point {i}.")
+        lay.add(f"{p}_VEL", s.sensor_velocity_bits, signed=True,
+                scale=s.sensor_velocity_resolution, unit="m/s", receivers=rx,
+                comment=f"Measured velocity of hanging point {i}.")
+        if lay.start > 64:
+            raise DbcError(f"SENSOR_{i}: {lay.start} bits do not fit a classic CAN frame")
+        messages.append(Message(SENSOR_BASE + i, p, lay.length, lay.signals, senders=[PLANT],
+                                comment=f"Measurement of hanging point {i} (plant I/O)."))
+
+    for m in messages:
+        if m.length > 8:
+            raise DbcError(f"{m.name}: needs {m.length} bytes; classic CAN holds 8")
+    db = Database(messages=messages, nodes=nodes, version="")
+    db.refresh()
+    return db
+
+
+def dbc_text(scenario: Scenario) -> str:
+    return str(build_database(scenario).as_dbc_string())
+
+
+def load_database(source: str | Path, scenario: Scenario) -> Database:
+    """Load a DBC file and check it against the scenario; one clear error if it does not fit."""
+    path = Path(source)
+    try:
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise DbcError(f"{path}: no such DBC file") from None
+    except Exception as exc:  # cantools raises many types for malformed files
+        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DbcError(f"{path}: not a valid DBC file: {line}") from None
+    check_database(db, scenario, str(path))
+    return db
+
+
+def check_database(db: Database, scenario: Scenario, where: str = "DBC") -> None:
+    """The DBC must hold every message the scenario needs, each signal wide enough."""
+    expected = build_database(scenario)
+    for want in expected.messages:
+        try:
+            have = db.get_message_by_frame_id(want.frame_id)
+        except KeyError:
+            raise DbcError(
+                f"{where}: message {want.name} (0x{want.frame_id:03X}) is missing"
+            ) from None
+        for sig in want.signals:
+            try:
+                got = have.get_signal_by_name(sig.name)
+            except KeyError:
+                raise DbcError(f"{where}: {have.name}: signal {sig.name} is missing") from None
+            if got.length < sig.length or got.is_signed != sig.is_signed:
+                raise DbcError(
+                    f"{where}: {have.name}.{sig.name} is {got.length} bits "
+                    f"{'signed' if got.is_signed else 'unsigned'}; the scenario's codebook needs "
+                    f"{sig.length} bits {'signed' if sig.is_signed else 'unsigned'}"
+                )
+            if got.is_float != sig.is_float or got.scale != sig.scale:
+                raise DbcError(f"{where}: {have.name}.{sig.name} has a different scale or type")
+
+
+@dataclass(frozen=True)
+class Decoded:
+    kind: str  # SYNC, STATE, CMD, SENSOR
+    agent: int  # agent index (0 for SYNC)
+    values: dict[str, Any]  # raw signal values by short name (COUNTER, BETA, POS, ...)
+
+
+class FrameCodec:
+    """Encode a node's quantities into frames and decode frames back, through the DBC.
+
+    Values are raw integers (``scaling=False``); the physical meaning (k,
+    steps, resolutions) is applied by the pure-math layer, identically in
+    the reference loop. Encoding uses ``strict=False`` because every value
+    is range-checked before it gets here (codebooks and clamps).
+    """
+
+    def __init__(self, db: Database, scenario: Scenario) -> None:
+        self.db = db
+        self.scenario = scenario
+        self._by_id: dict[int, tuple[Message, str, int, dict[str, str]]] = {}
+        for m in db.messages:
+            kind = message_class(m.frame_id)
+            if kind == "OTHER":
+                continue
+            agent = 0 if kind == "SYNC" else m.frame_id & 0xFF
+            prefix = f"{m.name}_"
+            short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
+            self._by_id[m.frame_id] = (m, kind, agent, short)
+        self._float_states = scenario.state_coding == "float32"
+
+    def _message(self, frame_id: int) -> Message:
+        return self._by_id[frame_id][0]
+
+    def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float) -> can.Message:
+        m, _, _, _ = self._by_id[frame_id]
+        data = m.encode(values, scaling=False, padding=False, strict=False)
+        return can.Message(
+            arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
+        )
+
+    def sync(self, step: int, beta: int, timestamp: float) -> can.Message:
+        return self._frame(
+            SYNC_ID,
+            {"SYNC_COUNTER": step % (1 << SYNC_COUNTER_BITS), "SYNC_BETA": beta},
+            timestamp,
+        )
+
+    def state(
+        self, agent: int, step: int, beta: int, c1: float, c2: float, saturated: bool,
+        timestamp: float,
+    ) -> can.Message:
+        p = f"STATE_{agent}"
+        if self._float_states:
+            values: dict[str, Any] = {f"{p}_POS": c1, f"{p}_VEL": c2}
+        else:
+            values = {
+                f"{p}_BETA": beta, f"{p}_SAT": int(saturated), f"{p}_CNT": step % COUNTER_MOD,
+                f"{p}_POS": int(c1), f"{p}_VEL": int(c2),
+            }
+        return self._frame(STATE_BASE + agent, values, timestamp)
+
+    def cmd(
+        self, agent: int, step: int, beta: int, index: int, saturated: bool, timestamp: float
+    ) -> can.Message:
+        p = f"CMD_{agent}"
+        return self._frame(
+            CMD_BASE + agent,
+            {f"{p}_BETA": beta, f"{p}_SAT": int(saturated), f"{p}_CNT": step % COUNTER_MOD,
+             f"{p}_Q": index},
+            timestamp,
+        )
+
+    def sensor(
+        self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
+    ) -> can.Message:
+        p = f"SENSOR_{agent}"
+        return self._frame(
+            SENSOR_BASE + agent,
+            {f"{p}_CNT": step % COUNTER_MOD, f"{p}_POS": raw_position, f"{p}_VEL": raw_velocity},
+            timestamp,
+        )
+
+    def decode(self, msg: can.Message) -> Decoded | None:
+        """Raw values of a known frame by short signal name; None for unknown or malformed."""
+        entry = self._by_id.get(msg.arbitration_id)
+        if entry is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return None
+        m, kind, agent, short = entry
+        if len(msg.data) < m.length:
+            return None
+        try:
+            raw = m.decode(bytes(msg.data), decode_choices=False, scaling=False)
+        except Exception:  # a frame off the bus that the DBC cannot read
+            return None
+        return Decoded(kind, agent, {short[name]: value for name, value in raw.items()})
+
+    def known_ids(self) -> Iterable[int]:
+        return self._by_id.keys()

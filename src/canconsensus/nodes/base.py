@@ -1,0 +1,157 @@
+"""What every node shares: its buses, its frame codec and step bookkeeping.
+
+A node sees only frames. It owns one python-can bus (two when the plant I/O
+runs on its own channel), decodes every frame through the DBC and files it
+under the control step its counter names, whatever order the bus delivers
+frames in. ``handle()`` reacts to one frame; ``on_deadline()`` is called
+when the frames a node waits for have not come (virtual time: nothing left
+in flight; real time: the deadline passed).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+import can
+
+from ..dbc import COUNTER_MOD, SYNC_COUNTER_BITS, Decoded, FrameCodec, message_class
+from ..scenario import Scenario
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
+
+BACKBONE = "backbone"
+PLANT_BUS = "plant"
+
+
+def bus_for_class(kind: str) -> str:
+    """SYNC and STATE cross the backbone; SENSOR and CMD are plant I/O."""
+    return BACKBONE if kind in ("SYNC", "STATE") else PLANT_BUS
+
+
+class Node:
+    """Base of the plant, leader, follower and logger nodes."""
+
+    role = "node"
+    #: Nodes of lower rank get their deadline first (controllers before the plant).
+    deadline_rank = 0
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+    ) -> None:
+        self.scenario = scenario
+        self.codec = codec
+        self.buses = dict(buses)
+        if PLANT_BUS not in self.buses:
+            self.buses[PLANT_BUS] = self.buses[BACKBONE]
+        self.realtime = realtime
+        self.done = False
+        self.step = 0  # the step this node is assembling
+        self.last_step = scenario.n_steps
+        self.period = scenario.control_period_s
+        self._pending: dict[tuple[str, int, int], dict[str, Any]] = {}
+        self.frames_sent = 0
+        self.frames_late = 0
+        self.frames_missing = 0
+        self.frames_unknown = 0
+
+    # -- bus side ---------------------------------------------------------
+    def unique_buses(self) -> list[can.BusABC]:
+        seen: list[can.BusABC] = []
+        for bus in self.buses.values():
+            if all(bus is not b for b in seen):
+                seen.append(bus)
+        return seen
+
+    def send(self, msg: can.Message) -> None:
+        self.buses[bus_for_class(message_class(msg.arbitration_id))].send(msg)
+        self.frames_sent += 1
+
+    def timestamp(self, step: int) -> float:
+        """Virtual time of a step; wall time in real-time mode."""
+        if self.realtime:
+            import time
+
+            return time.time()
+        return step * self.period
+
+    # -- frames -----------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            self.frames_unknown += 1
+            return
+        if not self.accepts(decoded):
+            return
+        if decoded.kind == "SYNC":
+            step = self._sync_step(int(decoded.values["COUNTER"]))
+        elif "CNT" in decoded.values:
+            step = self._counter_step(int(decoded.values["CNT"]))
+        else:  # no counter (float32 baseline): the first step this source has not filled
+            step = self.step
+            while (decoded.kind, decoded.agent, step) in self._pending:
+                step += 1
+        if step is None or step < self.step:
+            self.frames_late += 1
+            return
+        self._pending[(decoded.kind, decoded.agent, step)] = decoded.values
+        self.advance()
+
+    def _sync_step(self, counter: int) -> int | None:
+        mod = 1 << SYNC_COUNTER_BITS
+        delta = (counter - self.step) % mod
+        return self.step + delta if delta < mod // 2 else None
+
+    def _counter_step(self, counter: int) -> int | None:
+        delta = (counter - self.step) % COUNTER_MOD
+        return self.step + delta if delta < COUNTER_MOD // 2 else None
+
+    def take(self, kind: str, agent: int, step: int | None = None) -> dict[str, Any] | None:
+        return self._pending.pop((kind, agent, self.step if step is None else step), None)
+
+    def has(self, kind: str, agent: int, step: int | None = None) -> bool:
+        return (kind, agent, self.step if step is None else step) in self._pending
+
+    def drop_step(self, step: int) -> None:
+        for key in [key for key in self._pending if key[2] <= step]:
+            del self._pending[key]
+
+    # -- to override --------------------------------------------------------
+    def accepts(self, decoded: Decoded) -> bool:
+        """Whether this node listens to a decoded frame."""
+        return False
+
+    def start(self) -> None:
+        """Send whatever opens the run (only the plant sends anything)."""
+
+    def advance(self) -> None:
+        """Make every step of progress that the filed frames allow."""
+
+    def waiting(self) -> bool:
+        """True when the node waits for frames of its current step."""
+        return not self.done
+
+    def on_deadline(self) -> bool:
+        """The awaited frames did not come; proceed without them. True if it progressed."""
+        return False
+
+    def result(self) -> dict[str, Any]:
+        return {
+            "role": self.role,
+            "frames_sent": self.frames_sent,
+            "frames_late": self.frames_late,
+            "frames_missing": self.frames_missing,
+            "frames_unknown": self.frames_unknown,
+        }
+
+    def shutdown(self) -> None:
+        for bus in self.unique_buses():
+            bus.shutdown()

@@ -1,0 +1,162 @@
+"""The agent controller nodes: the leader (agent 0) and the followers (1..N).
+
+Each step n, once SYNC(n) and its own SENSOR_i(n) have arrived, an agent
+encodes its measured state into STATE_i(n). A follower then waits for the
+STATE_j(n) of every neighbour it listens to, decodes them into its
+estimates, applies eq. 13 and sends CMD_i(n), the codeword of
+``k q(u_i/k)``. A STATE frame that does not come leaves the follower
+holding its last estimate of that neighbour (and is counted).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..control import AgentController, measured
+from ..dbc import Decoded
+from .base import Node
+
+__all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
+
+
+class _AgentNode(Node):
+    role = "agent"
+    deadline_rank = 0
+
+    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.agent = agent
+        self.ctrl = AgentController(self.scenario, agent)
+        self.zoom = self.scenario.make_zoom()  # only to turn beta into k
+        self.listens = tuple(self.ctrl.neighbours)
+        self._float_states = self.scenario.state_coding == "float32"
+        self.state_sent = False
+        self.measurement = (0.0, 0.0)
+        self.beta = 0
+
+    def accepts(self, decoded: Decoded) -> bool:
+        if decoded.kind == "SYNC":
+            return True
+        if decoded.kind == "SENSOR":
+            return decoded.agent == self.agent
+        return decoded.kind == "STATE" and decoded.agent in self.listens
+
+    def advance(self) -> None:
+        while not self.done and self._try_step():
+            pass
+
+    def _try_step(self) -> bool:
+        """Progress on the current step; True when the step closed."""
+        if not self.state_sent:
+            if not self.has("SYNC", 0):
+                return False
+            sync = self._pending[("SYNC", 0, self.step)]
+            if self.step > self.last_step:  # the closing SYNC
+                self.done = True
+                return False
+            sensor = self.take("SENSOR", self.agent)
+            if sensor is None:
+                return False
+            self.beta = int(sync["BETA"])
+            self.measurement = measured(self.scenario, int(sensor["POS"]), int(sensor["VEL"]))
+            self._send_state()
+        return self._after_state()
+
+    def _send_state(self) -> None:
+        k = self.zoom.k(self.beta)
+        c1, c2, sat = self.ctrl.encode_state(*self.measurement, k)
+        self.send(
+            self.codec.state(self.agent, self.step, self.beta, c1, c2, sat,
+                             self.timestamp(self.step))
+        )
+        self.state_sent = True
+
+    def _after_state(self) -> bool:
+        self._next_step()
+        return True
+
+    def _next_step(self) -> None:
+        self.drop_step(self.step)
+        self.state_sent = False
+        self.step += 1
+
+    def on_deadline(self) -> bool:
+        # Without SYNC nothing starts; a missing SENSOR keeps the last measurement.
+        if self.done or not self.has("SYNC", 0):
+            return False
+        if not self.state_sent:
+            if self.step > self.last_step:
+                self.done = True
+                return True
+            sync = self._pending[("SYNC", 0, self.step)]
+            self.beta = int(sync["BETA"])
+            self.frames_missing += 1
+            self._send_state()
+        return self._deadline_after_state()
+
+    def _deadline_after_state(self) -> bool:
+        self._next_step()
+        self.advance()
+        return True
+
+    def result(self) -> dict[str, Any]:
+        out = super().result()
+        out.update(agent=self.agent, state_saturations=self.ctrl.state_saturations)
+        return out
+
+
+class LeaderNode(_AgentNode):
+    role = "leader"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(0, *args, **kwargs)
+
+
+class FollowerNode(_AgentNode):
+    role = "follower"
+
+    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+        super().__init__(agent, *args, **kwargs)
+        self.u: list[float] = []
+        self.qu: list[float] = []
+
+    def _after_state(self) -> bool:
+        if not all(self.has("STATE", j) for j in self.listens):
+            return False
+        self._command(missing_ok=False)
+        return True
+
+    def _command(self, missing_ok: bool) -> None:
+        for j in self.listens:
+            values = self.take("STATE", j)
+            if values is None:
+                self.frames_missing += 1  # hold the last estimate of j
+                continue
+            if self._float_states:
+                self.ctrl.receive_state(j, float(values["POS"]), float(values["VEL"]), 1.0)
+            else:
+                k_j = self.zoom.k(int(values["BETA"]))
+                self.ctrl.receive_state(j, int(values["POS"]), int(values["VEL"]), k_j)
+        k = self.zoom.k(self.beta)
+        u, index, qu, sat = self.ctrl.compute_input(*self.measurement, k)
+        self.u.append(u)
+        self.qu.append(qu)
+        self.send(self.codec.cmd(self.agent, self.step, self.beta, index, sat,
+                                 self.timestamp(self.step)))
+        self._next_step()
+
+    def _deadline_after_state(self) -> bool:
+        self._command(missing_ok=True)
+        self.advance()
+        return True
+
+    def result(self) -> dict[str, Any]:
+        out = super().result()
+        out.update(u=self.u, qu=self.qu, input_saturations=self.ctrl.input_saturations)
+        return out
+
+
+def make_agent_node(agent: int, *args: Any, **kwargs: Any) -> _AgentNode:
+    if agent == 0:
+        return LeaderNode(*args, **kwargs)
+    return FollowerNode(agent, *args, **kwargs)

@@ -1,0 +1,426 @@
+"""Scenarios: TOML files, validated, with two built in (``paper`` and ``single``).
+
+Every error names the file, the key and what is wrong, e.g.
+``paper.toml: quantizer.delta: must lie in (0, 1), got 1.5``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .design import ZoomDesign, design_zoom
+from .errors import CanConsensusError, ScenarioError
+from .graph import CommunicationGraph
+from .plant import HangingPoint
+from .quantizers import QUANTIZER_NAMES, Quantizer, make_quantizer
+from .statecodec import DifferentialCoding
+from .zoom import ZoomSchedule
+
+__all__ = ["BUILTIN_SCENARIOS", "STATE_CODINGS", "Scenario", "load_scenario"]
+
+BUILTIN_SCENARIOS = ("paper", "single")
+STATE_CODINGS = ("differential", "float32", "exact")
+# The wide codewords of the "exact" coding: one 8-byte STATE frame holds
+# beta (8 bits) and two 28-bit innovations at 2**-24 (times k) resolution:
+# about 6e-8 m, with a range of 8 m per period at k = 1.
+EXACT_CODING = DifferentialCoding(28, 28, 2.0**-24, 2.0**-24)
+
+_DEFAULTS: dict[str, Any] = {
+    "name": "unnamed",
+    "description": "",
+    "duration_s": 30.0,
+    "control_period_s": 0.01,
+    "seed": 0,
+    "quantizer": {
+        "kind": "adaptive", "d": 0.02, "delta": 0.2, "u_th": 14.0, "omega": 0.84, "M": 1600.0,
+    },
+    "zoom": {"enabled": True, "k0": 1.0, "eps": 2.0, "theta": 3.0, "zoom_out_steps": 1},
+    "states": {
+        "coding": "differential", "position_bits": 12, "velocity_bits": 12,
+        "position_step": 0.001, "velocity_step": 0.001,
+    },
+    "sensor": {
+        "position_resolution": 1e-6, "velocity_resolution": 1e-6,
+        "position_bits": 32, "velocity_bits": 24,
+    },
+    "plant": {
+        "mass": 3000.0, "friction": 0.15, "normal_force": 2000.0, "g": 9.81, "force_max": 75000.0,
+    },
+    "can": {"bitrate": 500000, "plant_io": "shared"},
+    "metrics": {"settling_tolerance": 0.01},
+}
+
+_SECTIONS: dict[str, tuple[str, ...]] = {
+    "": ("name", "description", "duration_s", "control_period_s", "seed", "graph", "initial",
+         "quantizer", "zoom", "states", "sensor", "plant", "can", "metrics"),
+    "graph": ("followers", "edges"),
+    "initial": ("leader_position", "leader_velocity", "positions", "velocities"),
+    "quantizer": ("kind", "d", "delta", "rho", "u_th", "omega", "M"),
+    "zoom": ("enabled", "k0", "eps", "theta", "psi", "pi", "zoom_out_steps"),
+    "states": ("coding", "position_bits", "velocity_bits", "position_step", "velocity_step"),
+    "sensor": ("position_resolution", "velocity_resolution", "position_bits", "velocity_bits"),
+    "plant": ("mass", "friction", "normal_force", "g", "force_max", "points"),
+    "can": ("bitrate", "plant_io"),
+    "metrics": ("settling_tolerance",),
+}
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+class _Checker:
+    """Typed access to a scenario dict with errors naming ``source: key``."""
+
+    def __init__(self, source: str, data: Mapping[str, Any]) -> None:
+        self.source = source
+        self.data = data
+
+    def fail(self, key: str, message: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {key}: {message}")
+
+    def section(self, name: str) -> Mapping[str, Any]:
+        value = self.data.get(name, {}) if name else self.data
+        if not isinstance(value, Mapping):
+            raise self.fail(name, f"must be a table, got {type(value).__name__}")
+        for key in value:
+            if key not in _SECTIONS[name]:
+                where = f"{name}.{key}" if name else key
+                allowed = ", ".join(_SECTIONS[name])
+                raise self.fail(where, f"unknown key (expected one of: {allowed})")
+        return value
+
+    def get(self, section: str, key: str) -> Any:
+        table = self.section(section)
+        where = f"{section}.{key}" if section else key
+        if key not in table:
+            raise self.fail(where, "missing")
+        return table[key]
+
+    def number(self, section: str, key: str, *, positive: bool = False,
+               minimum: float | None = None) -> float:
+        value = self.get(section, key)
+        where = f"{section}.{key}" if section else key
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise self.fail(where, f"must be a finite number, got {value!r}")
+        if positive and value <= 0:
+            raise self.fail(where, f"must be > 0, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.fail(where, f"must be >= {minimum}, got {value!r}")
+        return float(value)
+
+    def integer(self, section: str, key: str, lo: int, hi: int) -> int:
+        value = self.get(section, key)
+        where = f"{section}.{key}" if section else key
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise self.fail(where, f"must be an integer in {lo}..{hi}, got {value!r}")
+        return value
+
+    def choice(self, section: str, key: str, choices: tuple[str, ...]) -> str:
+        value = self.get(section, key)
+        if value not in choices:
+            raise self.fail(f"{section}.{key}", f"must be one of {', '.join(choices)}; got {value!r}")
+        return str(value)
+
+    def numbers(self, section: str, key: str, length: int) -> tuple[float, ...]:
+        value = self.get(section, key)
+        where = f"{section}.{key}"
+        if not isinstance(value, list) or len(value) != length:
+            raise self.fail(where, f"must be a list of {length} numbers, got {value!r}")
+        for x in value:
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                raise self.fail(where, f"must hold finite numbers, got {x!r}")
+        return tuple(float(x) for x in value)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Build with :func:`load_scenario` or :meth:`from_dict`."""
+
+    data: dict[str, Any]  # the merged, validated dict (what to_toml writes)
+    source: str
+    name: str
+    duration_s: float
+    control_period_s: float
+    seed: int
+    graph: CommunicationGraph
+    leader_position: float
+    leader_velocity: float
+    positions: tuple[float, ...]
+    velocities: tuple[float, ...]
+    quantizer_kind: str
+    quantizer_params: dict[str, Any]
+    zoom_enabled: bool
+    k0: float
+    eps: float
+    theta: float
+    zoom_out_steps: int
+    psi_override: float | None
+    pi_override: float | None
+    state_coding: str
+    differential: DifferentialCoding
+    sensor_position_resolution: float
+    sensor_velocity_resolution: float
+    sensor_position_bits: int
+    sensor_velocity_bits: int
+    points: tuple[HangingPoint, ...]
+    bitrate: int
+    plant_io: str
+    settling_tolerance: float
+
+    # -- construction ---------------------------------------------------
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
+        data = _merge(_DEFAULTS, raw)
+        raw_q = raw.get("quantizer", {})
+        if isinstance(raw_q, Mapping) and "rho" in raw_q and "delta" not in raw_q:
+            data["quantizer"].pop("delta", None)  # rho replaces the default delta
+        c = _Checker(source, data)
+        c.section("")
+        name = c.get("", "name")
+        if not isinstance(name, str) or not name:
+            raise c.fail("name", "must be a non-empty string")
+        if not isinstance(c.get("", "description"), str):
+            raise c.fail("description", "must be a string")
+        duration = c.number("", "duration_s", positive=True)
+        period = c.number("", "control_period_s", positive=True)
+        if period > duration:
+            raise c.fail("control_period_s", f"longer than duration_s ({period} > {duration})")
+        if duration / period > 10_000_000:
+            raise c.fail("duration_s", "more than 10,000,000 control periods")
+        seed = c.integer("", "seed", 0, 2**63 - 1)
+
+        c.section("graph")
+        n = c.integer("graph", "followers", 1, 120)
+        edges = c.get("graph", "edges")
+        if not isinstance(edges, list):
+            raise c.fail("graph.edges", "must be a list of [source, destination] pairs")
+        try:
+            graph = CommunicationGraph.from_edges(n, edges)
+        except (CanConsensusError, TypeError) as exc:
+            raise c.fail("graph.edges", str(exc)) from None
+
+        c.section("initial")
+        x10 = c.number("initial", "leader_position")
+        x20 = c.number("initial", "leader_velocity")
+        x1 = c.numbers("initial", "positions", n)
+        x2 = c.numbers("initial", "velocities", n)
+
+        q = c.section("quantizer")
+        kind = c.choice("quantizer", "kind", QUANTIZER_NAMES)
+        qparams = {key: q[key] for key in q if key != "kind"}
+        try:
+            make_quantizer(kind, **qparams)
+        except CanConsensusError as exc:
+            raise c.fail("quantizer", str(exc)) from None
+
+        z = c.section("zoom")
+        enabled = c.get("zoom", "enabled")
+        if not isinstance(enabled, bool):
+            raise c.fail("zoom.enabled", f"must be true or false, got {enabled!r}")
+        k0 = c.number("zoom", "k0", positive=True)
+        eps = c.number("zoom", "eps", positive=True)
+        theta = c.number("zoom", "theta", positive=True)
+        zoom_out = c.integer("zoom", "zoom_out_steps", 1, 64)
+        psi = c.number("zoom", "psi", positive=True) if "psi" in z else None
+        pi = c.number("zoom", "pi", positive=True) if "pi" in z else None
+        if pi is not None and pi >= 1:
+            raise c.fail("zoom.pi", f"must lie in (0, 1), got {pi}")
+
+        c.section("states")
+        coding = c.choice("states", "coding", STATE_CODINGS)
+        try:
+            differential = DifferentialCoding(
+                c.integer("states", "position_bits", 2, 32),
+                c.integer("states", "velocity_bits", 2, 32),
+                c.number("states", "position_step", positive=True),
+                c.number("states", "velocity_step", positive=True),
+            )
+        except CanConsensusError as exc:
+            raise c.fail("states", str(exc)) from None
+        if coding == "exact":
+            differential = EXACT_CODING
+        if coding == "differential" and differential.position_bits + differential.velocity_bits > 56:
+            raise c.fail("states", "position_bits + velocity_bits must fit 56 bits (one frame)")
+
+        c.section("sensor")
+        s_pr = c.number("sensor", "position_resolution", positive=True)
+        s_vr = c.number("sensor", "velocity_resolution", positive=True)
+        s_pb = c.integer("sensor", "position_bits", 2, 32)
+        s_vb = c.integer("sensor", "velocity_bits", 2, 32)
+
+        p = c.section("plant")
+        base = {key: p[key] for key in p if key != "points"}
+        overrides = p.get("points", [{}] * (n + 1))
+        if not isinstance(overrides, list) or len(overrides) != n + 1:
+            raise c.fail("plant.points", f"must be a list of {n + 1} tables (leader first)")
+        points = []
+        for i, extra in enumerate(overrides):
+            if not isinstance(extra, Mapping):
+                raise c.fail(f"plant.points[{i}]", "must be a table")
+            merged = {**base, **extra}
+            for key, value in merged.items():
+                if key not in _SECTIONS["plant"] or key == "points":
+                    raise c.fail(f"plant.points[{i}].{key}", "unknown key")
+                if isinstance(value, bool) or not isinstance(value, int | float):
+                    raise c.fail(f"plant.points[{i}].{key}", f"must be a number, got {value!r}")
+            try:
+                points.append(HangingPoint(**{k: float(v) for k, v in merged.items()}))
+            except CanConsensusError as exc:
+                raise c.fail(f"plant.points[{i}]", str(exc)) from None
+
+        c.section("can")
+        bitrate = c.integer("can", "bitrate", 1000, 1_000_000)
+        plant_io = c.choice("can", "plant_io", ("shared", "separate"))
+        c.section("metrics")
+        tol = c.number("metrics", "settling_tolerance", positive=True)
+
+        scenario = cls(
+            data=data, source=source, name=name, duration_s=duration, control_period_s=period,
+            seed=seed, graph=graph, leader_position=x10, leader_velocity=x20, positions=x1,
+            velocities=x2, quantizer_kind=kind, quantizer_params=qparams, zoom_enabled=enabled,
+            k0=k0, eps=eps, theta=theta, zoom_out_steps=zoom_out, psi_override=psi,
+            pi_override=pi, state_coding=coding, differential=differential,
+            sensor_position_resolution=s_pr, sensor_velocity_resolution=s_vr,
+            sensor_position_bits=s_pb, sensor_velocity_bits=s_vb, points=tuple(points),
+            bitrate=bitrate, plant_io=plant_io, settling_tolerance=tol,
+        )
+        if enabled:
+            try:
+                scenario.zoom_design  # noqa: B018 - validate the design eagerly
+            except CanConsensusError as exc:
+                raise c.fail("zoom", str(exc)) from None
+        return scenario
+
+    def with_overrides(
+        self,
+        *,
+        quantizer: str | None = None,
+        zoom: bool | None = None,
+        duration_s: float | None = None,
+        state_coding: str | None = None,
+        extra: Mapping[str, Any] | None = None,
+    ) -> Scenario:
+        """A copy with CLI-style overrides applied (validated again)."""
+        data = copy.deepcopy(self.data)
+        if quantizer is not None:
+            data["quantizer"]["kind"] = quantizer
+        if zoom is not None:
+            data["zoom"]["enabled"] = zoom
+        if duration_s is not None:
+            data["duration_s"] = duration_s
+        if state_coding is not None:
+            data["states"]["coding"] = state_coding
+        if extra:
+            data = _merge(data, extra)
+        return Scenario.from_dict(data, self.source)
+
+    # -- derived --------------------------------------------------------
+    @property
+    def n_followers(self) -> int:
+        return self.graph.n_followers
+
+    @property
+    def n_steps(self) -> int:
+        """Control periods in the run; the run visits steps 0..n_steps inclusive."""
+        return int(round(self.duration_s / self.control_period_s))
+
+    def make_quantizer(self) -> Quantizer:
+        return make_quantizer(self.quantizer_kind, **self.quantizer_params)
+
+    @cached_property
+    def zoom_design(self) -> ZoomDesign:
+        omega = self.make_quantizer_omega()
+        m_range = float(self.quantizer_params["M"])
+        return design_zoom(self.graph.lbar(), omega, m_range, self.eps, self.theta)
+
+    def make_quantizer_omega(self) -> float:
+        """The omega the design uses (resolves ``"derived"``), whatever the quantizer kind."""
+        adaptive = make_quantizer("adaptive", **self.quantizer_params)
+        return float(adaptive.omega)  # type: ignore[attr-defined]
+
+    @property
+    def psi(self) -> float:
+        return self.psi_override if self.psi_override is not None else self.zoom_design.psi
+
+    @property
+    def pi(self) -> float:
+        return self.pi_override if self.pi_override is not None else self.zoom_design.pi
+
+    def make_zoom(self) -> ZoomSchedule:
+        if not self.zoom_enabled:
+            return ZoomSchedule(self.k0, 0.5, 1.0, self.control_period_s, enabled=False)
+        return ZoomSchedule(
+            self.k0, self.pi, self.psi, self.control_period_s, zoom_out_steps=self.zoom_out_steps
+        )
+
+    def to_toml(self) -> str:
+        return dump_toml(self.data)
+
+
+def load_scenario(spec: str | Path) -> Scenario:
+    """Load a built-in scenario by name (``paper``, ``single``) or a TOML file."""
+    text: str
+    source: str
+    if isinstance(spec, str) and spec in BUILTIN_SCENARIOS:
+        source = f"{spec}.toml"
+        text = resources.files("canconsensus.scenarios").joinpath(source).read_text("utf-8")
+    else:
+        path = Path(spec)
+        source = str(path)
+        if not path.is_file():
+            names = ", ".join(BUILTIN_SCENARIOS)
+            raise ScenarioError(f"{source}: no such scenario file (built-in scenarios: {names})")
+        try:
+            text = path.read_text("utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError(f"{source}: cannot read: {exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return Scenario.from_dict(raw, source)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def dump_toml(data: Mapping[str, Any]) -> str:
+    """Write a scenario dict as TOML.
+
+    Written by hand because the standard library reads TOML but does not
+    write it, and a scenario (scalars, lists, one level of tables) is small.
+    """
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, Mapping)]
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            lines.append(f"\n[{key}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in value.items())
+    return "\n".join(lines) + "\n"

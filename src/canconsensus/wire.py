@@ -1,0 +1,341 @@
+"""Exact on-the-wire length of classic CAN 2.0 frames, and bus load from it.
+
+Why this is written by hand
+---------------------------
+Neither python-can nor cantools computes how many bits a frame really occupies
+on the bus: python-can models frames as messages (identifier, DLC, payload) and
+cantools as encoded signals, and both stop at the payload.  The wire length,
+however, depends on the *bit pattern* of the whole frame, because the CAN
+controller inserts a complementary *stuff bit* after every run of five equal
+bits from the start-of-frame bit to the end of the CRC sequence, and the CRC
+itself depends on identifier and payload.  A nominal "47 + 8n bits" estimate is
+therefore off by up to ~20 %.  This module rebuilds the real bit sequence and
+counts exactly, as can-utils ``canbusload -e`` ("exact") does.
+
+Frame layout (dominant = 0, recessive = 1)
+------------------------------------------
+Standard (11-bit identifier)::
+
+    SOF(1) ID(11) RTR(1) IDE(1)=0 r0(1)=0 DLC(4) DATA(8n) CRC(15)
+
+Extended (29-bit identifier)::
+
+    SOF(1) BASE-ID(11) SRR(1)=1 IDE(1)=1 EXT-ID(18) RTR(1) r1(1)=0 r0(1)=0
+    DLC(4) DATA(8n) CRC(15)
+
+``RTR`` is 0 for data frames and 1 for remote frames.  The CRC-15 (generator
+polynomial ``0x4599``, i.e. x^15+x^14+x^10+x^8+x^7+x^4+x^3+1, register initialised
+to 0) is computed over SOF through the last data bit.  Bit stuffing applies to
+SOF through the last CRC bit; a stuff bit counts as the first bit of the next
+run (so it can itself start a run that triggers another stuff bit), and a stuff
+bit is also inserted after the CRC when its last five bits are equal.  After
+the stuffed region come the fixed-form, never-stuffed fields: CRC delimiter (1),
+ACK slot (1), ACK delimiter (1), end of frame (7) and the 3-bit interframe
+space, i.e. 13 bits.
+
+Without stuffing a standard frame is therefore ``47 + 8n`` bits and an
+extended frame ``67 + 8n`` bits (interframe space included).
+
+Everything here is pure computation: no I/O and no python-can import; any
+object with the attributes of a :class:`can.Message` is accepted by
+:func:`frame_bits_for_message`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from functools import lru_cache
+from typing import Protocol
+
+import numpy as np
+
+__all__ = [
+    "CRC15_POLY",
+    "EXTENDED_UNSTUFFED_OVERHEAD",
+    "STANDARD_UNSTUFFED_OVERHEAD",
+    "TAIL_BITS",
+    "MessageLike",
+    "bus_load",
+    "crc15",
+    "frame_bit_sequence",
+    "frame_bits",
+    "frame_bits_for_message",
+    "stuff_bits",
+    "windowed_bits",
+]
+
+#: CAN CRC-15 generator polynomial without the implicit x^15 term.
+CRC15_POLY = 0x4599
+#: Never-stuffed tail: CRC delimiter, ACK slot, ACK delimiter, EOF (7), IFS (3).
+TAIL_BITS = 1 + 1 + 1 + 7 + 3
+#: Unstuffed length of a standard data frame with no payload (IFS included).
+STANDARD_UNSTUFFED_OVERHEAD = 34 + TAIL_BITS  # 47
+#: Unstuffed length of an extended data frame with no payload (IFS included).
+EXTENDED_UNSTUFFED_OVERHEAD = 54 + TAIL_BITS  # 67
+
+_MAX_STANDARD_ID = 0x7FF
+_MAX_EXTENDED_ID = 0x1FFF_FFFF
+_STUFF_RUN = 5
+
+
+class MessageLike(Protocol):
+    """The (read-only) attributes of :class:`can.Message` that determine the wire length."""
+
+    @property
+    def arbitration_id(self) -> int: ...
+    @property
+    def data(self) -> bytes | bytearray: ...
+    @property
+    def is_extended_id(self) -> bool: ...
+    @property
+    def is_remote_frame(self) -> bool: ...
+    @property
+    def dlc(self) -> int: ...
+
+
+def _bits_msb_first(value: int, width: int) -> list[int]:
+    return [(value >> i) & 1 for i in range(width - 1, -1, -1)]
+
+
+def crc15(bits: Iterable[int]) -> int:
+    """CAN CRC-15 of a bit sequence (shift register, initial value 0).
+
+    This is the algorithm of ISO 11898-1: for each bit, ``nxt = bit XOR crc[14]``,
+    shift the register left by one and, if ``nxt`` is set, XOR it with
+    :data:`CRC15_POLY`.
+    """
+    crc = 0
+    for bit in bits:
+        nxt = (bit & 1) ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= CRC15_POLY
+    return crc
+
+
+def _normalise_dlc(data: bytes, is_remote: bool, dlc: int | None) -> int:
+    if is_remote:
+        if data:
+            raise ValueError("a remote frame carries no data field")
+        code = 0 if dlc is None else dlc
+        if not 0 <= code <= 15:
+            raise ValueError(f"DLC must be in 0..15, got {code}")
+        return code
+    n = len(data)
+    if n > 8:
+        raise ValueError(f"a classic CAN data frame carries at most 8 bytes, got {n}")
+    if dlc is None or dlc == n:
+        return n
+    if n == 8 and 8 <= dlc <= 15:
+        return dlc  # DLC codes 9..15 still mean 8 bytes in classic CAN
+    raise ValueError(f"DLC {dlc} does not match a {n}-byte data field")
+
+
+def _header_bits(arbitration_id: int, is_extended: bool, is_remote: bool) -> list[int]:
+    rtr = 1 if is_remote else 0
+    if is_extended:
+        if not 0 <= arbitration_id <= _MAX_EXTENDED_ID:
+            raise ValueError(f"extended identifier out of range: {arbitration_id:#x}")
+        return [
+            0,  # SOF
+            *_bits_msb_first(arbitration_id >> 18, 11),  # base identifier
+            1,  # SRR (recessive)
+            1,  # IDE (recessive: extended)
+            *_bits_msb_first(arbitration_id & 0x3FFFF, 18),  # identifier extension
+            rtr,
+            0,  # r1
+            0,  # r0
+        ]
+    if not 0 <= arbitration_id <= _MAX_STANDARD_ID:
+        raise ValueError(f"standard identifier out of range: {arbitration_id:#x}")
+    return [
+        0,  # SOF
+        *_bits_msb_first(arbitration_id, 11),
+        rtr,
+        0,  # IDE (dominant: standard)
+        0,  # r0
+    ]
+
+
+def _count_stuff_bits(bits: Sequence[int]) -> int:
+    count = 0
+    previous = -1
+    run = 0
+    for bit in bits:
+        if bit == previous:
+            run += 1
+        else:
+            previous = bit
+            run = 1
+        if run == _STUFF_RUN:
+            count += 1
+            # The complementary stuff bit starts the next run.
+            previous = 1 - bit
+            run = 1
+    return count
+
+
+@lru_cache(maxsize=16384)
+def _stuffable_bits(
+    arbitration_id: int, data: bytes, is_extended: bool, is_remote: bool, dlc: int | None
+) -> tuple[int, ...]:
+    code = _normalise_dlc(data, is_remote, dlc)
+    bits = _header_bits(arbitration_id, is_extended, is_remote)
+    bits += _bits_msb_first(code, 4)
+    for byte in data:
+        bits += _bits_msb_first(byte, 8)
+    bits += _bits_msb_first(crc15(bits), 15)
+    return tuple(bits)
+
+
+@lru_cache(maxsize=16384)
+def _lengths(
+    arbitration_id: int, data: bytes, is_extended: bool, is_remote: bool, dlc: int | None
+) -> tuple[int, int]:
+    bits = _stuffable_bits(arbitration_id, data, is_extended, is_remote, dlc)
+    stuffed = _count_stuff_bits(bits)
+    return stuffed, len(bits) + stuffed + TAIL_BITS
+
+
+def frame_bit_sequence(
+    arbitration_id: int,
+    data: bytes | bytearray = b"",
+    is_extended: bool = False,
+    is_remote: bool = False,
+    *,
+    dlc: int | None = None,
+) -> tuple[int, ...]:
+    """The unstuffed bits from SOF through the last CRC bit, in transmission order.
+
+    ``dlc`` defaults to ``len(data)`` (0 for remote frames); for remote frames
+    ``data`` must be empty and ``dlc`` is the requested length code.  For 8-byte
+    data frames a ``dlc`` of 9..15 is accepted and sent as is.
+    """
+    return _stuffable_bits(
+        int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc
+    )
+
+
+def stuff_bits(
+    arbitration_id: int,
+    data: bytes | bytearray = b"",
+    is_extended: bool = False,
+    is_remote: bool = False,
+    *,
+    dlc: int | None = None,
+) -> int:
+    """Number of stuff bits the controller inserts into this frame.
+
+    Arguments as for :func:`frame_bits`.
+    """
+    return _lengths(int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc)[0]
+
+
+def frame_bits(
+    arbitration_id: int,
+    data: bytes | bytearray = b"",
+    is_extended: bool = False,
+    is_remote: bool = False,
+    *,
+    dlc: int | None = None,
+) -> int:
+    """Exact number of bit times a classic CAN frame occupies, interframe space included.
+
+    ``data`` is the data field (empty for remote frames); ``dlc`` defaults to
+    ``len(data)`` and only needs to be given for remote frames (the DLC they
+    request) or for 8-byte data frames sent with a DLC code of 9..15.  Results
+    are cached on ``(arbitration_id, data, is_extended, is_remote, dlc)``.
+
+    Raises:
+        ValueError: identifier out of range, more than 8 data bytes, data on a
+            remote frame, or a DLC that does not match the data.
+    """
+    return _lengths(int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc)[1]
+
+
+def frame_bits_for_message(msg: MessageLike) -> int:
+    """:func:`frame_bits` for a :class:`can.Message` (or any duck-typed equivalent).
+
+    Remote frames are counted without a data field, with ``msg.dlc`` in their
+    DLC field.  CAN FD and error frames are rejected with :class:`ValueError`
+    (attributes ``is_fd`` / ``is_error_frame`` are consulted if present).
+    """
+    if getattr(msg, "is_fd", False):
+        raise ValueError("CAN FD frames are not supported (classic CAN 2.0 only)")
+    if getattr(msg, "is_error_frame", False):
+        raise ValueError("error frames have no data-frame layout")
+    if msg.is_remote_frame:
+        return frame_bits(msg.arbitration_id, b"", msg.is_extended_id, True, dlc=msg.dlc)
+    data = bytes(msg.data)
+    return frame_bits(msg.arbitration_id, data, msg.is_extended_id, False, dlc=msg.dlc)
+
+
+def windowed_bits(
+    times: Sequence[float] | np.ndarray,
+    bits: Sequence[int] | np.ndarray,
+    window_s: float,
+    start: float = 0.0,
+) -> list[int]:
+    """Total bits per consecutive window ``[start + k*window_s, start + (k+1)*window_s)``.
+
+    Each frame's bits are attributed wholly to the window containing its
+    timestamp; frames stamped before ``start`` are ignored.  The list runs from
+    window 0 up to the window holding the latest timestamp (empty if there is
+    none).  Divide by ``window_s`` for bits per second, or by
+    ``bitrate * window_s`` for bus load.
+    """
+    if window_s <= 0:
+        raise ValueError("window_s must be positive")
+    t = np.asarray(times, dtype=float)
+    b = np.asarray(bits, dtype=np.int64)
+    if t.shape != b.shape or t.ndim != 1:
+        raise ValueError("times and bits must be 1-D sequences of equal length")
+    keep = t >= start
+    t, b = t[keep], b[keep]
+    if t.size == 0:
+        return []
+    index = np.floor((t - start) / window_s).astype(np.int64)
+    totals = np.zeros(int(index.max()) + 1, dtype=np.int64)
+    np.add.at(totals, index, b)
+    return [int(x) for x in totals]
+
+
+def bus_load(
+    bit_counts_and_times: Iterable[tuple[float, int]],
+    bitrate: float,
+    window_s: float = 0.1,
+) -> tuple[float, float]:
+    """Mean and peak bus load (fractions of capacity) from ``(timestamp_s, bits)`` pairs.
+
+    Timestamps are taken as frame *start* times.  The mean is
+    ``total_bits / (bitrate * duration)`` with ``duration`` running from the
+    earliest timestamp to the latest timestamp plus that frame's own
+    transmission time (``bits / bitrate``), so a single frame, or back-to-back
+    frames, give a mean of 1.0.  The peak is the maximum, over consecutive
+    non-overlapping windows of ``window_s`` starting at the earliest timestamp,
+    of ``bits_in_window / (bitrate * window_s)``, a frame's bits counting in
+    the window holding its timestamp (see :func:`windowed_bits`); because of
+    that attribution a peak can slightly exceed 1.0 on a saturated bus.
+    Returns ``(0.0, 0.0)`` for no frames.
+    """
+    if bitrate <= 0:
+        raise ValueError("bitrate must be positive")
+    if window_s <= 0:
+        raise ValueError("window_s must be positive")
+    pairs = list(bit_counts_and_times)
+    if not pairs:
+        return 0.0, 0.0
+    times = np.fromiter((float(p[0]) for p in pairs), dtype=float, count=len(pairs))
+    bits = np.fromiter((int(p[1]) for p in pairs), dtype=np.int64, count=len(pairs))
+    if np.any(bits < 0):
+        raise ValueError("bit counts must be non-negative")
+    first = float(times.min())
+    last_index = int(np.argmax(times))  # first occurrence of the latest timestamp
+    latest = times == times[last_index]
+    end = float(times[last_index]) + float(bits[latest].max()) / bitrate
+    duration = end - first
+    total = int(bits.sum())
+    mean = total / (bitrate * duration) if duration > 0 else 0.0
+    per_window = windowed_bits(times, bits, window_s, start=first)
+    peak = max(per_window) / (bitrate * window_s)
+    return mean, peak

@@ -1,0 +1,241 @@
+"""Tests for canconsensus.e2e: CRC-8-SAE-J1850, Profile 1 CRC and alive-counter check."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from canconsensus.e2e import (
+    CRC8_POLY,
+    P01_COUNTER_MODULUS,
+    E2EReceiver,
+    E2EStatus,
+    crc8_sae_j1850,
+    e2e_crc,
+    e2e_protect,
+    e2e_verify,
+    next_counter,
+)
+
+FAST = settings(max_examples=60, deadline=None)
+
+data_ids = st.integers(min_value=0, max_value=0xFFFF)
+p01_counters = st.integers(min_value=0, max_value=14)
+frames8 = st.binary(min_size=8, max_size=8)
+
+OK = E2EStatus.OK
+REPEATED = E2EStatus.REPEATED
+WRONG = E2EStatus.WRONG_SEQUENCE
+ERROR = E2EStatus.ERROR
+
+
+def bitwise_crc8(data: bytes, init: int, xorout: int) -> int:
+    """CRC-8 poly 0x1D by polynomial division on one integer (no table, no register)."""
+    generator = 0x100 | CRC8_POLY
+    value = int.from_bytes(data, "big") if data else 0
+    # A non-zero init is equivalent to XOR-ing it into the first message byte
+    # (for messages of at least one byte), or to the CRC of the empty message.
+    if not data:
+        return init ^ xorout
+    value ^= init << (8 * (len(data) - 1))
+    value <<= 8
+    while value.bit_length() > 8:
+        value ^= generator << (value.bit_length() - 9)
+    return value ^ xorout
+
+
+# --------------------------------------------------------------------------- CRC-8
+
+
+def test_check_value() -> None:
+    assert crc8_sae_j1850(b"123456789") == 0x4B
+    assert crc8_sae_j1850(b"123456789", init=0xFF, xorout=0xFF) == 0x4B
+    assert crc8_sae_j1850(b"") == 0x00
+
+
+@FAST
+@given(data=st.binary(max_size=32), init=st.integers(0, 255), xorout=st.integers(0, 255))
+def test_table_matches_division(data: bytes, init: int, xorout: int) -> None:
+    assert crc8_sae_j1850(data, init, xorout) == bitwise_crc8(data, init, xorout)
+
+
+def test_profile1_reference_vectors() -> None:
+    # Published vectors of the independent `autosar-e2e` package (Data ID 0x123,
+    # DataIDMode BOTH, 8-byte frame, CRC over bytes 1..7).
+    assert e2e_protect(0x123, bytes(8), 0) == bytes.fromhex("cc00000000000000")
+    assert e2e_protect(0x123, bytes(8), 1) == bytes.fromhex("9101000000000000")
+
+
+@FAST
+@given(data_id=data_ids, body=st.binary(min_size=1, max_size=7), counter=p01_counters)
+def test_e2e_crc_coverage(data_id: int, body: bytes, counter: int) -> None:
+    covered = bytes([data_id & 0xFF, data_id >> 8, (body[0] & 0xF0) | counter]) + body[1:]
+    assert e2e_crc(data_id, body, counter) == crc8_sae_j1850(covered, init=0, xorout=0)
+
+
+def test_e2e_crc_counter_nibble_is_replaced() -> None:
+    assert e2e_crc(0x42, b"\x5f\x01\x02", 3) == e2e_crc(0x42, b"\x53\x01\x02", 3)
+    assert e2e_crc(0x42, b"\x53\x01\x02", 3) != e2e_crc(0x42, b"\x53\x01\x02", 4)
+
+
+def test_e2e_crc_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="data_id"):
+        e2e_crc(0x10000, b"\x00", 0)
+    with pytest.raises(ValueError, match="counter"):
+        e2e_crc(1, b"\x00", 16)
+    with pytest.raises(ValueError, match="counter byte"):
+        e2e_crc(1, b"", 0)
+    with pytest.raises(ValueError, match="2 bytes"):
+        e2e_protect(1, b"\x00", 0)
+    with pytest.raises(ValueError, match="2 bytes"):
+        e2e_verify(1, b"\x00")
+
+
+# --------------------------------------------------------------------------- protect / verify
+
+
+@FAST
+@given(data_id=data_ids, frame=frames8, counter=p01_counters)
+def test_protect_verify_roundtrip(data_id: int, frame: bytes, counter: int) -> None:
+    protected = e2e_protect(data_id, frame, counter)
+    assert len(protected) == 8
+    assert protected[2:] == frame[2:]
+    assert protected[1] >> 4 == frame[1] >> 4
+    assert e2e_verify(data_id, protected) == (counter, True)
+
+
+@settings(max_examples=100, deadline=None)
+@given(data_id=data_ids, frame=frames8, counter=p01_counters)
+def test_every_single_bit_flip_is_detected(data_id: int, frame: bytes, counter: int) -> None:
+    protected = e2e_protect(data_id, frame, counter)
+    for bit in range(64):
+        corrupted = bytearray(protected)
+        corrupted[bit // 8] ^= 0x80 >> (bit % 8)
+        _, crc_ok = e2e_verify(data_id, corrupted)
+        assert not crc_ok, f"flip of bit {bit} not detected"
+        assert E2EReceiver().check_frame(data_id, corrupted) is ERROR
+
+
+@FAST
+@given(data_id=data_ids, frame=frames8, counter=p01_counters, bit=st.integers(0, 15))
+def test_wrong_data_id_is_detected(data_id: int, frame: bytes, counter: int, bit: int) -> None:
+    protected = e2e_protect(data_id, frame, counter)
+    assert not e2e_verify(data_id ^ (1 << bit), protected)[1]
+
+
+# --------------------------------------------------------------------------- counters
+
+
+def test_next_counter() -> None:
+    seq = [0]
+    for _ in range(16):
+        seq.append(next_counter(seq[-1]))
+    assert seq == [*range(15), 0, 1]
+    assert P01_COUNTER_MODULUS == 15
+    assert next_counter(15, modulus=16) == 0
+    assert next_counter(14, modulus=16) == 15
+    with pytest.raises(ValueError, match="counter"):
+        next_counter(15)
+
+
+@pytest.mark.parametrize(
+    ("max_delta", "modulus", "events", "expected", "lost"),
+    [
+        # first frame OK, consecutive OK, duplicate REPEATED
+        (1, 15, [(3, True), (4, True), (4, True), (5, True)], [OK, OK, REPEATED, OK], 0),
+        # wrap 14 -> 0 in Profile 1
+        (1, 15, [(13, True), (14, True), (0, True)], [OK, OK, OK], 0),
+        # any gap is WRONG_SEQUENCE by default; receiver resynchronises
+        (1, 15, [(0, True), (2, True), (3, True)], [OK, WRONG, OK], 0),
+        # bad CRC is ERROR and leaves state untouched
+        (1, 15, [(0, True), (1, False), (1, True)], [OK, ERROR, OK], 0),
+        # bad CRC on the first frame: still waiting for the first good one
+        (1, 15, [(7, False), (9, True), (10, True)], [ERROR, OK, OK], 0),
+        # reserved counter 15 in Profile 1
+        (1, 15, [(14, True), (15, True), (0, True)], [OK, ERROR, OK], 0),
+        # mod-16 counters: 15 is a normal value
+        (1, 16, [(14, True), (15, True), (0, True)], [OK, OK, OK], 0),
+        # gaps up to max_delta_counter are OK and counted as lost
+        (3, 15, [(0, True), (3, True), (4, True), (8, True)], [OK, OK, OK, WRONG], 2),
+        # gap across the wrap: 13 -> 1 is delta 3 in Profile 1
+        (3, 15, [(13, True), (1, True)], [OK, OK], 2),
+        # one step backwards is a forward jump of 14
+        (1, 15, [(0, True), (14, True), (0, True)], [OK, WRONG, OK], 0),
+    ],
+)
+def test_receiver_classification(
+    max_delta: int,
+    modulus: int,
+    events: list[tuple[int, bool]],
+    expected: list[E2EStatus],
+    lost: int,
+) -> None:
+    receiver = E2EReceiver(max_delta_counter=max_delta, counter_modulus=modulus)
+    assert [receiver.check(c, ok) for c, ok in events] == expected
+    assert receiver.lost == lost
+
+
+def test_receiver_state_details() -> None:
+    receiver = E2EReceiver(max_delta_counter=4)
+    assert receiver.last_counter is None
+    assert receiver.check(10, True) is OK
+    assert receiver.check(13, True) is OK
+    assert receiver.last_lost == 2
+    assert receiver.last_counter == 13
+    assert receiver.check(14, True) is OK
+    assert receiver.last_lost == 0
+    assert receiver.lost == 2
+    assert receiver.check(9, True) is WRONG  # delta 10
+    assert receiver.last_counter == 9
+    assert receiver.check(9, True) is REPEATED
+    assert receiver.stats == {OK: 3, WRONG: 1, REPEATED: 1}
+    receiver.reset()
+    assert receiver.last_counter is None
+    assert receiver.lost == 0
+    assert not receiver.stats
+    assert "max_delta_counter=4" in repr(receiver)
+
+
+def test_no_new_data_widens_the_accepted_delta() -> None:
+    receiver = E2EReceiver()
+    assert receiver.check(0, True) is OK
+    assert receiver.no_new_data() is E2EStatus.NO_NEW_DATA
+    assert receiver.allowed_delta == 2
+    assert receiver.check(2, True) is OK
+    assert receiver.lost == 1
+    assert receiver.allowed_delta == 1
+    assert receiver.check(4, True) is WRONG
+
+
+def test_receiver_check_frame() -> None:
+    receiver = E2EReceiver()
+    counter = 0
+    for _ in range(20):
+        frame = e2e_protect(0x0ABC, b"\x00\x00\x10\x20\x30\x40\x50\x60", counter)
+        assert receiver.check_frame(0x0ABC, frame) is OK
+        counter = next_counter(counter)
+    assert receiver.check_frame(0x0ABD, frame) is ERROR
+    assert receiver.lost == 0
+
+
+@FAST
+@given(start=p01_counters, n=st.integers(1, 40))
+def test_consecutive_counters_are_always_ok(start: int, n: int) -> None:
+    receiver = E2EReceiver()
+    counter = start
+    for _ in range(n):
+        assert receiver.check(counter, True) is OK
+        counter = next_counter(counter)
+    assert receiver.lost == 0
+
+
+@pytest.mark.parametrize(("max_delta", "modulus"), [(0, 15), (15, 15), (16, 16), (1, 14)])
+def test_receiver_rejects_bad_configuration(max_delta: int, modulus: int) -> None:
+    with pytest.raises(ValueError, match="must be"):
+        E2EReceiver(max_delta_counter=max_delta, counter_modulus=modulus)
+
+
+def test_receiver_rejects_non_nibble_counter() -> None:
+    with pytest.raises(ValueError, match="4-bit"):
+        E2EReceiver().check(16, True)

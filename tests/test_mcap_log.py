@@ -1,0 +1,629 @@
+"""Tests of the MCAP python-can writer/reader plugin (:mod:`canconsensus.mcap_log`)."""
+
+from __future__ import annotations
+
+import functools
+import io
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+import pytest
+from cantools.database.can import Database, Message, Signal
+from cantools.database.conversion import BaseConversion
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader
+
+from canconsensus.mcap_log import (
+    DBC_MEDIA_TYPE,
+    DEFAULT_DBC_ATTACHMENT,
+    FRAME_SCHEMA_NAME,
+    McapReader,
+    McapWriter,
+    frame_from_json,
+    frame_to_json,
+    read_attachments,
+    read_metadata,
+)
+
+INTEROP_DIR = Path(__file__).parent / "mcap_interop"
+
+
+# --------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------
+
+
+def make_frames(n: int, seed: int = 1, t0: float = 1_700_000_000.123456) -> list[can.Message]:
+    """Deterministic mix of standard/extended ids, all classic DLCs, odd timestamps."""
+    rng = random.Random(seed)
+    frames = []
+    for i in range(n):
+        extended = i % 3 == 0
+        arb_id = rng.randrange(0x2000_0000 if extended else 0x800)
+        dlc = i % 9
+        frames.append(
+            can.Message(
+                timestamp=t0 + i * 0.000_987_654_3 + rng.random() * 1e-6,
+                arbitration_id=arb_id,
+                is_extended_id=extended,
+                data=bytes(rng.randrange(256) for _ in range(dlc)),
+                channel="vcan0" if i % 2 else None,
+            )
+        )
+    return frames
+
+
+def write_frames(path: Path, frames: list[can.Message], **kwargs: Any) -> None:
+    with McapWriter(path, **kwargs) as writer:
+        for frame in frames:
+            writer.on_message_received(frame)
+
+
+def read_frames(source: Path | bytes, **kwargs: Any) -> tuple[list[can.Message], str | None]:
+    """All frames of a file (or of raw bytes) plus the reader's ``damaged`` note."""
+    file = io.BytesIO(source) if isinstance(source, bytes) else source
+    with McapReader(file, **kwargs) as reader:
+        frames = list(reader)
+        return frames, reader.damaged
+
+
+def stock_messages(path: Path, topic: str) -> list[tuple[Any, Any, Any]]:
+    """(schema, channel, message) of one topic, read with the stock seeking mcap reader."""
+    with path.open("rb") as fh:
+        return list(make_reader(fh).iter_messages(topics=[topic], log_time_order=False))
+
+
+def assert_same_frame(got: can.Message, want: can.Message) -> None:
+    assert got.arbitration_id == want.arbitration_id
+    assert got.is_extended_id == want.is_extended_id
+    assert got.dlc == want.dlc
+    assert bytes(got.data) == bytes(want.data)
+    assert got.timestamp == want.timestamp
+
+
+@pytest.fixture
+def database() -> Database:
+    """A one-message database: Gwcf (0x123) with an unsigned scaled and a signed signal."""
+    message = Message(
+        frame_id=0x123,
+        name="Gwcf",
+        length=4,
+        signals=[
+            Signal(
+                "Speed",
+                start=0,
+                length=16,
+                conversion=BaseConversion.factory(scale=0.5, offset=-10),
+                unit="m/s",
+            ),
+            Signal("Mode", start=16, length=8, is_signed=True),
+        ],
+    )
+    return Database(messages=[message])
+
+
+# --------------------------------------------------------------------------------------
+# writer / reader basics
+# --------------------------------------------------------------------------------------
+
+
+def test_logger_entry_point_returns_mcap_writer(tmp_path: Path) -> None:
+    writer = can.Logger(str(tmp_path / "x.mcap"))
+    try:
+        assert isinstance(writer, McapWriter)
+    finally:
+        writer.stop()
+    reader = can.LogReader(str(tmp_path / "x.mcap"))
+    assert isinstance(reader, McapReader)
+    with reader:
+        assert list(reader) == []
+        assert reader.damaged is None
+
+
+def test_round_trip_1000_frames_via_logger_and_log_reader(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    frames = make_frames(1000)
+    with can.Logger(str(path)) as writer:
+        for frame in frames:
+            writer.on_message_received(frame)
+
+    with can.LogReader(str(path)) as reader:
+        got = list(reader)
+        assert reader.damaged is None
+    assert len(got) == len(frames)
+    for g, w in zip(got, frames, strict=True):
+        assert_same_frame(g, w)
+        assert g.channel == w.channel
+        assert not g.is_remote_frame
+        assert not g.is_error_frame
+
+    # log_time / publish_time are integer nanoseconds of msg.timestamp
+    stock = stock_messages(path, "/can/frames")
+    assert [round(f.timestamp * 1e9) for f in frames] == [m.log_time for _, _, m in stock]
+    assert all(m.publish_time == m.log_time for _, _, m in stock)
+
+
+def test_frame_channel_schema_and_json(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    frame = can.Message(
+        timestamp=12.5, arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\x01\x02\x03"
+    )
+    write_frames(path, [frame])
+    [(schema, channel, message)] = stock_messages(path, "/can/frames")
+    assert schema.name == FRAME_SCHEMA_NAME
+    assert schema.encoding == "jsonschema"
+    assert channel.message_encoding == "json"
+    json_schema = json.loads(schema.data)
+    assert {"id", "is_extended", "is_error", "is_rtr", "dlc", "data", "channel"} <= set(
+        json_schema["properties"]
+    )
+    body = json.loads(message.data)
+    assert body["id"] == 0x1ABCDEF0
+    assert body["is_extended"] is True
+    assert body["is_error"] is False
+    assert body["is_rtr"] is False
+    assert body["dlc"] == 3
+    assert body["data"] == [1, 2, 3, 0, 0, 0, 0, 0]
+    assert body["channel"] == ""
+    assert message.log_time == 12_500_000_000
+
+
+def test_special_frames_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    frames = [
+        can.Message(timestamp=1.0, arbitration_id=0x10, is_remote_frame=True, dlc=4),
+        can.Message(timestamp=2.0, arbitration_id=0x0, is_error_frame=True, data=b"\x20" * 8),
+        can.Message(
+            timestamp=3.0,
+            arbitration_id=0x7FF,
+            is_fd=True,
+            bitrate_switch=True,
+            data=bytes(range(64)),
+        ),
+        can.Message(timestamp=4.0, arbitration_id=0x11, data=b"\xff", is_rx=False, channel=3),
+    ]
+    write_frames(path, frames, topic_prefix="robot/can0")
+    assert [c.topic for _, c, _ in stock_messages(path, "/robot/can0/frames")] == [
+        "/robot/can0/frames"
+    ] * 4
+    got, damaged = read_frames(path)
+    assert damaged is None
+    assert len(got) == 4
+    for g, w in zip(got, frames, strict=True):
+        assert_same_frame(g, w)
+        assert g.is_remote_frame == w.is_remote_frame
+        assert g.is_error_frame == w.is_error_frame
+        assert g.is_fd == w.is_fd
+        assert g.bitrate_switch == w.bitrate_switch
+        assert g.is_rx == w.is_rx
+    assert got[3].channel == "3"
+
+
+def test_frame_json_helpers_round_trip() -> None:
+    msg = can.Message(timestamp=0.1 + 0.2, arbitration_id=0x42, data=b"\x05\x06", channel="c")
+    obj = frame_to_json(msg)
+    assert len(obj["data"]) == 8
+    back = frame_from_json(json.loads(json.dumps(obj)))
+    assert back.equals(msg, timestamp_delta=0.0)
+
+
+def test_stop_is_idempotent_and_late_messages_are_dropped(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    writer = McapWriter(path)
+    writer.on_message_received(can.Message(arbitration_id=1))
+    writer.stop()
+    writer.stop()
+    writer.on_message_received(can.Message(arbitration_id=2))
+    assert writer.file.closed
+    assert [m.arbitration_id for m in read_frames(path)[0]] == [1]
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"append": True},
+        {"compression": "brotli"},
+        {"dbc_text": 'VERSION ""\n', "dbc_path": "x.dbc"},
+    ],
+)
+def test_invalid_arguments_fail_before_creating_the_file(
+    tmp_path: Path, kwargs: dict[str, Any]
+) -> None:
+    path = tmp_path / "x.mcap"
+    with pytest.raises(ValueError, match=r"append|compression|at most one"):
+        McapWriter(path, **kwargs)
+    assert not path.exists()
+
+
+def test_reader_topic_selection(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    write_frames(path, make_frames(10), topic_prefix="/a")
+    assert len(read_frames(path, topic="/a/frames")[0]) == 10
+    assert read_frames(path, topic="/b/frames")[0] == []
+
+
+# --------------------------------------------------------------------------------------
+# decoded channels, attachments, metadata
+# --------------------------------------------------------------------------------------
+
+
+def test_decoded_channels(tmp_path: Path, database: Database) -> None:
+    path = tmp_path / "x.mcap"
+    gwcf = database.get_message_by_name("Gwcf")
+    good = [
+        can.Message(
+            timestamp=10.0 + i,
+            arbitration_id=0x123,
+            is_extended_id=False,
+            data=gwcf.encode({"Speed": 0.5 * i - 10, "Mode": i - 3}),
+        )
+        for i in range(6)
+    ]
+    frames = [
+        good[0],
+        can.Message(
+            timestamp=20.0, arbitration_id=0x123, is_extended_id=False, data=b"\x01"
+        ),  # too short
+        can.Message(
+            timestamp=21.0, arbitration_id=0x124, is_extended_id=False, data=b"\x00" * 4
+        ),  # not in DBC
+        can.Message(  # right id, wrong frame format
+            timestamp=22.0, arbitration_id=0x123, is_extended_id=True, data=b"\x00" * 4
+        ),
+        can.Message(
+            timestamp=23.0, arbitration_id=0x123, is_extended_id=False, is_remote_frame=True, dlc=4
+        ),
+        *good[1:],
+    ]
+    write_frames(path, frames, database=database)
+
+    decoded = stock_messages(path, "/can/decoded/Gwcf")
+    assert len(decoded) == len(good)
+    schema = decoded[0][0]
+    assert schema.encoding == "jsonschema"
+    assert set(json.loads(schema.data)["properties"]) == {"Speed", "Mode"}
+    assert decoded[0][1].message_encoding == "json"
+    for i, (_, _, message) in enumerate(decoded):
+        assert json.loads(message.data) == {"Speed": 0.5 * i - 10, "Mode": i - 3}
+        assert message.log_time == round(good[i].timestamp * 1e9)
+    # every frame, decodable or not, is on the raw channel
+    assert len(stock_messages(path, "/can/frames")) == len(frames)
+    assert len(read_frames(path)[0]) == len(frames)
+
+    # the database is attached as DBC text, so a replay can recover it
+    attachments = read_attachments(path)
+    assert set(attachments) == {DEFAULT_DBC_ATTACHMENT}
+    recovered = cantools.database.load_string(attachments[DEFAULT_DBC_ATTACHMENT].decode(), "dbc")
+    assert recovered.get_message_by_frame_id(0x123).name == "Gwcf"
+
+
+def test_dbc_path_and_text_are_attached(tmp_path: Path, database: Database) -> None:
+    dbc = tmp_path / "gwcf.dbc"
+    dbc.write_text(database.as_dbc_string(), encoding="utf-8")
+    frame = can.Message(
+        timestamp=1.0, arbitration_id=0x123, is_extended_id=False, data=b"\x14\x00\x02\x00"
+    )
+
+    by_path = tmp_path / "path.mcap"
+    write_frames(by_path, [frame], dbc_path=dbc)
+    by_text = tmp_path / "text.mcap"
+    write_frames(by_text, [frame], dbc_text=dbc.read_text(encoding="utf-8"))
+
+    assert read_attachments(by_path) == {"gwcf.dbc": dbc.read_bytes()}
+    text = dbc.read_text(encoding="utf-8").encode("utf-8")  # universal newlines
+    assert read_attachments(by_text) == {DEFAULT_DBC_ATTACHMENT: text}
+    for path in (by_path, by_text):
+        [(_, _, message)] = stock_messages(path, "/can/decoded/Gwcf")
+        assert json.loads(message.data) == {"Speed": 0.0, "Mode": 2}
+        with path.open("rb") as fh:
+            [attachment] = make_reader(fh).iter_attachments()
+        assert attachment.media_type == DBC_MEDIA_TYPE
+
+
+def test_attachments_and_metadata_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    attachments = {"scenario.toml": "[run]\nseed = 3\n", "blob.bin": bytes(range(256))}
+    metadata = {"run": {"seed": "3", "scenario": "ring4"}, "host": {"python": sys.version}}
+    write_frames(path, make_frames(50), attachments=attachments, metadata=metadata)
+
+    assert read_attachments(path) == {
+        "scenario.toml": b"[run]\nseed = 3\n",
+        "blob.bin": bytes(range(256)),
+    }
+    assert read_metadata(path) == metadata
+    with path.open("rb") as fh:
+        media = {a.name: a.media_type for a in make_reader(fh).iter_attachments()}
+    assert media == {"scenario.toml": "text/plain", "blob.bin": "application/octet-stream"}
+
+
+def test_attachments_and_metadata_survive_truncation(tmp_path: Path, database: Database) -> None:
+    path = tmp_path / "x.mcap"
+    metadata = {"run": {"seed": "3"}}
+    write_frames(
+        path,
+        make_frames(3000),
+        database=database,
+        attachments={"scenario.toml": "x = 1\n"},
+        metadata=metadata,
+        chunk_size=8 * 1024,
+    )
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    assert set(read_attachments(cut)) == {"scenario.toml", DEFAULT_DBC_ATTACHMENT}
+    assert read_metadata(cut) == metadata
+    # a file cut inside the header has nothing, but does not raise
+    cut.write_bytes(data[:12])
+    assert read_attachments(cut) == {}
+    assert read_metadata(cut) == {}
+
+
+# --------------------------------------------------------------------------------------
+# chunking and crash safety
+# --------------------------------------------------------------------------------------
+
+
+def test_chunk_size_is_capped(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    write_frames(path, make_frames(2000), chunk_size=16 * 1024, flush_interval=None)
+    with path.open("rb") as fh:
+        chunks = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) > 5
+    assert {c.compression for c in chunks} == {"zstd"}
+    # a chunk closes as soon as it exceeds chunk_size, so it overshoots by < one record
+    assert max(c.uncompressed_size for c in chunks) < 16 * 1024 + 1024
+
+
+def test_time_based_flush_on_message(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    frames = make_frames(501)
+    with McapWriter(path, flush_interval=0.2, background_flush=False) as writer:
+        for frame in frames[:500]:
+            writer.on_message_received(frame)
+        assert read_frames(path.read_bytes())[0] == []  # still in the open chunk
+        time.sleep(0.25)
+        writer.on_message_received(frames[500])  # > flush_interval: closes the chunk
+        got, damaged = read_frames(path.read_bytes())
+        assert len(got) == 501
+        assert damaged is not None
+    assert len(read_frames(path)[0]) == 501
+
+
+def test_background_flush_while_bus_is_idle(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    with McapWriter(path, flush_interval=0.2) as writer:
+        for frame in make_frames(300):
+            writer.on_message_received(frame)
+        deadline = time.monotonic() + 5.0
+        got: list[can.Message] = []
+        while time.monotonic() < deadline and len(got) < 300:
+            time.sleep(0.05)
+            got = read_frames(path.read_bytes())[0]
+        assert len(got) == 300
+
+
+CRASH_CHILD = """
+import sys, time
+from pathlib import Path
+import can
+from canconsensus.mcap_log import McapWriter
+
+path, flag = sys.argv[1], Path(sys.argv[2])
+writer = McapWriter(path, attachments={"scenario.toml": "crash = true\\n"})
+
+def frame(i):
+    return can.Message(timestamp=1000.0 + i * 1e-3, arbitration_id=i % 0x800,
+                       data=i.to_bytes(4, "little"))
+
+for i in range(2000):
+    writer.on_message_received(frame(i))
+start = time.monotonic()
+time.sleep(1.3)  # no traffic: only the time-based flush can save these 2000 frames
+flag.write_text(f"{time.monotonic() - start:.3f}")
+i = 2000
+while True:  # keep writing until SIGKILLed
+    writer.on_message_received(frame(i))
+    i += 1
+    time.sleep(0.0002)
+"""
+
+
+def test_sigkill_keeps_frames_flushed_before_the_crash(tmp_path: Path) -> None:
+    path = tmp_path / "crash.mcap"
+    flag = tmp_path / "elapsed.txt"
+    with (tmp_path / "stderr.txt").open("wb") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", CRASH_CHILD, str(path), str(flag)],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+        try:
+            deadline = time.monotonic() + 30.0
+            while not flag.exists() or not flag.read_text():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(
+                        f"writer child ended early: {(tmp_path / 'stderr.txt').read_text()}"
+                    )
+                time.sleep(0.02)
+            assert float(flag.read_text()) >= 1.2
+            time.sleep(0.1)  # let it write more frames into an open chunk
+            os.kill(proc.pid, signal.SIGKILL)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+
+    got, damaged = read_frames(path)
+    assert damaged is not None
+    assert "truncated" in damaged
+    assert len(got) >= 2000
+    for i, msg in enumerate(got):
+        assert msg.arbitration_id == i % 0x800
+        assert bytes(msg.data) == i.to_bytes(4, "little")
+        assert msg.timestamp == 1000.0 + i * 1e-3
+    assert read_attachments(path) == {"scenario.toml": b"crash = true\n"}
+
+
+def _read_with_timeout(data: bytes, timeout: float = 10.0) -> tuple[list[can.Message], str | None]:
+    """Read frames from ``data`` in a helper thread; fail instead of hanging forever."""
+    result: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            result["value"] = read_frames(data)
+        except BaseException as exc:
+            result["error"] = exc
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(timeout)
+    assert not worker.is_alive(), f"reader hung on {len(data)} bytes"
+    if "error" in result:
+        raise result["error"]
+    return result["value"]
+
+
+def test_truncated_files_never_hang_or_raise(tmp_path: Path, database: Database) -> None:
+    path = tmp_path / "x.mcap"
+    frames = make_frames(3000)
+    write_frames(
+        path,
+        frames,
+        database=database,
+        attachments={"a.txt": "a"},
+        metadata={"m": {"k": "v"}},
+        chunk_size=8 * 1024,
+    )
+    data = path.read_bytes()
+    offsets = sorted(
+        {0, 1, 7, 8, 9, 16, 17, 100, len(data) - 1, len(data) - 8, len(data) - 9}
+        | set(range(0, len(data), max(1, len(data) // 60)))
+    )
+    previous = 0
+    cut = tmp_path / "cut.mcap"
+    for offset in offsets:
+        cut.write_bytes(data[:offset])
+        got, damaged = read_frames(cut)
+        assert damaged is not None, offset
+        assert len(got) >= previous  # more bytes never means fewer frames
+        previous = len(got)
+        for g, w in zip(got, frames, strict=False):
+            assert_same_frame(g, w)
+        read_attachments(cut)
+        read_metadata(cut)
+    assert previous > 2000  # only the tail (last chunk + summary) is lost near the end
+    got, damaged = read_frames(path)
+    assert damaged is None
+    assert len(got) == 3000
+
+
+@functools.cache
+def _unfinished_file() -> bytes:
+    """Bytes of a 400-frame recording whose chunks are flushed but which has no footer."""
+    buf = io.BytesIO()
+    with McapWriter(buf, chunk_size=2048, flush_interval=None) as writer:
+        for frame in make_frames(400):
+            writer.on_message_received(frame)
+        writer.flush()
+        return buf.getvalue()  # before stop() writes the summary (and closes buf)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    cut=st.floats(min_value=0.0, max_value=1.0),
+    flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=3),
+)
+def test_damaged_bytes_never_raise_from_iteration(
+    cut: float, flips: list[tuple[float, int]]
+) -> None:
+    data = bytearray(_unfinished_file())
+    for where, xor in flips:
+        data[min(len(data) - 1, int(where * len(data)))] ^= xor
+    got, damaged = _read_with_timeout(bytes(data[: int(cut * len(data))]))
+    assert damaged is not None  # never complete: no footer
+    assert len(got) <= 400
+
+
+# --------------------------------------------------------------------------------------
+# interoperability with the reference TypeScript implementation
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def node_counter() -> list[str]:
+    """Command prefix running ``tests/mcap_interop/count.mjs`` (installs @mcap/* if needed)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.skip("node/npm not installed: cannot cross-check with @mcap/core")
+    if not (INTEROP_DIR / "node_modules" / "@mcap" / "support").is_dir():
+        try:
+            proc = subprocess.run(
+                [npm, "install", "--no-audit", "--no-fund", "--ignore-scripts"],
+                cwd=INTEROP_DIR,
+                capture_output=True,
+                text=True,
+                timeout=600,
+                check=False,
+            )
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            pytest.skip(f"npm install of @mcap/core/@mcap/support failed: {exc}")
+        if proc.returncode != 0:
+            pytest.skip(f"npm install of @mcap/core/@mcap/support failed: {proc.stderr[-500:]}")
+    return [node, str(INTEROP_DIR / "count.mjs")]
+
+
+@pytest.mark.slow
+def test_typescript_reader_counts_match(
+    tmp_path: Path, database: Database, node_counter: list[str]
+) -> None:
+    path = tmp_path / "x.mcap"
+    frames = [f for f in make_frames(5000) if f.arbitration_id != 0x123 or f.is_extended_id]
+    gwcf = database.get_message_by_name("Gwcf")
+    decodable = [
+        can.Message(
+            timestamp=2e9 + i,
+            arbitration_id=0x123,
+            is_extended_id=False,
+            data=gwcf.encode({"Speed": i % 50, "Mode": 1}),
+        )
+        for i in range(700)
+    ]
+    metadata = {"run": {"seed": "7"}}
+    write_frames(
+        path,
+        frames + decodable,
+        database=database,
+        attachments={"scenario.toml": "seed = 7\n"},
+        metadata=metadata,
+        chunk_size=32 * 1024,
+    )
+    proc = subprocess.run(
+        [*node_counter, str(path)], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    expected = {"/can/frames": len(frames) + len(decodable), "/can/decoded/Gwcf": len(decodable)}
+    assert result["indexed"] == expected
+    assert result["stream"] == expected
+    assert result["json_errors"] == 0
+    assert result["schemas"] == {
+        "/can/frames": FRAME_SCHEMA_NAME,
+        "/can/decoded/Gwcf": "canconsensus/decoded/Gwcf",
+    }
+    assert result["attachments"] == {"scenario.toml": "text/plain", "network.dbc": DBC_MEDIA_TYPE}
+    assert result["metadata"] == metadata

@@ -1,0 +1,351 @@
+"""Tests for canconsensus.wire: exact CAN 2.0 frame lengths and bus load."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from canconsensus.wire import (
+    EXTENDED_UNSTUFFED_OVERHEAD,
+    STANDARD_UNSTUFFED_OVERHEAD,
+    TAIL_BITS,
+    bus_load,
+    crc15,
+    frame_bit_sequence,
+    frame_bits,
+    frame_bits_for_message,
+    stuff_bits,
+    windowed_bits,
+)
+
+FAST = settings(max_examples=60, deadline=None)
+
+standard_ids = st.integers(min_value=0, max_value=0x7FF)
+extended_ids = st.integers(min_value=0, max_value=0x1FFF_FFFF)
+payloads = st.binary(min_size=0, max_size=8)
+bit_lists = st.lists(st.integers(min_value=0, max_value=1), min_size=0, max_size=120)
+
+
+# --------------------------------------------------------------------------- references
+
+
+def reference_crc15(bits: list[int]) -> int:
+    """CRC-15 as the remainder of polynomial long division, on one big int.
+
+    The message polynomial M(x) is multiplied by x^15 and divided by the full
+    generator G(x) = x^15 + 0x4599 over GF(2); the remainder is the CRC.  No
+    shift register, no table: a different formulation from ``wire.crc15``.
+    """
+    generator = (1 << 15) | 0x4599
+    dividend = 0
+    for bit in bits:
+        dividend = (dividend << 1) | bit
+    dividend <<= 15
+    while dividend.bit_length() > 15:
+        dividend ^= generator << (dividend.bit_length() - 16)
+    return dividend
+
+
+def stuff(bits: list[int]) -> list[int]:
+    """Insert stuff bits explicitly, producing the transmitted stream."""
+    out: list[int] = []
+    for bit in bits:
+        out.append(bit)
+        if len(out) >= 5 and len(set(out[-5:])) == 1:
+            out.append(1 - bit)
+    return out
+
+
+def destuff(stream: list[int]) -> list[int]:
+    out: list[int] = []
+    run_value, run = -1, 0
+    skip = False
+    for bit in stream:
+        if skip:
+            assert bit != run_value, "stuff bit must be the complement"
+            run_value, run, skip = bit, 1, False
+            continue
+        out.append(bit)
+        run = run + 1 if bit == run_value else 1
+        run_value = bit
+        if run == 5:
+            skip = True
+    return out
+
+
+def bits_to_int(bits: tuple[int, ...] | list[int]) -> int:
+    return int("".join(map(str, bits)), 2) if bits else 0
+
+
+# --------------------------------------------------------------------------- hand-checked facts
+
+
+def test_id_0x100_eight_zero_bytes() -> None:
+    assert stuff_bits(0x100, bytes(8)) == 15
+    assert frame_bits(0x100, bytes(8)) == 126
+
+
+def test_id_0x100_no_data() -> None:
+    assert frame_bits(0x100, b"") == 51
+    assert stuff_bits(0x100, b"") == 4
+
+
+def test_overhead_constants() -> None:
+    assert TAIL_BITS == 13
+    assert STANDARD_UNSTUFFED_OVERHEAD == 47
+    assert EXTENDED_UNSTUFFED_OVERHEAD == 67
+
+
+def test_known_worst_case_pattern() -> None:
+    # ID 0x000 with payload 01 e1 e1 .. e1 gives 22 stuff bits.  An offline
+    # branch-and-bound search over every standard 8-byte frame (CRC computed
+    # exactly) found no frame with 23, so 133 is the true maximum.
+    data = bytes.fromhex("01e1e1e1e1e1e1e1")
+    assert stuff_bits(0x000, data) == 22
+    assert frame_bits(0x000, data) == 133
+    assert frame_bits(0x000, data) > 125
+
+
+# --------------------------------------------------------------------------- layout
+
+
+@FAST
+@given(arbitration_id=standard_ids, data=payloads)
+def test_standard_unstuffed_length(arbitration_id: int, data: bytes) -> None:
+    n = len(data)
+    assert len(frame_bit_sequence(arbitration_id, data)) == 34 + 8 * n
+    unstuffed = frame_bits(arbitration_id, data) - stuff_bits(arbitration_id, data)
+    assert unstuffed == 47 + 8 * n
+
+
+@FAST
+@given(arbitration_id=extended_ids, data=payloads)
+def test_extended_unstuffed_length(arbitration_id: int, data: bytes) -> None:
+    n = len(data)
+    assert len(frame_bit_sequence(arbitration_id, data, True)) == 54 + 8 * n
+    unstuffed = frame_bits(arbitration_id, data, True) - stuff_bits(arbitration_id, data, True)
+    assert unstuffed == 67 + 8 * n
+
+
+@FAST
+@given(arbitration_id=standard_ids, data=payloads)
+def test_standard_field_positions(arbitration_id: int, data: bytes) -> None:
+    bits = frame_bit_sequence(arbitration_id, data)
+    n = len(data)
+    assert bits[0] == 0  # SOF
+    assert bits_to_int(bits[1:12]) == arbitration_id
+    assert bits[12:15] == (0, 0, 0)  # RTR, IDE, r0
+    assert bits_to_int(bits[15:19]) == n
+    assert bits_to_int(bits[19 : 19 + 8 * n]) == int.from_bytes(data, "big")
+
+
+@FAST
+@given(arbitration_id=extended_ids, data=payloads)
+def test_extended_field_positions(arbitration_id: int, data: bytes) -> None:
+    bits = frame_bit_sequence(arbitration_id, data, True)
+    n = len(data)
+    assert bits[0] == 0
+    assert bits_to_int(bits[1:12]) == arbitration_id >> 18
+    assert bits[12:14] == (1, 1)  # SRR, IDE
+    assert bits_to_int(bits[14:32]) == arbitration_id & 0x3FFFF
+    assert bits[32:35] == (0, 0, 0)  # RTR, r1, r0
+    assert bits_to_int(bits[35:39]) == n
+    assert bits_to_int(bits[39 : 39 + 8 * n]) == int.from_bytes(data, "big")
+
+
+@pytest.mark.parametrize("is_extended", [False, True])
+def test_remote_frame_has_dlc_but_no_data(is_extended: bool) -> None:
+    remote = frame_bit_sequence(0x123, b"", is_extended, True, dlc=8)
+    rtr = 32 if is_extended else 12
+    dlc_at = rtr + 3  # RTR, IDE/r1, r0, then DLC
+    assert remote[rtr] == 1
+    assert bits_to_int(remote[dlc_at : dlc_at + 4]) == 8
+    assert len(remote) == (54 if is_extended else 34)
+    overhead = EXTENDED_UNSTUFFED_OVERHEAD if is_extended else STANDARD_UNSTUFFED_OVERHEAD
+    bits = frame_bits(0x123, b"", is_extended, True, dlc=8)
+    assert bits - stuff_bits(0x123, b"", is_extended, True, dlc=8) == overhead
+
+
+def test_dlc_codes_above_eight_for_full_frames() -> None:
+    bits = frame_bit_sequence(0x100, bytes(8), dlc=15)
+    assert bits_to_int(bits[15:19]) == 15
+    assert len(bits) == 34 + 64
+
+
+# --------------------------------------------------------------------------- CRC and stuffing
+
+
+@FAST
+@given(bits=bit_lists)
+def test_crc15_matches_long_division(bits: list[int]) -> None:
+    assert crc15(bits) == reference_crc15(bits)
+
+
+@FAST
+@given(arbitration_id=extended_ids, data=payloads, is_extended=st.booleans())
+def test_frame_crc_field(arbitration_id: int, data: bytes, is_extended: bool) -> None:
+    if not is_extended:
+        arbitration_id &= 0x7FF
+    bits = list(frame_bit_sequence(arbitration_id, data, is_extended))
+    assert bits_to_int(bits[-15:]) == reference_crc15(bits[:-15])
+    # A codeword (message followed by its CRC) leaves remainder zero.
+    assert reference_crc15(bits) == 0
+
+
+def test_crc15_known_single_bit() -> None:
+    # x^15 mod G(x) is the generator's low part itself.
+    assert crc15([1]) == 0x4599
+    assert reference_crc15([1]) == 0x4599
+
+
+@FAST
+@given(arbitration_id=extended_ids, data=payloads, is_extended=st.booleans())
+def test_stuff_count_against_explicit_stuffing(
+    arbitration_id: int, data: bytes, is_extended: bool
+) -> None:
+    if not is_extended:
+        arbitration_id &= 0x7FF
+    bits = list(frame_bit_sequence(arbitration_id, data, is_extended))
+    stream = stuff(bits)
+    assert len(stream) - len(bits) == stuff_bits(arbitration_id, data, is_extended)
+    assert destuff(stream) == bits
+    assert all(len(set(stream[i : i + 6])) == 2 for i in range(len(stream) - 5))
+
+
+def test_stuff_bit_starts_next_run() -> None:
+    # 10 zeros: stuff 1 after five, then the 1 + next zeros: 0 0 0 0 0 [1] 0 0 0 0 0 [1]
+    assert stuff([0] * 10) == [0] * 5 + [1] + [0] * 5 + [1]
+    # Stuff bit joins a following run of ones: 00000 [1] 1111 -> another stuff bit.
+    assert stuff([0] * 5 + [1] * 4) == [0] * 5 + [1] + [1] * 4 + [0]
+
+
+@settings(max_examples=150, deadline=None)
+@given(arbitration_id=standard_ids, data=st.binary(min_size=8, max_size=8))
+def test_standard_eight_byte_never_exceeds_133(arbitration_id: int, data: bytes) -> None:
+    assert 111 <= frame_bits(arbitration_id, data) <= 133
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def test_frame_bits_for_python_can_message() -> None:
+    msg = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
+    assert frame_bits_for_message(msg) == 126
+    ext = can.Message(arbitration_id=0x18FF1234, data=b"\x01\x02", is_extended_id=True)
+    assert frame_bits_for_message(ext) == frame_bits(0x18FF1234, b"\x01\x02", True)
+
+
+def test_frame_bits_for_remote_message() -> None:
+    msg = can.Message(arbitration_id=0x100, is_remote_frame=True, dlc=4, is_extended_id=False)
+    assert frame_bits_for_message(msg) == frame_bits(0x100, b"", False, True, dlc=4)
+    assert frame_bit_sequence(0x100, b"", False, True, dlc=4) != frame_bit_sequence(
+        0x100, b"", False, True, dlc=0
+    )
+
+
+def test_frame_bits_for_duck_typed_message() -> None:
+    msg = SimpleNamespace(
+        arbitration_id=0x100,
+        data=bytearray(8),
+        is_extended_id=False,
+        is_remote_frame=False,
+        dlc=8,
+    )
+    assert frame_bits_for_message(msg) == 126
+
+
+def test_rejects_fd_and_error_frames() -> None:
+    fd = can.Message(arbitration_id=1, data=bytes(12), is_fd=True, is_extended_id=False)
+    with pytest.raises(ValueError, match="FD"):
+        frame_bits_for_message(fd)
+    err = can.Message(arbitration_id=0, is_error_frame=True, is_extended_id=False)
+    with pytest.raises(ValueError, match="error frame"):
+        frame_bits_for_message(err)
+
+
+def test_accepts_bytearray_and_caches() -> None:
+    assert frame_bits(0x100, bytearray(8)) == frame_bits(0x100, bytes(8)) == 126
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs"),
+    [
+        ((0x800, b""), {}),
+        ((-1, b""), {}),
+        ((0x2000_0000, b"", True), {}),
+        ((0x100, bytes(9)), {}),
+        ((0x100, b"\x00", False, True), {}),
+        ((0x100, b"", False, True), {"dlc": 16}),
+        ((0x100, b"\x00\x00"), {"dlc": 3}),
+        ((0x100, bytes(7)), {"dlc": 9}),
+    ],
+)
+def test_invalid_frames(args: tuple[object, ...], kwargs: dict[str, int]) -> None:
+    with pytest.raises(ValueError):  # noqa: PT011 - several distinct messages
+        frame_bits(*args, **kwargs)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- bus load
+
+
+def test_windowed_bits_basic() -> None:
+    times = [0.0, 0.25, 0.5, 0.75, 1.0]
+    bits = [100, 110, 120, 130, 140]
+    assert windowed_bits(times, bits, 0.5) == [210, 250, 140]
+    assert windowed_bits(times, bits, 0.5, start=0.25) == [230, 270]
+    assert windowed_bits([], [], 0.5) == []
+    assert windowed_bits([1.0], [50], 0.25) == [0, 0, 0, 0, 50]
+
+
+@FAST
+@given(
+    frames=st.lists(st.tuples(st.floats(0.0, 10.0), st.integers(0, 160)), min_size=1, max_size=50),
+    window=st.sampled_from([0.01, 0.1, 0.5, 1.0]),
+)
+def test_windowed_bits_conserves_total(frames: list[tuple[float, int]], window: float) -> None:
+    times = [t for t, _ in frames]
+    bits = [b for _, b in frames]
+    assert sum(windowed_bits(times, bits, window, start=min(times))) == sum(bits)
+
+
+def test_bus_load_mean_and_peak() -> None:
+    bitrate = 1000.0
+    # 100-bit frames at 0, 0.25, 0.5: duration = 0.5 + 100/1000 = 0.6 s.
+    mean, peak = bus_load([(0.0, 100), (0.25, 100), (0.5, 100)], bitrate, window_s=0.5)
+    assert mean == pytest.approx(300 / 600)
+    assert peak == pytest.approx(200 / 500)
+
+
+def test_bus_load_periodic_traffic() -> None:
+    bitrate = 500_000.0
+    period = 1 / 1024  # exact in binary floating point
+    frames = [(k * period, 125) for k in range(1024)]
+    mean, peak = bus_load(frames, bitrate, window_s=0.125)
+    duration = 1023 * period + 125 / bitrate
+    assert mean == pytest.approx(1024 * 125 / (bitrate * duration))
+    assert peak == pytest.approx(128 * 125 / (bitrate * 0.125))
+
+
+def test_bus_load_order_independent_and_edge_cases() -> None:
+    frames = [(0.3, 111), (0.0, 126), (0.05, 51), (0.2, 126)]
+    assert bus_load(frames, 250_000) == bus_load(sorted(frames), 250_000)
+    assert bus_load([], 250_000) == (0.0, 0.0)
+    mean, _ = bus_load([(1.0, 126)], 250_000)
+    assert mean == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="bitrate"):
+        bus_load(frames, 0)
+    with pytest.raises(ValueError, match="window_s"):
+        bus_load(frames, 250_000, window_s=0)
+
+
+def test_bus_load_with_exact_frame_lengths() -> None:
+    bitrate = 500_000
+    msg_bits = frame_bits(0x100, bytes(8))
+    frames = [(k * 0.001, msg_bits) for k in range(100)]
+    mean, peak = bus_load(frames, bitrate, window_s=0.1)
+    assert mean == pytest.approx(100 * 126 / (bitrate * (0.099 + 126 / bitrate)))
+    assert peak == pytest.approx(100 * 126 / (bitrate * 0.1))
