@@ -64,9 +64,10 @@ class BusConfig:
 
     def open(self, channel: str) -> can.BusABC:
         kwargs: dict[str, Any] = dict(self.kwargs)
-        if self.interface == "virtual":
+        if self.interface in ("virtual", "remote"):
+            # Virtual time: frames keep the step time their sender stamped
+            # (a remote server hands this on to its virtual bus).
             kwargs.setdefault("preserve_timestamps", True)
-            kwargs.setdefault("rx_queue_size", 0)
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
         return can.Bus(interface=self.interface, channel=channel, **kwargs)

@@ -1,0 +1,32 @@
+"""python-can's own bus flags (``-i``, ``-c``, ``-b``, ...) turned into a :class:`BusConfig`."""
+
+from __future__ import annotations
+
+import argparse
+
+import can.cli
+
+from ..cosim import BusConfig
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    can.cli.add_bus_arguments(parser)
+    parser.add_argument(
+        "--plant-channel",
+        metavar="CHANNEL",
+        help="second channel for plant I/O when the scenario sets can.plant_io = 'separate'",
+    )
+
+
+def bus_config(args: argparse.Namespace) -> BusConfig:
+    kwargs = dict(getattr(args, "bus_kwargs", {}) or {})
+    for name in ("fd", "data_bitrate", "timing"):
+        if name in args:
+            kwargs[name] = getattr(args, name)
+    return BusConfig(
+        interface=getattr(args, "interface", "virtual"),
+        channel=getattr(args, "channel", None),
+        plant_channel=getattr(args, "plant_channel", None),
+        bitrate=getattr(args, "bitrate", None),
+        kwargs=kwargs,
+    )

@@ -1,0 +1,30 @@
+"""``canconsensus dbc SCENARIO -o FILE``: write the scenario's DBC."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..dbc import dbc_text
+from .common import add_scenario_argument, add_scenario_overrides, scenario_from_args
+
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("dbc", help="write the DBC file of a scenario")
+    add_scenario_argument(p)
+    add_scenario_overrides(p)
+    p.add_argument("-o", "--output", type=Path, help="DBC file to write (default: stdout)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    text = dbc_text(scenario_from_args(args))
+    if args.output is None:
+        sys.stdout.write(text)
+        return 0
+    tmp = args.output.with_name(args.output.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(args.output)
+    print(f"wrote {args.output}")
+    return 0

@@ -1,0 +1,76 @@
+"""``canconsensus node ROLE [ID] SCENARIO``: run one node in this process (one per OS process)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..cosim import make_node, run_node, write_node_result
+from ..dbc import FrameCodec, build_database
+from ..errors import CanConsensusError
+from ..scenario import load_scenario
+from .bus_args import add_bus_arguments, bus_config
+from .common import positive_float
+
+ROLES = ("plant", "leader", "follower", "logger")
+
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "node",
+        help="run one node (plant, leader, follower ID, logger) on a bus",
+        description="Run one node. Followers take their ID: node follower 2 paper -i socketcan -c vcan0",
+    )
+    p.add_argument("role", choices=ROLES)
+    p.add_argument("target", nargs="+", metavar="[ID] SCENARIO",
+                   help="follower ID (followers only), then the scenario")
+    add_bus_arguments(p)
+    p.add_argument("--realtime", action="store_true", help="pace SYNC by the wall clock")
+    p.add_argument("--log", action="append", type=Path, default=[], metavar="FILE",
+                   help="logger only: write every frame to FILE (format by suffix); repeatable")
+    p.add_argument("--result", type=Path, help="write the node's result as JSON here")
+    p.add_argument("--ready", type=Path, help="create this file once the bus is open")
+    p.add_argument("--step-timeout", type=positive_float, default=2.0, metavar="S",
+                   help="wait this long for a step's frames before going on without them")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    agent: int | None = None
+    if args.role == "follower":
+        if len(args.target) != 2:
+            raise CanConsensusError("node follower: give the follower ID and the scenario")
+        try:
+            agent = int(args.target[0])
+        except ValueError:
+            raise CanConsensusError(f"node follower: ID must be an integer, got {args.target[0]!r}") from None
+        spec = args.target[1]
+    else:
+        if len(args.target) != 1:
+            raise CanConsensusError(f"node {args.role}: give only the scenario")
+        spec = args.target[0]
+    scenario = load_scenario(spec)
+    config = bus_config(args)
+    if config.channel is None:
+        raise CanConsensusError("node: give the bus channel with -c (e.g. -c vcan0)")
+    if scenario.plant_io == "separate" and config.plant_channel is None:
+        raise CanConsensusError("node: this scenario puts plant I/O on a second bus; give --plant-channel")
+    db = build_database(scenario)
+    codec = FrameCodec(db, scenario)
+    node = make_node(
+        args.role, agent, scenario, codec, config.open_for(scenario), realtime=args.realtime,
+        log_paths=args.log, dbc_text=str(db.as_dbc_string()),
+    )
+    try:
+        if args.ready is not None:
+            args.ready.touch()
+        result = run_node(node, step_timeout=args.step_timeout)
+    finally:
+        node.shutdown()
+    if args.result is not None:
+        write_node_result(args.result, result)
+    else:
+        brief = {k: v for k, v in result.items() if not isinstance(v, list | dict)}
+        print(json.dumps(brief))
+    return 0

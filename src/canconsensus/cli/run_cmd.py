@@ -1,0 +1,93 @@
+"""``canconsensus run [SCENARIO]``: co-simulate over CAN (or ``--reference``: no bus)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from ..cosim import jitter_summary, run_cosim
+from ..errors import CanConsensusError
+from ..outputs import write_run_outputs
+from ..processes import run_processes
+from ..reference import run_reference
+from .bus_args import add_bus_arguments, bus_config
+from .common import add_scenario_argument, add_scenario_overrides, scenario_from_args
+
+LOG_FORMATS = ("log", "mcap", "asc", "blf", "csv")
+
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a scenario: CAN co-simulation (default) or the bus-free reference",
+        description="Co-simulate a scenario over python-can (virtual bus by default) and write "
+        "summary.json, trajectory.csv, plots and logs of every frame to --out.",
+    )
+    add_scenario_argument(p)
+    add_scenario_overrides(p)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--reference", action="store_true", help="the bus-free reference loop")
+    mode.add_argument("--processes", action="store_true", help="one OS process per node")
+    p.add_argument("--out", type=Path, help="output folder (default: canconsensus-out/SCENARIO)")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace SYNC by the wall clock at the control period")
+    p.add_argument("--log-format", action="append", choices=LOG_FORMATS, dest="log_formats",
+                   help="log formats to write as run.<format> (default: log and mcap)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_bus_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = scenario_from_args(args)
+    out: Path = args.out or Path("canconsensus-out") / scenario.name
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    extra: dict[str, Any] = {}
+    if args.reference:
+        if args.realtime:
+            raise CanConsensusError("--realtime paces the bus; the reference loop has none")
+        result = run_reference(scenario)
+        headline_traffic = None
+    else:
+        formats = args.log_formats or ["log", "mcap"]
+        log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
+        config = bus_config(args)
+        if args.processes:
+            result, nodes = run_processes(
+                scenario, out, bus=config, realtime=args.realtime, log_paths=log_paths
+            )
+        else:
+            result, nodes = run_cosim(
+                scenario, bus=config, realtime=args.realtime, log_paths=log_paths
+            )
+        traffic = nodes["logger"]["traffic"]
+        headline_traffic = traffic
+        extra.update(traffic)
+        extra["logs"] = [p.name for p in log_paths]
+        if args.realtime and "sync_wall" in nodes["plant"]:
+            extra["period_jitter_s"] = jitter_summary(
+                nodes["plant"]["sync_wall"], scenario.control_period_s
+            )
+        if not args.no_plots:
+            from ..plots import plot_bus_traffic
+
+            plot_bus_traffic(0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out)
+    extra["wall_time_s"] = time.perf_counter() - started
+    summary = write_run_outputs(result, out, extra, plots=not args.no_plots)
+    print(headline(summary, headline_traffic, out))
+    return 0
+
+
+def headline(summary: dict[str, Any], traffic: dict[str, Any] | None, out: Path) -> str:
+    parts = [f"{summary['scenario']} [{summary['mode']}]"]
+    if traffic is not None:
+        parts.append(f"{traffic['bits_per_second']:,.0f} bit/s on the wire")
+        parts.append(f"bus load {100 * traffic['bus_load']:.1f}% (peak {100 * traffic['peak_bus_load']:.1f}%)")
+    parts.append(f"final position error {summary['final_position_error']:.3g} m")
+    settle = summary.get("settling_time_s")
+    parts.append(f"settled at {settle:.2f} s" if settle is not None else "not settled")
+    parts.append(f"-> {out}")
+    return ", ".join(parts)

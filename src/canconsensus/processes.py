@@ -1,0 +1,177 @@
+"""One OS process per node: spawn ``canconsensus node ...`` for each and collect results.
+
+The nodes share nothing but the bus. On SocketCAN (``-i socketcan -c
+vcan0``) they meet on the kernel's bus; where the kernel has none, and by
+default, this module starts a python-can-remote server bound to 127.0.0.1
+that hosts a virtual bus, and every node connects to it over loopback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from .cosim import BusConfig, assemble
+from .errors import CanConsensusError, NodeTimeoutError
+from .reference import RunResult
+from .scenario import Scenario
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["remote_server", "run_processes"]
+
+LOOPBACK = "127.0.0.1"
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((LOOPBACK, 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
+    """A python-can-remote server on 127.0.0.1 hosting virtual ``channel``; yields its URL."""
+    try:
+        import can_remote  # noqa: F401
+    except ImportError:
+        raise CanConsensusError(
+            "one process per node without SocketCAN needs python-can-remote: "
+            "pip install 'canconsensus[remote]'"
+        ) from None
+    port = _free_port()
+    cmd = [sys.executable, "-m", "can_remote", "-H", LOOPBACK, "-p", str(port),
+           "-i", "virtual", "-c", channel, "-v"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                if s.connect_ex((LOOPBACK, port)) == 0:
+                    break
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise CanConsensusError(f"python-can-remote server did not start on port {port}")
+            time.sleep(0.05)
+        yield f"ws://{LOOPBACK}:{port}/"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _node_command(
+    role: str, agent: int | None, scenario_file: Path, bus: BusConfig, out: Path,
+    realtime: bool, log_paths: Sequence[Path],
+) -> tuple[list[str], Path, Path]:
+    name = f"{role}_{agent}" if agent is not None else role
+    result = out / f"{name}.json"
+    ready = out / f"{name}.ready"
+    cmd = [sys.executable, "-m", "canconsensus", "node", role]
+    if agent is not None:
+        cmd.append(str(agent))
+    cmd += [str(scenario_file), "--result", str(result), "--ready", str(ready),
+            "-i", bus.interface, "-c", str(bus.channel)]
+    if bus.plant_channel is not None:
+        cmd += ["--plant-channel", bus.plant_channel]
+    if bus.bitrate is not None:
+        cmd += ["-b", str(bus.bitrate)]
+    if realtime:
+        cmd.append("--realtime")
+    for p in log_paths if role == "logger" else ():
+        cmd += ["--log", str(p)]
+    return cmd, result, ready
+
+
+def run_processes(
+    scenario: Scenario,
+    work_dir: Path,
+    *,
+    bus: BusConfig | None = None,
+    realtime: bool = False,
+    log_paths: Sequence[Path] = (),
+    timeout: float = 600.0,
+) -> tuple[RunResult, dict[str, Any]]:
+    """Run every node as its own OS process; (result, node results)."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    nodes_dir = work_dir / "nodes"
+    nodes_dir.mkdir(exist_ok=True)
+    scenario_file = nodes_dir / "scenario.toml"
+    scenario_file.write_text(scenario.to_toml(), encoding="utf-8")
+    config = bus or BusConfig()
+    with contextlib.ExitStack() as stack:
+        if config.interface == "virtual":
+            # The virtual bus lives in one process; host it in a loopback server.
+            url = stack.enter_context(remote_server("canconsensus"))
+            plant_url = (
+                stack.enter_context(remote_server("canconsensus-plant"))
+                if scenario.plant_io == "separate" else None
+            )
+            config = BusConfig("remote", url, plant_url, config.bitrate, dict(config.kwargs))
+        elif scenario.plant_io == "separate" and config.plant_channel is None:
+            raise CanConsensusError("plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
+        roles: list[tuple[str, int | None]] = [
+            ("leader", None), *[("follower", i) for i in range(1, scenario.n_followers + 1)],
+            ("logger", None),
+        ]
+        procs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
+        logs = nodes_dir / "stderr"
+        logs.mkdir(exist_ok=True)
+
+        def spawn(role: str, agent: int | None, wait_ready: bool) -> None:
+            cmd, result, ready = _node_command(
+                role, agent, scenario_file, config, nodes_dir, realtime, log_paths
+            )
+            name = result.stem
+            for stale in (result, ready):
+                stale.unlink(missing_ok=True)
+            err = stack.enter_context((logs / f"{name}.txt").open("wb"))
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+            procs[name] = (proc, result)
+            if wait_ready:
+                deadline = time.monotonic() + 60
+                while not ready.exists():
+                    if proc.poll() is not None:
+                        raise CanConsensusError(f"node {name} exited early: {_tail(logs / f'{name}.txt')}")
+                    if time.monotonic() > deadline:
+                        raise NodeTimeoutError(f"node {name} did not open its bus within 60 s")
+                    time.sleep(0.02)
+
+        try:
+            for role, agent in roles:
+                spawn(role, agent, wait_ready=True)
+            spawn("plant", None, wait_ready=False)  # the SYNC master goes last
+            deadline = time.monotonic() + timeout
+            for name, (proc, _) in procs.items():
+                remaining = max(0.1, deadline - time.monotonic())
+                try:
+                    code = proc.wait(remaining)
+                except subprocess.TimeoutExpired:
+                    raise NodeTimeoutError(f"node {name} still running after {timeout:g} s") from None
+                if code != 0:
+                    raise CanConsensusError(f"node {name} failed: {_tail(logs / f'{name}.txt')}")
+        finally:
+            for proc, _ in procs.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        results = {name: json.loads(path.read_text("utf-8")) for name, (_, path) in procs.items()}
+    return assemble(scenario, results, f"processes/{config.interface}"), results
+
+
+def _tail(path: Path) -> str:
+    try:
+        lines = [ln for ln in path.read_text("utf-8", "replace").splitlines() if ln.strip()]
+    except OSError:
+        return "no output"
+    return lines[-1] if lines else "no output"
