@@ -366,3 +366,10 @@ class FrameCodec:
 
     def known_ids(self) -> Iterable[int]:
         return self._by_id.keys()
+
+    def knows(self, arbitration_id: int) -> bool:
+        return arbitration_id in self._by_id
+
+    def catalogue(self) -> list[tuple[int, str, int]]:
+        """(ID, kind, agent) of every message the codec reads."""
+        return [(i, kind, agent) for i, (_, kind, agent, _) in self._by_id.items()]

@@ -29,9 +29,9 @@ __all__ = ["BUILTIN_SCENARIOS", "STATE_CODINGS", "Scenario", "load_scenario"]
 BUILTIN_SCENARIOS = ("paper", "single")
 STATE_CODINGS = ("differential", "float32", "exact")
 # The wide codewords of the "exact" coding: one 8-byte STATE frame holds
-# beta (8 bits) and two 28-bit innovations at 2**-24 (times k) resolution:
-# about 6e-8 m, with a range of 8 m per period at k = 1.
-EXACT_CODING = DifferentialCoding(28, 28, 2.0**-24, 2.0**-24)
+# beta, flag and counter (13 bits) and two 25-bit innovations at 2**-22
+# (times k) resolution: about 2.4e-7 m, with a range of 4 m per period at k = 1.
+EXACT_CODING = DifferentialCoding(25, 25, 2.0**-22, 2.0**-22)
 
 _DEFAULTS: dict[str, Any] = {
     "name": "unnamed",
@@ -254,8 +254,8 @@ class Scenario:
             raise c.fail("states", str(exc)) from None
         if coding == "exact":
             differential = EXACT_CODING
-        if coding == "differential" and differential.position_bits + differential.velocity_bits > 56:
-            raise c.fail("states", "position_bits + velocity_bits must fit 56 bits (one frame)")
+        if coding == "differential" and differential.position_bits + differential.velocity_bits > 51:
+            raise c.fail("states", "position_bits + velocity_bits must fit 51 bits (one 8-byte frame)")
 
         c.section("sensor")
         s_pr = c.number("sensor", "position_resolution", positive=True)

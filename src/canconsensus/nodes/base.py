@@ -84,12 +84,26 @@ class Node:
         return step * self.period
 
     # -- frames -----------------------------------------------------------
+    @property
+    def wanted_ids(self) -> frozenset[int]:
+        """IDs this node listens to, so other frames are dropped before decoding."""
+        wanted = self.__dict__.get("_wanted")
+        if wanted is None:
+            wanted = frozenset(
+                i for i, kind, agent in self.codec.catalogue()
+                if self.accepts(Decoded(kind, agent, {}))
+            )
+            self.__dict__["_wanted"] = wanted
+        return wanted
+
     def handle(self, msg: can.Message) -> None:
+        if msg.arbitration_id not in self.wanted_ids:
+            if not self.codec.knows(msg.arbitration_id):
+                self.frames_unknown += 1
+            return
         decoded = self.codec.decode(msg)
         if decoded is None:
             self.frames_unknown += 1
-            return
-        if not self.accepts(decoded):
             return
         if decoded.kind == "SYNC":
             step = self._sync_step(int(decoded.values["COUNTER"]))

@@ -1,0 +1,115 @@
+"""The CAN co-simulation equals the bus-free reference, value for value."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from canconsensus.cosim import BusConfig, run_cosim
+from canconsensus.dbc import SYNC_ID, message_class
+from canconsensus.outputs import summarize
+from canconsensus.reference import run_reference
+from canconsensus.scenario import Scenario
+
+
+@pytest.mark.parametrize("coding", ["differential", "float32", "exact"])
+def test_cosim_equals_reference(paper_short: Scenario, coding: str) -> None:
+    s = paper_short.with_overrides(state_coding=coding)
+    ref = run_reference(s)
+    co, nodes = run_cosim(s)
+    assert co.trajectory.equal(ref.trajectory)
+    assert co.mode == "virtual"
+    for key, value in ref.counters.items():
+        assert co.counters[key] == value, key
+    assert co.counters["frames_missing"] == 0
+    assert co.counters["frames_late"] == 0
+    # The logger measures accuracy from the SENSOR frames alone: same figures.
+    traffic = nodes["logger"]["traffic"]
+    summary = summarize(ref)
+    for key in ("final_position_error", "final_velocity_error", "rms_position_error",
+                "max_position_error", "settling_time_s"):
+        assert traffic[key] == summary[key], key
+
+
+def test_full_paper_run_matches_reference_and_reaches_consensus(paper: Scenario) -> None:
+    ref = run_reference(paper)
+    co, nodes = run_cosim(paper)
+    assert co.trajectory.equal(ref.trajectory)
+    traffic = nodes["logger"]["traffic"]
+    steps = paper.n_steps + 1
+    n = paper.graph.n_agents
+    # Per step: SYNC, a STATE per agent, a CMD per follower, a SENSOR per point; one closing SYNC.
+    assert traffic["frames"] == steps * (1 + n + (n - 1) + n) + 1
+    assert traffic["by_class"]["SYNC"]["frames"] == steps + 1
+    assert traffic["final_position_error"] < 2e-3
+
+
+def test_quantized_states_keep_the_papers_accuracy(paper: Scenario) -> None:
+    """The built-in scenario's 12-bit codewords stay within 2x of the exact-state run."""
+    finite = summarize(run_reference(paper))["final_position_error"]
+    exact = summarize(run_reference(paper.with_overrides(state_coding="exact")))[
+        "final_position_error"
+    ]
+    assert finite <= 2 * exact
+
+
+def test_same_seed_same_frames(paper_short: Scenario) -> None:
+    def frames() -> list[tuple[float, int, bytes]]:
+        config = BusConfig(channel="determinism-probe")
+        spy = can.Bus(interface="virtual", channel="determinism-probe", preserve_timestamps=True)
+        try:
+            run_cosim(paper_short, bus=config)
+            out = []
+            while (msg := spy.recv(0)) is not None:
+                out.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+            return out
+        finally:
+            spy.shutdown()
+
+    first, second = frames(), frames()
+    assert first == second
+    assert first[0][1] == SYNC_ID
+    assert {message_class(i) for _, i, _ in first} == {"SYNC", "STATE", "CMD", "SENSOR"}
+
+
+def test_separate_plant_bus_keeps_backbone_apart(paper_short: Scenario) -> None:
+    s = paper_short.with_overrides(extra={"can": {"plant_io": "separate"}})
+    ref = run_reference(s)
+    co, nodes = run_cosim(s)
+    assert co.trajectory.equal(ref.trajectory)
+    channels = nodes["logger"]["traffic"]["by_channel"]
+    assert set(channels) == {"backbone", "plant"}
+    by_class = nodes["logger"]["traffic"]["by_class"]
+    assert channels["backbone"]["frames"] == by_class["SYNC"]["frames"] + by_class["STATE"]["frames"]
+    assert channels["plant"]["frames"] == by_class["CMD"]["frames"] + by_class["SENSOR"]["frames"]
+
+
+def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
+    """A node that never answers: its neighbours time out, count it and go on."""
+    import canconsensus.nodes.controller as controller
+
+    class Mute(controller.FollowerNode):
+        def send(self, msg: can.Message) -> None:
+            if message_class(msg.arbitration_id) != "STATE":
+                super().send(msg)
+
+    original = controller.make_agent_node
+
+    def make(agent: int, *args: object, **kwargs: object) -> controller._AgentNode:
+        if agent == 2:
+            return Mute(agent, *args, **kwargs)  # type: ignore[arg-type]
+        return original(agent, *args, **kwargs)  # type: ignore[arg-type]
+
+    import canconsensus.cosim as cosim
+
+    cosim.make_agent_node = make  # type: ignore[assignment]
+    try:
+        co, nodes = run_cosim(paper_short)
+    finally:
+        cosim.make_agent_node = original  # type: ignore[assignment]
+    steps = paper_short.n_steps + 1
+    # Followers 1 and 3 listen to 2; the plant waits for every STATE's flag.
+    assert nodes["follower_1"]["frames_missing"] == steps
+    assert nodes["follower_3"]["frames_missing"] == steps
+    assert nodes["plant"]["frames_missing"] == steps
+    assert len(co.trajectory.t) == steps

@@ -1,0 +1,108 @@
+"""The DBC: generated from the scenario, committed as dbc/gwcf.dbc, checked on load."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+from canconsensus.dbc import (
+    CMD_BASE,
+    SENSOR_BASE,
+    STATE_BASE,
+    SYNC_ID,
+    FrameCodec,
+    build_database,
+    dbc_text,
+    load_database,
+)
+from canconsensus.errors import DbcError
+from canconsensus.scenario import Scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+GOLDEN = ROOT / "dbc" / "gwcf.dbc"
+
+
+def test_committed_dbc_equals_generated(paper: Scenario) -> None:
+    assert GOLDEN.read_bytes() == dbc_text(paper).encode("utf-8")
+
+
+def test_dbc_content(paper: Scenario) -> None:
+    db = cantools.database.load_file(str(GOLDEN))
+    names = {n.name for n in db.nodes}
+    assert names == {"PLANT", "LEADER", "FOLLOWER_1", "FOLLOWER_2", "FOLLOWER_3", "LOGGER"}
+    q = paper.make_quantizer()
+    for m in db.messages:
+        used = sum(s.length for s in m.signals)
+        assert m.length == math.ceil(used / 8), m.name  # smallest DLC
+        assert m.comment
+        for s in m.signals:
+            assert s.comment, s.name
+            assert s.receivers, s.name
+    assert db.get_message_by_frame_id(SYNC_ID).senders == ["PLANT"]
+    cmd = db.get_message_by_name("CMD_2")
+    assert cmd.frame_id == CMD_BASE + 2
+    assert cmd.get_signal_by_name("CMD_2_Q").length == q.bits == 12
+    state = db.get_message_by_name("STATE_0")
+    assert state.frame_id == STATE_BASE
+    assert state.senders == ["LEADER"]
+    # The leader talks to followers 1 and 3 only (plus the logger and the zoom master).
+    assert set(state.get_signal_by_name("STATE_0_POS").receivers) == {
+        "FOLLOWER_1", "FOLLOWER_3", "LOGGER", "PLANT"
+    }
+    assert state.get_signal_by_name("STATE_0_POS").length == paper.differential.position_bits
+    sensor = db.get_message_by_name("SENSOR_1")
+    assert sensor.frame_id == SENSOR_BASE + 1
+    assert sensor.get_signal_by_name("SENSOR_1_POS").unit == "m"
+    # Priorities: SYNC < STATE < CMD < SENSOR (lower ID wins arbitration).
+    assert SYNC_ID < STATE_BASE < CMD_BASE < SENSOR_BASE
+
+
+def test_canmatrix_reads_the_dbc() -> None:
+    canmatrix_formats = pytest.importorskip("canmatrix.formats")
+    db = canmatrix_formats.loadp_flat(str(GOLDEN))
+    frames = {f.name: f for f in db.frames}
+    assert len(frames) == 12
+    assert frames["SYNC"].arbitration_id.id == SYNC_ID
+    assert frames["CMD_1"].size == 4
+    sig = frames["STATE_2"].signal_by_name("STATE_2_POS")
+    assert sig.size == 12
+    assert sig.is_signed
+
+
+def test_codec_round_trip(paper: Scenario) -> None:
+    codec = FrameCodec(build_database(paper), paper)
+    msg = codec.state(2, 17, -3, 2047, -2047, True, 0.17)
+    d = codec.decode(msg)
+    assert d is not None
+    assert (d.kind, d.agent) == ("STATE", 2)
+    assert d.values == {"BETA": -3, "SAT": 1, "CNT": 1, "POS": 2047, "VEL": -2047}
+    s = codec.decode(codec.sensor(0, 5, 123456789, -654321, 0.05))
+    assert s is not None
+    assert s.values == {"CNT": 5, "POS": 123456789, "VEL": -654321}
+    assert codec.decode(can.Message(arbitration_id=0x7FF, data=b"\0", is_extended_id=False)) is None
+    # A frame too short for its message is not read.
+    assert codec.decode(can.Message(arbitration_id=SYNC_ID, data=b"\1", is_extended_id=False)) is None
+
+
+def test_mismatched_dbc_is_one_clear_error(tmp_path: Path, paper: Scenario) -> None:
+    narrow = paper.with_overrides(extra={"states": {"position_bits": 8}})
+    path = tmp_path / "narrow.dbc"
+    path.write_text(dbc_text(narrow), encoding="utf-8")
+    with pytest.raises(DbcError, match=r"STATE_0_POS is 8 bits.*needs 12 bits"):
+        load_database(path, paper)
+    text = GOLDEN.read_text("utf-8")
+    start = text.index("BO_ 514 CMD_2")
+    end = text.index("BO_", start + 3)
+    missing = tmp_path / "missing.dbc"
+    missing.write_text(text[:start] + text[end:], encoding="utf-8")
+    with pytest.raises(DbcError, match=r"message CMD_2 \(0x202\) is missing"):
+        load_database(missing, paper)
+    broken = tmp_path / "broken.dbc"
+    broken.write_text("BO_ this is not a DBC", encoding="utf-8")
+    with pytest.raises(DbcError, match="not a valid DBC"):
+        load_database(broken, paper)
+    assert load_database(GOLDEN, paper).get_message_by_name("SYNC").frame_id == SYNC_ID
