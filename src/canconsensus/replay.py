@@ -1,0 +1,940 @@
+"""Replay a captured traffic log: read it, decode it through the DBC, measure it, play it.
+
+* :func:`read_log` yields the frames of a log (candump ``.log``, ``.asc``,
+  ``.blf``, ``.csv``, ``.trc`` through python-can's readers, ``.mcap`` through
+  :class:`~canconsensus.mcap_log.McapReader`) and never raises on a damaged
+  file: it yields every frame it can trust and records in
+  :attr:`LogStream.damage` where and why it stopped or what it skipped.
+* :func:`replay` feeds every frame to a :class:`~canconsensus.traffic.TrafficMeter`
+  (the measure the live logger node uses), so a run's log replays to the
+  live run's figures; it writes ``summary.json`` and plots on request.
+* :func:`play` puts the frames back on a python-can bus with their original
+  relative timing (like can-utils ``canplayer``) and reports the timing error.
+
+Damage policy, per format
+-------------------------
+candump ``.log``
+    Lines are independent, so a garbage line (one python-can's
+    ``CanutilsLogReader`` raises on, or one that is not UTF-8) is **skipped
+    and counted**; the first bad line's number is reported. An unterminated
+    last line is a cut-off recording: it is dropped (its payload may be cut)
+    and reported as truncation at that line.
+``.asc``
+    python-can's ``ASCReader`` ignores lines it does not recognise as frames
+    (comments, statistics, events: legal ASC content). A line it does
+    recognise but cannot parse is skipped and counted like a candump garbage
+    line, and reading resumes with the next line. An unterminated last line is
+    dropped as truncation; a missing ``End TriggerBlock`` is reported too.
+``.csv`` / ``.trc``
+    python-can's readers re-read their header on every start, so they cannot
+    resume: reading **stops** at the first bad line, which is reported.
+``.blf``
+    Objects are checked before python-can's ``BLFReader`` parses them: a
+    container whose header is damaged or cut off, a zlib stream that does not
+    inflate, and an inner object whose size is impossible (python-can loops
+    for ever on an object of size zero) end the read at that object, whose
+    byte offset is reported. Frames before it are yielded.
+``.mcap``
+    :class:`~canconsensus.mcap_log.McapReader` yields every frame of every
+    complete chunk; its ``damaged`` note (with the byte offset) is reported.
+
+Speed
+-----
+A candump ``.log`` is parsed by a fast path here (``str.split`` and
+``bytes.fromhex``) for the usual line shape ``(ts) chan III#HEX [R|T]``;
+every other line (extended, remote, FD, error frames, anything odd) goes to
+python-can's ``CanutilsLogReader``, which stays the reader of record, so both
+give identical messages. The traffic measure itself runs through
+:class:`_ReplayMeter`, a :class:`TrafficMeter` whose ``add`` computes the
+exact wire length of standard data frames with table-driven CRC-15 and
+bit-stuffing automata (tested equal to :func:`canconsensus.wire.frame_bits`)
+instead of bit by bit; everything else (rare frame kinds, decoding, the
+figures) is :class:`TrafficMeter`'s own code.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import re
+import struct
+import time
+import tomllib
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+from can.io import blf as _blf
+
+from .dbc import FrameCodec, build_database, check_database, load_database, message_class
+from .errors import CanConsensusError, DbcError, LogFormatError, ParameterError, ScenarioError
+from .scenario import Scenario, load_scenario
+from .traffic import PEAK_WINDOW_S, TrafficMeter
+from .wire import TAIL_BITS, frame_bits_for_message
+
+LOG = logging.getLogger(__name__)
+
+__all__ = [
+    "LOG_SUFFIXES",
+    "Damage",
+    "LogStream",
+    "exact_frame_bits",
+    "play",
+    "plot_replay",
+    "read_log",
+    "replay",
+]
+
+#: Suffixes :func:`read_log` reads (lower case).
+LOG_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".trc", ".mcap")
+
+SCENARIO_ATTACHMENT = "scenario.toml"
+DBC_ATTACHMENT = "network.dbc"
+
+
+# --------------------------------------------------------------------------------------
+# damage reports
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Damage:
+    """What was wrong with a log, and where.
+
+    ``stopped`` is True when reading ended early (truncation, a corrupt
+    object); then ``line`` (text formats, 1-based) or ``offset`` (binary
+    formats, bytes from the file start) says where. ``bad_lines`` counts
+    skipped garbage lines, ``first_bad_line`` names the first of them.
+    """
+
+    reason: str
+    stopped: bool = False
+    line: int | None = None
+    offset: int | None = None
+    bad_lines: int = 0
+    first_bad_line: int | None = None
+    frames_before: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def note(self) -> str:
+        """One short human line, e.g. for the CLI headline."""
+        parts = []
+        if self.bad_lines:
+            parts.append(
+                f"{self.bad_lines} garbage line{'s' if self.bad_lines != 1 else ''} skipped "
+                f"(first at line {self.first_bad_line})"
+            )
+        if self.stopped:
+            where = (
+                f"line {self.line}" if self.line is not None
+                else f"byte {self.offset}" if self.offset is not None else "end"
+            )
+            parts.append(f"stopped at {where} after {self.frames_before} frames: {self.reason}")
+        elif not self.bad_lines:
+            parts.append(self.reason)
+        return "; ".join(parts)
+
+
+class LogStream(Iterator[can.Message]):
+    """The frames of one log; :attr:`damage` is filled in as reading goes on.
+
+    Iterate it once (a second iteration yields nothing). After the last
+    frame, :attr:`damage` is ``None`` for an intact log.
+    """
+
+    def __init__(self, path: Path, fmt: str) -> None:
+        self.path = path
+        self.format = fmt
+        self.frames = 0
+        self.damage: Damage | None = None
+        self._gen: Iterator[can.Message] = iter(())
+
+    def __iter__(self) -> Iterator[can.Message]:
+        return self._gen
+
+    def __next__(self) -> can.Message:
+        return next(self._gen)
+
+    # -- used by the readers ------------------------------------------------------------
+    def _damage(self) -> Damage:
+        if self.damage is None:
+            self.damage = Damage(reason="")
+        return self.damage
+
+    def bad_line(self, lineno: int, exc: BaseException | str) -> None:
+        d = self._damage()
+        d.bad_lines += 1
+        if d.first_bad_line is None:
+            d.first_bad_line = lineno
+            why = exc if isinstance(exc, str) else _exc_line(exc)
+            LOG.warning("%s: line %d: skipped garbage line (%s)", self.path, lineno, why)
+            if not d.reason:
+                d.reason = f"garbage line {lineno}: {why}"
+
+    def stop(
+        self, reason: str, *, line: int | None = None, offset: int | None = None
+    ) -> None:
+        d = self._damage()
+        d.stopped = True
+        d.reason = reason
+        d.line = line
+        d.offset = offset
+        d.frames_before = self.frames
+        LOG.warning("%s: damaged log: %s", self.path, d.note())
+
+    def note(self, reason: str) -> None:
+        """A damage remark that neither stops reading nor skips a line."""
+        d = self._damage()
+        if not d.reason:
+            d.reason = reason
+        d.frames_before = self.frames
+
+
+def _exc_line(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def read_log(path: str | Path) -> LogStream:
+    """The frames of a traffic log as :class:`can.Message`, reader chosen by suffix.
+
+    Never raises on damage (see the module docstring for the policy per
+    format); raises :class:`LogFormatError` for an unknown suffix or a file
+    that does not exist.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in LOG_SUFFIXES:
+        raise LogFormatError(
+            f"{p}: unknown log format {p.suffix or '(no suffix)'!r}; "
+            f"use one of {', '.join(LOG_SUFFIXES)}"
+        )
+    if not p.is_file():
+        raise LogFormatError(f"{p}: no such log file")
+    stream = LogStream(p, suffix[1:])
+    readers: dict[str, Callable[[Path, LogStream], Iterator[can.Message]]] = {
+        ".log": _read_candump,
+        ".asc": _read_asc,
+        ".blf": _read_blf,
+        ".csv": _read_simple_text,
+        ".trc": _read_simple_text,
+        ".mcap": _read_mcap,
+    }
+    stream._gen = readers[suffix](p, stream)
+    return stream
+
+
+# --------------------------------------------------------------------------------------
+# candump .log
+# --------------------------------------------------------------------------------------
+
+
+def _canutils_line(line: str) -> list[can.Message]:
+    """python-can's own parse of one candump line (raises on garbage)."""
+    return list(can.CanutilsLogReader(io.StringIO(line)))
+
+
+def _open_text(path: Path) -> io.TextIOWrapper:
+    # Not-UTF-8 bytes become U+FFFD, so such a line fails to parse and is counted.
+    return path.open("r", encoding="utf-8", errors="replace", newline=None)
+
+
+def _read_candump(path: Path, stream: LogStream) -> Iterator[can.Message]:
+    message = can.Message
+    fromhex = bytes.fromhex
+    directions = {"R": True, "T": False, "r": True, "t": False}
+    with _open_text(path) as fh:
+        lineno = 0
+        for lineno, line in enumerate(fh, 1):  # noqa: B007 - lineno used after the loop
+            if line[-1:] != "\n":
+                stream.stop("unterminated last line (cut-off recording); dropped", line=lineno)
+                return
+            parts = line.split()
+            n = len(parts)
+            if n == 0:
+                continue
+            # Fast path: "(ts) channel III#HEXDATA [R|T]", a standard data frame.
+            try:
+                if n == 4:
+                    is_rx = directions[parts[3]]
+                elif n == 3:
+                    is_rx = True
+                else:
+                    raise KeyError
+                frame = parts[2]
+                if len(frame) < 4 or frame[3] != "#" or frame[4:5] in ("#", "R", "r"):
+                    raise KeyError
+                data = fromhex(frame[4:])
+                ts = parts[0]
+                ch = parts[1]
+                msg = message(
+                    timestamp=float(ts[1:-1]),
+                    arbitration_id=int(frame[:3], 16),
+                    is_extended_id=False,
+                    is_remote_frame=False,
+                    is_rx=is_rx,
+                    dlc=len(data),
+                    data=data,
+                    channel=int(ch) if ch.isdigit() else ch,
+                )
+            except (KeyError, ValueError):
+                # Anything else: python-can decides (and raises on garbage).
+                try:
+                    msgs = _canutils_line(line)
+                except Exception as exc:  # python-can raises many types on a bad line
+                    stream.bad_line(lineno, exc)
+                    continue
+                for msg in msgs:
+                    stream.frames += 1
+                    yield msg
+                continue
+            stream.frames += 1
+            yield msg
+
+
+# --------------------------------------------------------------------------------------
+# text formats read by python-can (.asc, .csv, .trc)
+# --------------------------------------------------------------------------------------
+
+
+class _Lines:
+    """A line iterator over a text file that counts lines and holds back a cut-off last line."""
+
+    def __init__(self, fh: io.TextIOWrapper) -> None:
+        self._it = iter(fh)
+        self.lineno = 0
+        self.unterminated: int | None = None
+        self.end_marker = False
+        self.begin_marker = False
+
+    def __iter__(self) -> _Lines:
+        return self
+
+    def __next__(self) -> str:
+        line = next(self._it)
+        self.lineno += 1
+        if line[-1:] != "\n":
+            self.unterminated = self.lineno
+            raise StopIteration
+        head = line.lstrip()[:16].lower()
+        if head.startswith("end triggerblock"):
+            self.end_marker = True
+        elif head.startswith("begin triggerbl"):
+            self.begin_marker = True
+        return line
+
+    def __bool__(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        """python-can's readers close their file at the end; the file is closed by us."""
+
+
+class _ResumableASCReader(can.ASCReader):
+    """python-can's ASCReader that can continue after a bad line without re-reading the header."""
+
+    resume_from: can.ASCReader | None = None
+
+    def _extract_header(self) -> None:
+        if self.resume_from is None:
+            super()._extract_header()
+            return
+        for name in ("base", "_converted_base", "start_time", "date", "timestamps_format",
+                     "internal_events_logged"):
+            if hasattr(self.resume_from, name):
+                setattr(self, name, getattr(self.resume_from, name))
+
+
+def _read_asc(path: Path, stream: LogStream) -> Iterator[can.Message]:
+    with _open_text(path) as fh:
+        lines = _Lines(fh)
+        reader = _ResumableASCReader(lines)  # type: ignore[arg-type]
+        while True:
+            try:
+                for msg in reader:
+                    stream.frames += 1
+                    yield msg
+                break
+            except Exception as exc:  # a line ASCReader recognises but cannot parse
+                stream.bad_line(lines.lineno, exc)
+                previous = reader
+                reader = _ResumableASCReader(lines)  # type: ignore[arg-type]
+                reader.resume_from = previous
+        if lines.unterminated is not None:
+            stream.stop("unterminated last line (cut-off recording); dropped",
+                        line=lines.unterminated)
+        elif lines.begin_marker and not lines.end_marker:
+            stream.note("no 'End TriggerBlock' line: the recording may be cut off")
+
+
+def _read_simple_text(path: Path, stream: LogStream) -> Iterator[can.Message]:
+    cls = can.CSVReader if path.suffix.lower() == ".csv" else can.TRCReader
+    with _open_text(path) as fh:
+        lines = _Lines(fh)
+        try:
+            for msg in cls(lines):  # type: ignore[arg-type]
+                stream.frames += 1
+                yield msg
+        except Exception as exc:  # python-can raises many types on a bad line
+            stream.stop(f"unreadable line: {_exc_line(exc)}", line=lines.lineno)
+            return
+        if lines.unterminated is not None:
+            stream.stop("unterminated last line (cut-off recording); dropped",
+                        line=lines.unterminated)
+
+
+# --------------------------------------------------------------------------------------
+# BLF
+# --------------------------------------------------------------------------------------
+
+_OBJ_BASE = _blf.OBJ_HEADER_BASE_STRUCT
+_OBJ_BASE_SIZE = _OBJ_BASE.size
+_CONTAINER = _blf.LOG_CONTAINER_STRUCT
+#: Smallest plausible size of an inner object, by object type, after the base header.
+_OBJ_MIN_BODY = {
+    _blf.CAN_MESSAGE: _blf.CAN_MSG_STRUCT.size,
+    _blf.CAN_MESSAGE2: _blf.CAN_MSG_STRUCT.size,
+    _blf.CAN_ERROR_EXT: _blf.CAN_ERROR_EXT_STRUCT.size,
+    _blf.CAN_FD_MESSAGE: _blf.CAN_FD_MSG_STRUCT.size,
+    _blf.CAN_FD_MESSAGE_64: _blf.CAN_FD_MSG_64_STRUCT.size,
+}
+_OBJ_HEADER_EXTRA = {1: _blf.OBJ_HEADER_V1_STRUCT.size, 2: _blf.OBJ_HEADER_V2_STRUCT.size}
+
+
+class _BadBlfObject(Exception):
+    def __init__(self, position: int, reason: str) -> None:
+        super().__init__(reason)
+        self.position = position
+        self.reason = reason
+
+
+def _first_bad_object(data: bytes) -> tuple[int, str] | None:
+    """Walk the inner objects as python-can's ``_parse_data`` will; the first impossible one.
+
+    Returns ``(position, reason)`` of the first object python-can would
+    mis-parse or loop on, or None when every complete object is sound (an
+    incomplete last object is a tail continued in the next container).
+    """
+    pos = 0
+    end = len(data)
+    find = data.find
+    unpack = _OBJ_BASE.unpack_from
+    while True:
+        found = find(b"LOBJ", pos, pos + 8)
+        if found < 0:
+            if pos + 8 > end:
+                return None
+            return pos, "no object signature where the next object should start"
+        pos = found
+        if pos + _OBJ_BASE_SIZE > end:
+            return None
+        _, _, version, size, obj_type = unpack(data, pos)
+        minimum = _OBJ_BASE_SIZE + _OBJ_HEADER_EXTRA.get(version, 0)
+        minimum += _OBJ_MIN_BODY.get(obj_type, 0) if version in _OBJ_HEADER_EXTRA else 0
+        if size < minimum:
+            return pos, f"object of type {obj_type} claims {size} bytes (at least {minimum})"
+        if pos + size > end:
+            return None
+        pos += size
+
+
+class _GuardedBLFReader(_blf.BLFReader):
+    """python-can's BLFReader with every object checked before it is parsed.
+
+    The object parsing (``_parse_container``/``_parse_data``) is python-can's;
+    only the walk over container objects is redone here, so that a cut-off or
+    corrupt container, and an inner object python-can would loop on, end
+    the read at a known byte offset instead of hanging or raising.
+    """
+
+    def __init__(self, file: Any, stream: LogStream) -> None:
+        super().__init__(file)
+        self._stream = stream
+        self._container_offset = 0
+
+    def _parse_data(self, data: bytes) -> Iterator[can.Message]:
+        bad = _first_bad_object(data)
+        if bad is None:
+            yield from super()._parse_data(data)
+            return
+        yield from super()._parse_data(data[: bad[0]])
+        raise _BadBlfObject(*bad)
+
+    def __iter__(self) -> Iterator[can.Message]:
+        stream = self._stream
+        fh = self.file
+        size = Path(fh.name).stat().st_size if hasattr(fh, "name") else None
+        try:
+            while True:
+                offset = fh.tell()
+                self._container_offset = offset
+                head = fh.read(_OBJ_BASE_SIZE)
+                if not head:
+                    break
+                if len(head) < _OBJ_BASE_SIZE:
+                    stream.stop("object header cut off", offset=offset)
+                    return
+                signature, _, _, obj_size, obj_type = _OBJ_BASE.unpack(head)
+                if signature != b"LOBJ":
+                    stream.stop("no object signature (LOBJ)", offset=offset)
+                    return
+                if obj_size < _OBJ_BASE_SIZE:
+                    stream.stop(f"object claims {obj_size} bytes", offset=offset)
+                    return
+                body = fh.read(obj_size - _OBJ_BASE_SIZE)
+                cut = len(body) < obj_size - _OBJ_BASE_SIZE
+                fh.read(obj_size % 4)  # padding, as python-can reads it
+                if obj_type != _blf.LOG_CONTAINER:
+                    if cut:
+                        stream.stop("object cut off", offset=offset)
+                        return
+                    continue
+                if len(body) < _CONTAINER.size:
+                    stream.stop("container header cut off", offset=offset)
+                    return
+                method, _ = _CONTAINER.unpack_from(body)
+                payload = body[_CONTAINER.size:]
+                if method == _blf.NO_COMPRESSION:
+                    data = payload
+                elif method == _blf.ZLIB_DEFLATE:
+                    try:
+                        data = zlib.decompressobj().decompress(payload)
+                    except zlib.error as exc:
+                        stream.stop(f"container does not inflate: {exc}", offset=offset)
+                        return
+                else:
+                    LOG.warning("%s: container at byte %d: unknown compression %d; skipped",
+                                stream.path, offset, method)
+                    continue
+                try:
+                    for msg in self._parse_container(data):
+                        stream.frames += 1
+                        yield msg
+                except _BadBlfObject as exc:
+                    stream.stop(
+                        f"{exc.reason} (byte {exc.position} of the container's data)",
+                        offset=offset,
+                    )
+                    return
+                if cut:
+                    stream.stop("container cut off (truncated file)", offset=offset)
+                    return
+            if b"LOBJ" in self._tail:
+                stream.stop("last object incomplete", offset=self._container_offset)
+            elif size is not None and self.file_size > size:
+                stream.stop(f"file cut off: the header promises {self.file_size} bytes",
+                            offset=size)
+        except Exception as exc:  # anything else python-can raises on a corrupt object
+            stream.stop(f"unreadable object: {_exc_line(exc)}", offset=self._container_offset)
+        finally:
+            self.stop()
+
+
+def _read_blf(path: Path, stream: LogStream) -> Iterator[can.Message]:
+    fh = path.open("rb")
+    try:
+        reader = _GuardedBLFReader(fh, stream)
+    except Exception as exc:  # struct.error / BLFParseError on a missing or bad header
+        fh.close()
+        stream.stop(f"not a readable BLF file: {_exc_line(exc)}", offset=0)
+        return
+    yield from reader
+
+
+# --------------------------------------------------------------------------------------
+# MCAP
+# --------------------------------------------------------------------------------------
+
+
+def _read_mcap(path: Path, stream: LogStream) -> Iterator[can.Message]:
+    from .mcap_log import McapReader
+
+    reader = McapReader(path)
+    for msg in reader:
+        stream.frames += 1
+        yield msg
+    if reader.frames_skipped:
+        d = stream._damage()
+        d.bad_lines += reader.frames_skipped
+        d.reason = d.reason or f"{reader.frames_skipped} unreadable frame records skipped"
+    if reader.damaged:
+        match = re.search(r"(\d+) bytes", reader.damaged)
+        stream.stop(reader.damaged, offset=int(match.group(1)) if match else None)
+
+
+# --------------------------------------------------------------------------------------
+# exact wire length, table driven
+# --------------------------------------------------------------------------------------
+
+
+def _crc15_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = 0
+        for i in range(7, -1, -1):
+            nxt = ((byte >> i) & 1) ^ ((crc >> 14) & 1)
+            crc = (crc << 1) & 0x7FFF
+            if nxt:
+                crc ^= 0x4599
+        table.append(crc)
+    return table
+
+
+def _stuff_tables() -> tuple[list[int], list[int]]:
+    """Bit-stuffing as an automaton: state = 5 * last bit + run length (1..4).
+
+    ``count[s * 256 + byte]`` stuff bits are inserted while the 8 bits of
+    ``byte`` (MSB first) pass in state ``s``, which then becomes
+    ``nxt[s * 256 + byte]``. A stuff bit is the complement of the run it
+    ends and starts the next run, as in :mod:`canconsensus.wire`.
+    """
+    count = [0] * (10 * 256)
+    nxt = [0] * (10 * 256)
+    for state in range(10):
+        for byte in range(256):
+            prev, run, stuffed = divmod(state, 5) + (0,)
+            for i in range(7, -1, -1):
+                bit = (byte >> i) & 1
+                if bit == prev:
+                    run += 1
+                else:
+                    prev, run = bit, 1
+                if run == 5:
+                    stuffed += 1
+                    prev, run = 1 - bit, 1
+            count[state * 256 + byte] = stuffed
+            nxt[state * 256 + byte] = 5 * prev + run
+    return count, nxt
+
+
+_CRC_TABLE = _crc15_table()
+_STUFF_COUNT, _STUFF_NEXT = _stuff_tables()
+
+
+def exact_frame_bits(arbitration_id: int, data: bytes) -> int:
+    """Exact wire length of a standard (11-bit) classic data frame, IFS included.
+
+    The same number as ``canconsensus.wire.frame_bits(arbitration_id, data)``
+    (tests hold them equal), from a byte-wise CRC-15 table and a byte-wise
+    stuffing automaton instead of bit by bit: about ten times faster.
+    """
+    n = len(data)
+    if not 0 <= arbitration_id <= 0x7FF or n > 8:
+        raise ValueError("standard data frames only: 11-bit identifier, at most 8 bytes")
+    nbits = 8 * n
+    # SOF(0) ID(11) RTR(0) IDE(0) r0(0) DLC(4) DATA: 19 + 8n bits; leading zeros leave a
+    # CRC with a zero initial register unchanged, so pad to 3 + n whole bytes.
+    value = (((arbitration_id << 7) | n) << nbits) | int.from_bytes(data, "big")
+    crc = 0
+    table = _CRC_TABLE
+    for byte in value.to_bytes(3 + n, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ byte) & 0xFF]
+    # Stuffed region after SOF: 33 + 8n bits = the ID's top bit, then 4 + n bytes.
+    region = (value << 15) | crc
+    rest_bits = 32 + nbits
+    # SOF (0) then the ID's top bit: run (0, 2) or a new run (1, 1).
+    state = 6 if (region >> rest_bits) & 1 else 2
+    stuffed = 0
+    count, step = _STUFF_COUNT, _STUFF_NEXT
+    for byte in (region & ((1 << rest_bits) - 1)).to_bytes(4 + n, "big"):
+        index = state * 256 + byte
+        stuffed += count[index]
+        state = step[index]
+    return 34 + nbits + stuffed + TAIL_BITS
+
+
+class _ReplayMeter(TrafficMeter):
+    """:class:`TrafficMeter` with a faster, equal wire length for standard data frames.
+
+    ``add`` is :meth:`TrafficMeter.add` statement for statement, except that
+    the wire length of a standard data frame comes from
+    :func:`exact_frame_bits` (memoised) instead of
+    :func:`canconsensus.wire.frame_bits_for_message`; every other frame
+    takes the original path. Tests check both meters agree on every figure.
+    """
+
+    _bits_cache: dict[tuple[int, bytes], int]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self._bits_cache = {}
+
+    def add(self, msg: can.Message, channel: str | None = None) -> None:
+        self.frames += 1
+        data = bytes(msg.data)
+        if (
+            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
+            or msg.dlc != len(data) or not 0 <= msg.arbitration_id <= 0x7FF or len(data) > 8
+        ):
+            try:
+                bits = frame_bits_for_message(msg)
+            except ValueError:
+                self.malformed_frames += 1
+                return
+        else:
+            key = (msg.arbitration_id, data)
+            cached = self._bits_cache.get(key)
+            if cached is None:
+                if len(self._bits_cache) > 1 << 16:
+                    self._bits_cache.clear()
+                cached = self._bits_cache[key] = exact_frame_bits(msg.arbitration_id, data)
+            bits = cached
+        kind = message_class(msg.arbitration_id) if not msg.is_extended_id else "OTHER"
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            self.unknown_frames += 1
+            kind = "OTHER"
+        self.wire_bits += bits
+        self.payload_bits += 8 * len(data)
+        info = self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
+        self.information_bits += info
+        c = self.by_class[kind]
+        c["frames"] += 1
+        c["wire_bits"] += bits
+        ch = self.by_channel[str(channel if channel is not None else msg.channel or "")]
+        ch["frames"] += 1
+        ch["wire_bits"] += bits
+        ts = float(msg.timestamp)
+        if self._first_ts is None:
+            self._first_ts = ts
+        self._last_ts = ts
+        self._times.append(ts)
+        self._bits.append(bits)
+        self._classes.append(kind)
+        if decoded is None:
+            return
+        if decoded.kind == "SYNC":
+            counter = int(decoded.values["COUNTER"])
+            if self._sync_step is None:
+                self._sync_step = counter
+            else:
+                self._sync_step += (counter - self._sync_step) % 65536
+            if self._sync_step > self.scenario.n_steps:
+                self.closed = True
+        elif decoded.kind == "SENSOR" and self._sync_step is not None:
+            s = self.scenario
+            step = self._sync_step
+            cnt = decoded.values.get("CNT")
+            if cnt is not None and int(cnt) != step % 16:
+                step += (int(cnt) - step) % 16
+            self._sensor.setdefault(step, {})[decoded.agent] = (
+                int(decoded.values["POS"]) * s.sensor_position_resolution,
+                int(decoded.values["VEL"]) * s.sensor_velocity_resolution,
+            )
+
+
+# --------------------------------------------------------------------------------------
+# replay
+# --------------------------------------------------------------------------------------
+
+
+def _scenario_for(
+    path: Path, attachments: dict[str, bytes], scenario: Scenario | str | Path | None
+) -> tuple[Scenario, str]:
+    raw = attachments.get(SCENARIO_ATTACHMENT)
+    if raw is not None:
+        where = f"{path}:{SCENARIO_ATTACHMENT}"
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
+        if scenario is not None:
+            LOG.info("%s: using the scenario attached to the log, not %s", path, scenario)
+        return Scenario.from_dict(data, where), where
+    if isinstance(scenario, Scenario):
+        return scenario, scenario.name
+    spec = scenario if scenario is not None else "paper"
+    return load_scenario(spec), str(spec)
+
+
+def _database_for(
+    path: Path, attachments: dict[str, bytes], dbc: str | Path | None, scenario: Scenario
+) -> tuple[Any, str]:
+    if dbc is not None:
+        return load_database(dbc, scenario), str(dbc)
+    raw = attachments.get(DBC_ATTACHMENT)
+    if raw is not None:
+        import cantools
+
+        where = f"{path}:{DBC_ATTACHMENT}"
+        try:
+            db = cantools.database.load_string(
+                raw.decode("utf-8", errors="replace"), database_format="dbc", strict=True
+            )
+        except Exception as exc:  # cantools raises many types on a malformed DBC
+            raise DbcError(f"{where}: not a valid DBC: {_exc_line(exc)}") from None
+        check_database(db, scenario, where)
+        return db, where
+    return build_database(scenario), f"built from scenario {scenario.name!r}"
+
+
+def replay(
+    path: str | Path,
+    *,
+    dbc: str | Path | None = None,
+    scenario: Scenario | str | Path | None = None,
+    out_dir: str | Path | None = None,
+    plots: bool = True,
+) -> dict[str, Any]:
+    """Decode and measure a traffic log; the :meth:`TrafficMeter.summary` figures and more.
+
+    The scenario comes from the log's ``scenario.toml`` attachment (MCAP),
+    else ``scenario`` (a Scenario, a built-in name or a TOML path; default
+    ``paper``). The DBC comes from ``dbc`` (validated against the scenario),
+    else the log's ``network.dbc`` attachment, else the scenario's own.
+    Frames the DBC does not know are counted in ``unknown_frames``. A damaged
+    log gives the figures of the frames before the damage and a ``damage``
+    entry; a log without a single frame raises :class:`LogFormatError`.
+
+    With ``out_dir``, writes ``summary.json`` and (``plots=True``) the PNGs.
+    """
+    p = Path(path)
+    stream = read_log(p)  # checks suffix and existence first
+    attachments: dict[str, bytes] = {}
+    if stream.format == "mcap":
+        from .mcap_log import read_attachments
+
+        try:
+            attachments = read_attachments(p)
+        except Exception as exc:  # best effort on a damaged file
+            LOG.warning("%s: attachments unreadable: %s", p, _exc_line(exc))
+    sc, scenario_source = _scenario_for(p, attachments, scenario)
+    db, dbc_source = _database_for(p, attachments, dbc, sc)
+    meter = _ReplayMeter(sc, FrameCodec(db, sc))
+    add = meter.add
+    started = time.perf_counter()
+    for msg in stream:
+        add(msg, None)
+    elapsed = time.perf_counter() - started
+    damage = stream.damage
+    if meter.frames == 0:
+        note = f": {damage.note()}" if damage is not None else ""
+        raise LogFormatError(f"{p}: no CAN frames could be read{note}")
+    summary: dict[str, Any] = {
+        "mode": "replay",
+        "source": str(p),
+        "format": stream.format,
+        "scenario": sc.name,
+        "scenario_source": scenario_source,
+        "dbc_source": dbc_source,
+        "damaged": damage is not None,
+        "damage": damage.as_dict() if damage is not None else None,
+        "damage_note": damage.note() if damage is not None else None,
+    }
+    summary.update(meter.summary())
+    summary["elapsed_s"] = elapsed
+    summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
+    if out_dir is not None:
+        out = Path(out_dir)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CanConsensusError(f"{out}: cannot create output folder: {exc}") from None
+        if plots:
+            summary["plots"] = [str(x) for x in plot_replay(meter, out)]
+        from .outputs import write_json
+
+        write_json(out / "summary.json", summary)
+    return summary
+
+
+def plot_replay(meter: TrafficMeter, out_dir: Path, window_s: float = PEAK_WINDOW_S) -> list[Path]:
+    """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay."""
+    from .plots import plot_bus_traffic  # matplotlib (Agg) only when plotting
+
+    import matplotlib.pyplot as plt  # noqa: I001 - after plots, which selects Agg
+
+    paths = list(plot_bus_traffic(window_s, meter.windowed(window_s),
+                                  meter.scenario.bitrate, out_dir))
+    t, x1, x2 = meter.sensor_arrays()
+    if not len(t):
+        return paths
+    followers = range(1, x1.shape[1])
+    for name, values, ylabel, title in (
+        ("position_errors.png", x1 - x1[:, :1], "x1_i - x1_0 (m)",
+         "Measured position errors against the leader"),
+        ("speeds.png", x2, "x2 (m/s)", "Measured speeds of the hanging points"),
+    ):
+        fig, ax = plt.subplots(figsize=(6, 3.2))
+        if name == "speeds.png":
+            ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
+        for i in followers:
+            ax.plot(t, values[:, i], lw=1, label=f"follower {i}")
+        ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        target = out_dir / name
+        tmp = target.with_name(target.name + ".tmp.png")
+        fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+        tmp.replace(target)
+        paths.append(target)
+    return paths
+
+
+# --------------------------------------------------------------------------------------
+# play
+# --------------------------------------------------------------------------------------
+
+_SPIN_S = 0.001  # busy-wait the last millisecond before a frame is due
+
+
+def play(path: str | Path, bus: can.BusABC, *, speed: float = 1.0) -> dict[str, Any]:
+    """Send a log's frames on ``bus`` with their original relative timing (like canplayer).
+
+    ``speed`` scales time (2.0 plays twice as fast). Returns the frame count,
+    the wall time, the timing error |actual send time - scheduled| as p50,
+    p99 and max in seconds, and the damage of the log, if any. Error frames
+    are not sent (a bus cannot transmit them) and are counted as skipped.
+    """
+    if not (isinstance(speed, int | float) and speed > 0 and math.isfinite(speed)):
+        raise ParameterError(f"speed: must be a finite number > 0, got {speed!r}")
+    stream = read_log(path)
+    clock = time.perf_counter
+    errors: list[float] = []
+    skipped = 0
+    first_ts: float | None = None
+    start = 0.0
+    send = bus.send
+    for msg in stream:
+        if msg.is_error_frame:
+            skipped += 1
+            continue
+        if first_ts is None:
+            first_ts = float(msg.timestamp)
+            start = clock()
+        due = start + (float(msg.timestamp) - first_ts) / speed
+        now = clock()
+        if due - now > _SPIN_S:
+            time.sleep(due - now - _SPIN_S)
+        while (now := clock()) < due:
+            pass
+        errors.append(abs(now - due))
+        try:
+            send(msg)
+        except can.CanError as exc:
+            raise CanConsensusError(f"play: sending frame {len(errors)} failed: {exc}") from None
+    wall = clock() - start if first_ts is not None else 0.0
+    err = np.asarray(errors) if errors else np.zeros(1)
+    damage = stream.damage
+    return {
+        "frames": len(errors),
+        "skipped": skipped,
+        "speed": float(speed),
+        "wall_s": wall,
+        "timing_error_s": {
+            "p50": float(np.percentile(err, 50)),
+            "p99": float(np.percentile(err, 99)),
+            "max": float(err.max()),
+        },
+        "damaged": damage is not None,
+        "damage": damage.as_dict() if damage is not None else None,
+    }

@@ -1,0 +1,116 @@
+"""The command line: outputs, overrides, and one-line errors without tracebacks."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "canconsensus", *args],
+        capture_output=True, text=True, timeout=timeout, check=False,
+    )
+
+
+def test_run_reference_outputs(tmp_path: Path) -> None:
+    proc = cli("run", "single", "--reference", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("scenario", "mode", "duration_s", "control_period_s", "final_position_error",
+                "final_velocity_error", "rms_position_error", "max_position_error",
+                "max_quantization_error", "settling_time_s"):
+        assert key in summary, key
+    assert summary["mode"] == "reference"
+    assert summary["scenario"] == "single"
+    assert summary["duration_s"] == 30.0
+    with (tmp_path / "trajectory.csv").open() as fh:
+        header = next(csv.reader(fh))
+    assert header[:2] == ["t", "k"]
+    assert header[2:10] == ["x1_0", "x2_0", "u_0", "qu_0", "x1_1", "x2_1", "u_1", "qu_1"]
+    for png in ("zoom_k", "quantization_error", "speeds", "speed_errors", "position_errors",
+                "positions"):
+        assert (tmp_path / f"{png}.png").stat().st_size > 1000
+
+
+def test_run_cosim_outputs_and_overrides(tmp_path: Path) -> None:
+    proc = cli("run", "paper", "--duration", "2", "--quantizer", "dynamic-uniform", "--no-zoom",
+               "--no-plots", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    assert "bit/s on the wire" in proc.stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["mode"] == "virtual"
+    assert summary["quantizer"] == "dynamic-uniform"
+    assert summary["zoom"]["enabled"] is False
+    assert summary["duration_s"] == 2.0
+    assert summary["frames"] == 201 * 12 + 1
+    lines = (tmp_path / "run.log").read_text().splitlines()
+    assert len(lines) == summary["frames"]
+    assert (tmp_path / "run.mcap").stat().st_size > 0
+
+
+def test_design_json_keys() -> None:
+    proc = cli("design", "paper", "--json")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(proc.stdout)
+    assert set(data) == {"eta", "theta", "lambda_max_eta", "lambda_min_eta", "lambda_min_theta",
+                         "norm_eta_E", "phi_max", "a", "psi", "pi"}
+    assert data["psi"] == pytest.approx(2.46, abs=0.02)
+    assert data["pi"] == pytest.approx(0.757, abs=0.005)
+
+
+def test_dbc_command_writes_file(tmp_path: Path) -> None:
+    out = tmp_path / "x.dbc"
+    proc = cli("dbc", "paper", "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    golden = Path(__file__).resolve().parents[1] / "dbc" / "gwcf.dbc"
+    assert out.read_bytes() == golden.read_bytes()
+
+
+PAPER = (
+    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenarios" / "paper.toml"
+).read_text()
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        (PAPER.replace("delta = 0.2", "delta = 1.5"), "quantizer: delta: must lie in (0, 1)"),
+        (PAPER.replace("delta = 0.2", "delta = 0.2\nfoo = 1"), "quantizer.foo: unknown key"),
+        (PAPER.replace("u_th = 14.0", "u_th = 2000.0"), "quantizer: u_th: must not exceed M"),
+        (PAPER.replace("positions = [-1.0, 2.0, 1.0]", "positions = [1.0]"),
+         "initial.positions: must be a list of 3 numbers"),
+        (PAPER.replace("[2, 1]", "[2, 2]"), "self-loop on node 2"),
+        ('duration_s = "long"\n', "duration_s: must be a finite number"),
+        ("name = \n", "not valid TOML"),
+        ('[graph]\nfollowers = 2\nedges = [[0, 1]]\n[initial]\npositions=[0,0]\nvelocities=[0,0]\n',
+         "followers 2 cannot be reached from the leader"),
+    ],
+)
+def test_bad_scenario_is_one_line(tmp_path: Path, content: str, expected: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(content)
+    proc = cli("run", str(path), "--reference", "--out", str(tmp_path / "out"))
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(path) in lines[0]
+    assert expected in lines[0]
+
+
+def test_debug_shows_traceback(tmp_path: Path) -> None:
+    proc = cli("--debug", "run", str(tmp_path / "missing.toml"), "--reference")
+    assert proc.returncode != 0
+    assert "Traceback" in proc.stderr
+
+
+def test_bad_flag_is_usage_error() -> None:
+    proc = cli("run", "--duration", "-3")
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,78 @@
+"""One OS process per node, over a python-can interface that crosses processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from canconsensus.cosim import BusConfig, run_cosim
+from canconsensus.processes import run_processes
+from canconsensus.reference import run_reference
+from canconsensus.scenario import Scenario
+
+pytestmark = pytest.mark.multiprocess
+
+
+def _has_vcan0() -> str | None:
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN (SocketCAN) support"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return f"this kernel has no SocketCAN ({exc.strerror})"
+    try:
+        s.bind(("vcan0",))
+    except OSError:
+        return "no vcan0 link (run: sudo tools/setup_vcan.sh vcan0)"
+    finally:
+        s.close()
+    return None
+
+
+VCAN_MISSING = _has_vcan0()
+
+
+def test_processes_over_loopback_equal_reference(tmp_path: Path, paper: Scenario) -> None:
+    scenario = paper.with_overrides(duration_s=2.0)
+    result, nodes = run_processes(scenario, tmp_path, log_paths=[tmp_path / "run.log"])
+    assert result.mode == "processes/remote"
+    assert result.trajectory.equal(run_reference(scenario).trajectory)
+    assert set(nodes) == {"plant", "leader", "follower_1", "follower_2", "follower_3", "logger"}
+    traffic = nodes["logger"]["traffic"]
+    live = run_cosim(scenario)[1]["logger"]["traffic"]
+    for key in ("frames", "wire_bits", "bits_per_second", "final_position_error"):
+        assert traffic[key] == live[key], key
+    assert (tmp_path / "run.log").stat().st_size > 0
+
+
+def test_cli_processes_writes_outputs(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "canconsensus", "run", "single", "--processes", "--duration", "1",
+         "--no-plots", "--out", str(out)],
+        capture_output=True, text=True, timeout=300, check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "processes/remote"
+    assert summary["frames"] > 0
+    assert (out / "trajectory.csv").exists()
+
+
+@pytest.mark.skipif(VCAN_MISSING is not None, reason=str(VCAN_MISSING))
+def test_vcan0_in_process_equals_reference(paper: Scenario) -> None:
+    scenario = paper.with_overrides(duration_s=1.0)
+    result, _ = run_cosim(scenario, bus=BusConfig("socketcan", "vcan0"))
+    assert result.trajectory.equal(run_reference(scenario).trajectory)
+
+
+@pytest.mark.skipif(VCAN_MISSING is not None, reason=str(VCAN_MISSING))
+def test_vcan0_processes_equal_reference(tmp_path: Path, paper: Scenario) -> None:
+    scenario = paper.with_overrides(duration_s=1.0)
+    result, _ = run_processes(scenario, tmp_path, bus=BusConfig("socketcan", "vcan0"))
+    assert result.trajectory.equal(run_reference(scenario).trajectory)
