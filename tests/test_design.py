@@ -25,8 +25,16 @@ PAPER_ETA = np.array(
     ]
 )
 KEYS = {
-    "eta", "theta", "lambda_max_eta", "lambda_min_eta", "lambda_min_theta",
-    "norm_eta_E", "phi_max", "a", "psi", "pi",
+    "eta",
+    "theta",
+    "lambda_max_eta",
+    "lambda_min_eta",
+    "lambda_min_theta",
+    "norm_eta_E",
+    "phi_max",
+    "a",
+    "psi",
+    "pi",
 }
 
 
@@ -117,15 +125,15 @@ def test_single_follower_design() -> None:
 
 
 def test_bad_parameters() -> None:
-    with pytest.raises(ParameterError, match="^eps"):
+    with pytest.raises(ParameterError, match=r"^eps"):
         design_zoom(LBAR, 0.84, 1600.0, 0.0)
-    with pytest.raises(ParameterError, match="^lbar"):
+    with pytest.raises(ParameterError, match=r"^lbar"):
         design_zoom(np.zeros((2, 3)), 0.84, 1600.0, 2.0)
-    with pytest.raises(ParameterError, match="^lbar"):
+    with pytest.raises(ParameterError, match=r"^lbar"):
         design_zoom(-LBAR, 0.84, 1600.0, 2.0)  # Lc not Hurwitz
-    with pytest.raises(ParameterError, match="^M"):
+    with pytest.raises(ParameterError, match=r"^M"):
         design_zoom(LBAR, 0.84, 10.0, 2.0)  # range too small: pi would exceed 1
-    with pytest.raises(ParameterError, match="^theta"):
+    with pytest.raises(ParameterError, match=r"^theta"):
         design_zoom(LBAR, 0.84, 1600.0, 2.0, theta_scale=0.0)
 
 

@@ -161,9 +161,7 @@ def reachable_graphs(draw: st.DrawFn) -> tuple[int, list[list[float]]]:
         parent = draw(st.integers(min_value=0, max_value=i - 1))
         edges[(parent, i)] = draw(st.floats(min_value=0.1, max_value=5.0))
     extra = draw(
-        st.lists(
-            st.tuples(st.integers(0, n), st.integers(1, n), st.floats(0.1, 5.0)), max_size=12
-        )
+        st.lists(st.tuples(st.integers(0, n), st.integers(1, n), st.floats(0.1, 5.0)), max_size=12)
     )
     for j, i, w in extra:
         if j != i:

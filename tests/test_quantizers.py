@@ -6,7 +6,7 @@ import math
 from fractions import Fraction
 
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from canconsensus.errors import ParameterError
@@ -156,6 +156,7 @@ def test_adaptive_derived_omega_error_bound_eq7(v: float, sign: float, k: float)
 
 @PROPS
 @given(v=magnitudes, sign=signs, k=ks)
+@example(v=14.0, sign=-1.0, k=9.615908766138455)
 def test_adaptive_error_bound_method_covers_actual_error(v: float, sign: float, k: float) -> None:
     u = sign * v * k
     assume(abs(u) <= ADAPTIVE.range(k))
@@ -321,8 +322,8 @@ def _eq3_rising(v: float) -> float | None:
     if v <= D:
         return 0.0
     for u_i in LEVELS:
-        for lo, hi, out in ((u_i, u_i / (1 - DELTA), u_i),
-                            (u_i / (1 - DELTA), u_i * (1 + DELTA) / (1 - DELTA), u_i * (1 + DELTA))):
+        upper = u_i / (1 - DELTA)
+        for lo, hi, out in ((u_i, upper, u_i), (upper, upper * (1 + DELTA), u_i * (1 + DELTA))):
             if lo < v <= hi:
                 if min(v - lo, hi - v) <= 1e-9 * v:
                     return None
@@ -334,8 +335,10 @@ def _eq3_falling(v: float) -> float | None:
     if v < D / (1 + DELTA):
         return 0.0
     for u_i in LEVELS:
-        for lo, hi, out in ((u_i / (1 + DELTA), u_i, u_i),
-                            (u_i, u_i / (1 - DELTA), u_i * (1 + DELTA))):
+        for lo, hi, out in (
+            (u_i / (1 + DELTA), u_i, u_i),
+            (u_i, u_i / (1 - DELTA), u_i * (1 + DELTA)),
+        ):
             if lo <= v < hi:
                 if min(v - lo, hi - v) <= 1e-9 * v:
                     return None
@@ -643,7 +646,7 @@ def test_logarithmic_levels_formula() -> None:
     assert levels[0] == 0.0
     for i in range(1, len(levels)):
         assert levels[i] == pytest.approx(RHO ** (1 - i) * D, rel=1e-12)
-    assert RHO == pytest.approx(2 / 3)
+    assert pytest.approx(2 / 3) == RHO
     # The top level's cell covers M.
     assert levels[-1] / (1 - DELTA) > M
     assert levels[-2] / (1 - DELTA) <= M

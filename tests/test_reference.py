@@ -75,9 +75,10 @@ def test_fig5_dynamic_uniform_quantization_error_reaches_omega_half(
 def test_fig5_adaptive_beats_dynamic_uniform(
     single_run: RunResult, single_uniform_run: RunResult
 ) -> None:
-    assert metrics_of(single_run)["max_quantization_error"] < metrics_of(single_uniform_run)[
-        "max_quantization_error"
-    ]
+    assert (
+        metrics_of(single_run)["max_quantization_error"]
+        < metrics_of(single_uniform_run)["max_quantization_error"]
+    )
 
 
 def test_paper_followers_reach_the_leader(paper_run: RunResult) -> None:
@@ -146,8 +147,9 @@ def test_run_is_deterministic(paper: Scenario, paper_run: RunResult) -> None:
     assert again.trajectory.equal(paper_run.trajectory)
     assert paper_run.trajectory.equal(again.trajectory)
     for name in FIELDS:
-        np.testing.assert_array_equal(getattr(again.trajectory, name),
-                                      getattr(paper_run.trajectory, name))
+        np.testing.assert_array_equal(
+            getattr(again.trajectory, name), getattr(paper_run.trajectory, name)
+        )
     assert again.counters == paper_run.counters
 
 

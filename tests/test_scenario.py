@@ -116,7 +116,10 @@ def test_to_toml_round_trip_through_file(tmp_path: Path, paper: Scenario) -> Non
 
 def test_to_toml_round_trip_with_overrides(paper: Scenario) -> None:
     s = paper.with_overrides(
-        quantizer="dynamic-uniform", zoom=False, duration_s=5.0, state_coding="float32",
+        quantizer="dynamic-uniform",
+        zoom=False,
+        duration_s=5.0,
+        state_coding="float32",
         extra={"description": 'quote " and \\ backslash', "plant": {"mass": 2500.0}},
     )
     again = Scenario.from_dict(tomllib.loads(s.to_toml()), "x.toml")
@@ -149,8 +152,12 @@ def test_from_dict_minimal_uses_defaults() -> None:
     s = Scenario.from_dict(
         {
             "graph": {"followers": 1, "edges": [[0, 1]]},
-            "initial": {"leader_position": 0.0, "leader_velocity": 1.0,
-                        "positions": [0.5], "velocities": [0.0]},
+            "initial": {
+                "leader_position": 0.0,
+                "leader_velocity": 1.0,
+                "positions": [0.5],
+                "velocities": [0.0],
+            },
         },
         "mini.toml",
     )
@@ -245,7 +252,8 @@ def test_wrong_list_length(tmp_path: Path) -> None:
 
 def test_non_numeric_list_entry(tmp_path: Path) -> None:
     path = write(
-        tmp_path, "entry.toml",
+        tmp_path,
+        "entry.toml",
         edited("velocities = [1.2, 1.0, 1.2]", 'velocities = [1.2, "fast", 1.2]'),
     )
     assert scenario_error(path).startswith(f"{path}: initial.velocities: ")
@@ -282,9 +290,12 @@ def test_missing_required_key(tmp_path: Path) -> None:
 
 def test_bad_graph_names_graph_edges(tmp_path: Path) -> None:
     path = write(
-        tmp_path, "graph.toml",
-        edited("edges = [[0, 1], [0, 3], [1, 2], [2, 1], [2, 3], [3, 2]]",
-               "edges = [[0, 1], [1, 2], [2, 1]]"),
+        tmp_path,
+        "graph.toml",
+        edited(
+            "edges = [[0, 1], [0, 3], [1, 2], [2, 1], [2, 3], [3, 2]]",
+            "edges = [[0, 1], [1, 2], [2, 1]]",
+        ),
     )
     message = scenario_error(path)
     assert message.startswith(f"{path}: graph.edges: ")
@@ -311,7 +322,8 @@ def test_bad_plant_parameter(tmp_path: Path) -> None:
 
 
 def test_period_longer_than_duration(tmp_path: Path) -> None:
-    path = write(tmp_path, "period.toml", edited("control_period_s = 0.01", "control_period_s = 60.0"))
+    text = edited("control_period_s = 0.01", "control_period_s = 60.0")
+    path = write(tmp_path, "period.toml", text)
     assert scenario_error(path).startswith(f"{path}: control_period_s: ")
 
 

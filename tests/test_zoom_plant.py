@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -141,8 +142,15 @@ def test_bad_schedule_parameters(kwargs: dict[str, float], name: str) -> None:
 def test_schedule_matches_step_model(psi_steps: int, zoom_out: int, saturated: list[bool]) -> None:
     # period 1/4 and psi = psi_steps/4 are exact, so the model can count whole steps.
     period = 0.25
-    z = ZoomSchedule(k0=3.0, pi=0.8, psi=psi_steps * period, period=period,
-                     zoom_out_steps=zoom_out, beta_min=-20, beta_max=20)
+    z = ZoomSchedule(
+        k0=3.0,
+        pi=0.8,
+        psi=psi_steps * period,
+        period=period,
+        zoom_out_steps=zoom_out,
+        beta_min=-20,
+        beta_max=20,
+    )
     beta, next_in = 0, psi_steps
     for step, sat in enumerate(saturated, start=1):
         phase = HOLD
@@ -169,7 +177,11 @@ M_KG, MU, N_N, G, F_MAX = 3000.0, 0.15, 2000.0, 9.81, 75_000.0
 
 def test_defaults() -> None:
     assert (DEFAULT.mass, DEFAULT.friction, DEFAULT.normal_force, DEFAULT.g, DEFAULT.force_max) == (
-        M_KG, MU, N_N, G, F_MAX,
+        M_KG,
+        MU,
+        N_N,
+        G,
+        F_MAX,
     )
     assert DEFAULT.hold_force == pytest.approx(M_KG * G + MU * N_N)
 
@@ -267,7 +279,7 @@ finite = st.floats(min_value=-100.0, max_value=100.0)
 @PROPS
 @given(x1=finite, x2=finite, a=st.floats(-30.0, 30.0), h=st.floats(1e-4, 1.0))
 def test_zoh_step_matches_matrix_exponential(x1: float, x2: float, a: float, h: float) -> None:
-    # The double integrator with held input: d/dt [x1, x2, a] = [[0,1,0],[0,0,1],[0,0,0]] [x1, x2, a].
+    # The double integrator with held input: d/dt [x1, x2, a] = A [x1, x2, a].
     phi = scipy.linalg.expm(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]) * h)
     expected = phi @ np.array([x1, x2, a])
     got = zoh_step(x1, x2, a, h)
@@ -297,8 +309,6 @@ def test_zoh_steps_compose_to_closed_form(x1: float, x2: float, a: float, n: int
 def test_zoh_piecewise_constant_exact(x1: float, x2: float, accels: list[float]) -> None:
     # The ZOH of a piecewise-constant input is exact: equal to integrating each piece
     # in closed form (here with exact rationals).
-    from fractions import Fraction
-
     h = 0.125  # exact binary step
     y1, y2 = x1, x2
     e1, e2 = Fraction(x1), Fraction(x2)
