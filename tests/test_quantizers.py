@@ -512,8 +512,9 @@ def test_hysteresis_saturation_flags_and_clamps_to_range(factor: float, sign: fl
     u = sign * M * factor
     i, saturated = h.encode_flagged(u)
     assert saturated
-    # Beyond the range the input is clamped to the range edge M.
-    assert h.decode(i) == ref.quantize(sign * M)
+    # Beyond the range the output saturates to the outermost level, like every quantizer.
+    assert i == sign * h.max_index
+    assert h.decode(i) == sign * max(ref.levels())
     assert not ref.encode_flagged(sign * M * 0.5)[1]
 
 
@@ -662,9 +663,12 @@ def test_logarithmic_dead_zone_and_cells() -> None:
 
 
 def test_adaptive_uniform_part_grid() -> None:
-    # Above k*u_th the outputs lie on q_l(u_th) + j*omega, step omega.
+    # Above k*u_th the outputs lie on q_l(u_th) + j*omega, step omega, except the first
+    # cell, whose grid point lies below u_th: its level is u_th itself.
     q_th = LOG.quantize(U_TH)
-    for u in (14.0, 20.0, 100.0, 777.7, 1599.9):
+    assert ADAPTIVE.quantize(14.0) == 14.0
+    assert ADAPTIVE.quantize(14.3) == 14.0
+    for u in (14.5, 20.0, 100.0, 777.7, 1599.9):
         j = (ADAPTIVE.quantize(u) - q_th) / OMEGA
         assert j == pytest.approx(round(j), abs=1e-9)
     # Below u_th it is the logarithmic quantizer.

@@ -118,6 +118,7 @@ class AgentController:
     neighbours: dict[int, tuple[float, StateCodec]] = field(init=False)
     state_saturations: int = field(default=0, init=False)
     input_saturations: int = field(default=0, init=False)
+    states_suppressed: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         self.own = make_state_codec(self.scenario)
@@ -132,13 +133,35 @@ class AgentController:
     def is_leader(self) -> bool:
         return self.agent == 0
 
-    def encode_state(self, x1: float, x2: float, k: float) -> tuple[float, float, bool]:
-        """Codewords of this agent's measured state; updates the sender's estimate."""
+    def encode_state(
+        self, x1: float, x2: float, k: float, step: int = 0
+    ) -> tuple[float, float, bool, bool]:
+        """Codewords of this agent's measured state; updates the sender's estimate.
+
+        Returns ``(c1, c2, saturated, send)``. With event-triggered
+        transmission a frame whose innovation codewords are both zero is not
+        sent (its receivers add a zero innovation, exactly as the sender
+        does), except every ``heartbeat_steps`` steps, so that silence stays
+        distinguishable from loss.
+        """
         c1, c2, saturated = self.own.encode(x1, x2, k)
         self.own.apply(c1, c2, k)  # type: ignore[arg-type]
         if saturated:
             self.state_saturations += 1
-        return c1, c2, saturated
+        send = (
+            not self.scenario.event_triggered
+            or c1 != 0
+            or c2 != 0
+            or saturated
+            or step % self.scenario.heartbeat_steps == 0
+        )
+        if not send:
+            self.states_suppressed += 1
+        return c1, c2, saturated, send
+
+    def receive_silence(self, j: int) -> None:
+        """Neighbour j sent no STATE this step: under event triggering, a zero innovation."""
+        self.neighbours[j][1].apply(0, 0, 1.0)  # type: ignore[arg-type]
 
     def receive_state(self, j: int, c1: float, c2: float, k: float) -> None:
         """Decode neighbour j's STATE codewords into the local estimate of j."""

@@ -245,6 +245,7 @@ def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode:
     counters = {
         "saturated_steps": int(plant.get("saturated_steps", 0)),
         "state_saturations": sum(int(a["state_saturations"]) for a in agents),
+        "states_suppressed": sum(int(a["states_suppressed"]) for a in agents),
         "input_saturations": sum(int(a.get("input_saturations", 0)) for a in agents),
         "force_limited_steps": int(plant["force_limited_steps"]),
         "sensor_clamped": int(plant["sensor_clamped"]),

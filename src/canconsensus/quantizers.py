@@ -20,6 +20,9 @@ Conventions (our reading of the paper, see README):
   ``omega/2 + |q_l(u_th) - u_th|``.
 * Static quantizers (logarithmic, hysteresis, uniform) ignore ``k``.
 * Inputs beyond the range saturate to the outermost level and are flagged.
+* The adaptive quantizer's first uniform cell starts at u_th; when its grid
+  point lies below u_th its level is u_th itself, so that every level lies
+  in its own cell.
 """
 
 from __future__ import annotations
@@ -254,9 +257,10 @@ class HysteresisQuantizer(Quantizer):
 
     def _magnitude_index(self, v: float) -> tuple[int, bool]:
         saturated = v > self._range
-        v = min(v, self._range)
         prev = self._previous_magnitude
-        if prev is None or v > prev:
+        if saturated:
+            m = self.max_index
+        elif prev is None or v > prev:
             m = self.rising_index(v)
         elif v < prev:
             m = self.falling_index(v)
@@ -351,6 +355,11 @@ class AdaptiveQuantizer(Quantizer):
         )
         mags = list(self._table.levels[: n_log + 1])
         mags.extend(self.q_th + j * self.omega for j in range(self._j0, self._j_max + 1))
+        if mags[n_log + 1] < self.u_th:
+            # The first uniform cell starts at u_th, past its grid point: its level is
+            # u_th itself, so every level lies in its own cell (encode(decode(i)) == i)
+            # and the error there stays below omega/2.
+            mags[n_log + 1] = self.u_th
         super().__init__(mags)
         self._range = self.M
 
@@ -372,7 +381,7 @@ class AdaptiveQuantizer(Quantizer):
         the two agree whenever ``q_l(u_th) - u_th <= omega/2`` (the paper's
         parameters and the derived omega both satisfy it).
         """
-        if abs(u) < k * self.u_th:
+        if abs(u) / k < self.u_th:  # the very test the quantizer makes
             return k * (self.delta * abs(u) / k + (1.0 - self.delta) * self.d)
         return k * max(self.omega / 2, self.q_th - self.u_th)
 

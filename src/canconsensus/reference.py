@@ -55,10 +55,13 @@ def run_reference(scenario: Scenario) -> RunResult:
             traj.m2[n, i] = m2
         saturated = False
         for j in range(n_agents):
-            c1, c2, sat = ctrls[j].encode_state(meas[j][0], meas[j][1], k)
+            c1, c2, sat, send = ctrls[j].encode_state(meas[j][0], meas[j][1], k, n)
             saturated |= sat
             for i in listeners[j]:
-                ctrls[i].receive_state(j, c1, c2, k)
+                if send:
+                    ctrls[i].receive_state(j, c1, c2, k)
+                else:
+                    ctrls[i].receive_silence(j)
         for i in range(1, n_agents):
             u, index, _, sat = ctrls[i].compute_input(meas[i][0], meas[i][1], k)
             saturated |= sat
@@ -71,6 +74,7 @@ def run_reference(scenario: Scenario) -> RunResult:
     counters = {
         "saturated_steps": saturated_steps,
         "state_saturations": sum(c.state_saturations for c in ctrls),
+        "states_suppressed": sum(c.states_suppressed for c in ctrls),
         "input_saturations": sum(c.input_saturations for c in ctrls),
         "force_limited_steps": sum(plant.force_limited_steps),
         "sensor_clamped": plant.sensor_clamped,

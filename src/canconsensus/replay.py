@@ -58,7 +58,6 @@ import io
 import logging
 import math
 import re
-import struct
 import time
 import tomllib
 import zlib
@@ -68,14 +67,17 @@ from pathlib import Path
 from typing import Any
 
 import can
+import cantools
 import numpy as np
 from can.io import blf as _blf
 
 from .dbc import FrameCodec, build_database, check_database, load_database, message_class
 from .errors import CanConsensusError, DbcError, LogFormatError, ParameterError, ScenarioError
+from .mcap_log import McapReader, read_attachments
+from .outputs import write_json
 from .scenario import Scenario, load_scenario
 from .traffic import PEAK_WINDOW_S, TrafficMeter
-from .wire import TAIL_BITS, frame_bits_for_message
+from .wire import TAIL_BITS
 
 LOG = logging.getLogger(__name__)
 
@@ -246,13 +248,22 @@ def _open_text(path: Path) -> io.TextIOWrapper:
     return path.open("r", encoding="utf-8", errors="replace", newline=None)
 
 
-def _read_candump(path: Path, stream: LogStream) -> Iterator[can.Message]:
-    message = can.Message
+#: A candump line on the fast path: (timestamp, channel, identifier, data, is_rx).
+_Record = tuple[float, "str | int", int, bytes, bool]
+
+
+def _candump_records(path: Path, stream: LogStream) -> Iterator[_Record | can.Message]:
+    """The frames of a candump log: fast-path lines as tuples, all others as python-can parses them.
+
+    A tuple stands for ``can.Message(timestamp, arbitration_id, is_extended_id=False,
+    is_rx, dlc=len(data), data, channel)``, exactly what ``CanutilsLogReader``
+    makes of that line (tests hold the two equal).
+    """
     fromhex = bytes.fromhex
     directions = {"R": True, "T": False, "r": True, "t": False}
+    channels: dict[str, str | int] = {}
     with _open_text(path) as fh:
-        lineno = 0
-        for lineno, line in enumerate(fh, 1):  # noqa: B007 - lineno used after the loop
+        for lineno, line in enumerate(fh, 1):
             if line[-1:] != "\n":
                 stream.stop("unterminated last line (cut-off recording); dropped", line=lineno)
                 return
@@ -261,30 +272,20 @@ def _read_candump(path: Path, stream: LogStream) -> Iterator[can.Message]:
             if n == 0:
                 continue
             # Fast path: "(ts) channel III#HEXDATA [R|T]", a standard data frame.
-            try:
-                if n == 4:
-                    is_rx = directions[parts[3]]
-                elif n == 3:
-                    is_rx = True
-                else:
-                    raise KeyError
-                frame = parts[2]
-                if len(frame) < 4 or frame[3] != "#" or frame[4:5] in ("#", "R", "r"):
-                    raise KeyError
-                data = fromhex(frame[4:])
-                ts = parts[0]
-                ch = parts[1]
-                msg = message(
-                    timestamp=float(ts[1:-1]),
-                    arbitration_id=int(frame[:3], 16),
-                    is_extended_id=False,
-                    is_remote_frame=False,
-                    is_rx=is_rx,
-                    dlc=len(data),
-                    data=data,
-                    channel=int(ch) if ch.isdigit() else ch,
-                )
-            except (KeyError, ValueError):
+            record = None
+            is_rx = directions.get(parts[3]) if n == 4 else (True if n == 3 else None)
+            frame = parts[2] if is_rx is not None else ""
+            if len(frame) >= 4 and frame[3] == "#" and frame[4:5] not in ("#", "R", "r"):
+                try:
+                    ch = parts[1]
+                    channel = channels.get(ch)
+                    if channel is None:
+                        channel = channels[ch] = int(ch) if ch.isdigit() else ch
+                    record = (float(parts[0][1:-1]), channel, int(frame[:3], 16),
+                              fromhex(frame[4:]), is_rx)
+                except ValueError:
+                    record = None
+            if record is None:
                 # Anything else: python-can decides (and raises on garbage).
                 try:
                     msgs = _canutils_line(line)
@@ -296,7 +297,20 @@ def _read_candump(path: Path, stream: LogStream) -> Iterator[can.Message]:
                     yield msg
                 continue
             stream.frames += 1
-            yield msg
+            yield record
+
+
+def _record_message(record: _Record) -> can.Message:
+    ts, channel, arbitration_id, data, is_rx = record
+    return can.Message(
+        timestamp=ts, arbitration_id=arbitration_id, is_extended_id=False,
+        is_remote_frame=False, is_rx=is_rx, dlc=len(data), data=data, channel=channel,
+    )
+
+
+def _read_candump(path: Path, stream: LogStream) -> Iterator[can.Message]:
+    for record in _candump_records(path, stream):
+        yield _record_message(record) if type(record) is tuple else record  # type: ignore[arg-type,misc]
 
 
 # --------------------------------------------------------------------------------------
@@ -408,7 +422,7 @@ _OBJ_MIN_BODY = {
 _OBJ_HEADER_EXTRA = {1: _blf.OBJ_HEADER_V1_STRUCT.size, 2: _blf.OBJ_HEADER_V2_STRUCT.size}
 
 
-class _BadBlfObject(Exception):
+class _BadBlfObjectError(Exception):
     def __init__(self, position: int, reason: str) -> None:
         super().__init__(reason)
         self.position = position
@@ -465,7 +479,7 @@ class _GuardedBLFReader(_blf.BLFReader):
             yield from super()._parse_data(data)
             return
         yield from super()._parse_data(data[: bad[0]])
-        raise _BadBlfObject(*bad)
+        raise _BadBlfObjectError(*bad)
 
     def __iter__(self) -> Iterator[can.Message]:
         stream = self._stream
@@ -517,7 +531,7 @@ class _GuardedBLFReader(_blf.BLFReader):
                     for msg in self._parse_container(data):
                         stream.frames += 1
                         yield msg
-                except _BadBlfObject as exc:
+                except _BadBlfObjectError as exc:
                     stream.stop(
                         f"{exc.reason} (byte {exc.position} of the container's data)",
                         offset=offset,
@@ -554,8 +568,6 @@ def _read_blf(path: Path, stream: LogStream) -> Iterator[can.Message]:
 
 
 def _read_mcap(path: Path, stream: LogStream) -> Iterator[can.Message]:
-    from .mcap_log import McapReader
-
     reader = McapReader(path)
     for msg in reader:
         stream.frames += 1
@@ -599,7 +611,8 @@ def _stuff_tables() -> tuple[list[int], list[int]]:
     nxt = [0] * (10 * 256)
     for state in range(10):
         for byte in range(256):
-            prev, run, stuffed = divmod(state, 5) + (0,)
+            prev, run = divmod(state, 5)
+            stuffed = 0
             for i in range(7, -1, -1):
                 bit = (byte >> i) & 1
                 if bit == prev:
@@ -650,83 +663,138 @@ def exact_frame_bits(arbitration_id: int, data: bytes) -> int:
     return 34 + nbits + stuffed + TAIL_BITS
 
 
-class _ReplayMeter(TrafficMeter):
-    """:class:`TrafficMeter` with a faster, equal wire length for standard data frames.
+@dataclass(frozen=True)
+class _Known:
+    """What :class:`FrameCodec` knows of one DBC message, for the fast path."""
 
-    ``add`` is :meth:`TrafficMeter.add` statement for statement, except that
-    the wire length of a standard data frame comes from
-    :func:`exact_frame_bits` (memoised) instead of
-    :func:`canconsensus.wire.frame_bits_for_message`; every other frame
-    takes the original path. Tests check both meters agree on every figure.
+    message: Any  # cantools Message
+    kind: str
+    agent: int
+    length: int
+    full: dict[str, str]  # short signal name -> DBC signal name
+    decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
+
+
+class _ReplayMeter(TrafficMeter):
+    """:class:`TrafficMeter` plus :meth:`add_standard`, a fast path for standard data frames.
+
+    ``add_standard(ts, channel, id, data)`` changes the meter exactly as
+    ``add(can.Message(timestamp=ts, arbitration_id=id, data=data, channel=...))``
+    would (tests hold the two equal on every figure), but
+
+    * the wire length comes from :func:`exact_frame_bits` (memoised) instead
+      of :func:`canconsensus.wire.frame_bits_for_message`, bit by bit;
+    * it needs no ``can.Message``;
+    * a STATE or CMD frame is not decoded: only its length decides whether
+      it is known, since a plain (not multiplexed, not container) cantools
+      message of enough bytes always decodes. SYNC and SENSOR frames, and
+      any message that is not plain, are decoded by cantools as in
+      :meth:`FrameCodec.decode`.
+
+    Frames of any other kind go through :meth:`TrafficMeter.add` unchanged.
     """
 
     _bits_cache: dict[tuple[int, bytes], int]
+    _known: dict[int, _Known]
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._bits_cache = {}
+        self._known = {}
+        codec_ids = set(self.codec.known_ids())
+        for m in self.codec.db.messages:
+            kind = message_class(m.frame_id)
+            if kind == "OTHER" or m.frame_id not in codec_ids:
+                continue
+            plain = not m.is_multiplexed() and not m.is_container
+            prefix = f"{m.name}_"
+            self._known[m.frame_id] = _Known(
+                message=m,
+                kind=kind,
+                agent=0 if kind == "SYNC" else m.frame_id & 0xFF,
+                length=m.length,
+                full={sig.name[len(prefix):]: sig.name for sig in m.signals},
+                decode_always=kind in ("SYNC", "SENSOR") or not plain,
+            )
 
-    def add(self, msg: can.Message, channel: str | None = None) -> None:
-        self.frames += 1
-        data = bytes(msg.data)
+    def add_message(self, msg: can.Message) -> None:
+        """:meth:`TrafficMeter.add`, through :meth:`add_standard` when the frame allows."""
         if (
             msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
-            or msg.dlc != len(data) or not 0 <= msg.arbitration_id <= 0x7FF or len(data) > 8
+            or msg.dlc != len(msg.data)
         ):
+            self.add(msg, None)
+        else:
+            self.add_standard(float(msg.timestamp), msg.channel, msg.arbitration_id,
+                              bytes(msg.data))
+
+    def add_standard(
+        self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes
+    ) -> None:
+        """Account for a standard data frame given by its fields (``dlc == len(data)``)."""
+        self.frames += 1
+        key = (arbitration_id, data)
+        bits = self._bits_cache.get(key)
+        if bits is None:
             try:
-                bits = frame_bits_for_message(msg)
+                bits = exact_frame_bits(arbitration_id, data)
             except ValueError:
                 self.malformed_frames += 1
                 return
-        else:
-            key = (msg.arbitration_id, data)
-            cached = self._bits_cache.get(key)
-            if cached is None:
-                if len(self._bits_cache) > 1 << 16:
-                    self._bits_cache.clear()
-                cached = self._bits_cache[key] = exact_frame_bits(msg.arbitration_id, data)
-            bits = cached
-        kind = message_class(msg.arbitration_id) if not msg.is_extended_id else "OTHER"
-        decoded = self.codec.decode(msg)
-        if decoded is None:
+            if len(self._bits_cache) >= 1 << 16:
+                self._bits_cache.clear()
+            self._bits_cache[key] = bits
+        known = self._known.get(arbitration_id)
+        raw: dict[str, Any] | None = None
+        if known is not None:
+            if len(data) < known.length:
+                known = None
+            elif known.decode_always:
+                try:
+                    raw = known.message.decode(data, decode_choices=False, scaling=False)
+                except Exception:  # as FrameCodec.decode: a frame the DBC cannot read
+                    known = None
+        if known is None:
             self.unknown_frames += 1
             kind = "OTHER"
+        else:
+            kind = known.kind
         self.wire_bits += bits
         self.payload_bits += 8 * len(data)
-        info = self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
-        self.information_bits += info
+        if known is not None:
+            self.information_bits += self._info_bits_by_id.get(arbitration_id, 0)
         c = self.by_class[kind]
         c["frames"] += 1
         c["wire_bits"] += bits
-        ch = self.by_channel[str(channel if channel is not None else msg.channel or "")]
+        ch = self.by_channel[str(channel or "")]
         ch["frames"] += 1
         ch["wire_bits"] += bits
-        ts = float(msg.timestamp)
         if self._first_ts is None:
-            self._first_ts = ts
-        self._last_ts = ts
-        self._times.append(ts)
+            self._first_ts = timestamp
+        self._last_ts = timestamp
+        self._times.append(timestamp)
         self._bits.append(bits)
         self._classes.append(kind)
-        if decoded is None:
+        if known is None or raw is None:
             return
-        if decoded.kind == "SYNC":
-            counter = int(decoded.values["COUNTER"])
+        if kind == "SYNC":
+            counter = int(raw[known.full["COUNTER"]])
             if self._sync_step is None:
                 self._sync_step = counter
             else:
                 self._sync_step += (counter - self._sync_step) % 65536
             if self._sync_step > self.scenario.n_steps:
                 self.closed = True
-        elif decoded.kind == "SENSOR" and self._sync_step is not None:
+        elif kind == "SENSOR" and self._sync_step is not None:
             s = self.scenario
             step = self._sync_step
-            cnt = decoded.values.get("CNT")
+            cnt_name = known.full.get("CNT")
+            cnt = raw.get(cnt_name) if cnt_name is not None else None
             if cnt is not None and int(cnt) != step % 16:
                 step += (int(cnt) - step) % 16
-            self._sensor.setdefault(step, {})[decoded.agent] = (
-                int(decoded.values["POS"]) * s.sensor_position_resolution,
-                int(decoded.values["VEL"]) * s.sensor_velocity_resolution,
+            self._sensor.setdefault(step, {})[known.agent] = (
+                int(raw[known.full["POS"]]) * s.sensor_position_resolution,
+                int(raw[known.full["VEL"]]) * s.sensor_velocity_resolution,
             )
 
 
@@ -761,8 +829,6 @@ def _database_for(
         return load_database(dbc, scenario), str(dbc)
     raw = attachments.get(DBC_ATTACHMENT)
     if raw is not None:
-        import cantools
-
         where = f"{path}:{DBC_ATTACHMENT}"
         try:
             db = cantools.database.load_string(
@@ -799,8 +865,6 @@ def replay(
     stream = read_log(p)  # checks suffix and existence first
     attachments: dict[str, bytes] = {}
     if stream.format == "mcap":
-        from .mcap_log import read_attachments
-
         try:
             attachments = read_attachments(p)
         except Exception as exc:  # best effort on a damaged file
@@ -808,10 +872,18 @@ def replay(
     sc, scenario_source = _scenario_for(p, attachments, scenario)
     db, dbc_source = _database_for(p, attachments, dbc, sc)
     meter = _ReplayMeter(sc, FrameCodec(db, sc))
-    add = meter.add
+    add_message = meter.add_message
     started = time.perf_counter()
-    for msg in stream:
-        add(msg, None)
+    if stream.format == "log":
+        add_standard = meter.add_standard
+        for record in _candump_records(p, stream):
+            if type(record) is tuple:
+                add_standard(record[0], record[1], record[2], record[3])
+            else:
+                add_message(record)  # type: ignore[arg-type]
+    else:
+        for msg in stream:
+            add_message(msg)
     elapsed = time.perf_counter() - started
     damage = stream.damage
     if meter.frames == 0:
@@ -839,17 +911,17 @@ def replay(
             raise CanConsensusError(f"{out}: cannot create output folder: {exc}") from None
         if plots:
             summary["plots"] = [str(x) for x in plot_replay(meter, out)]
-        from .outputs import write_json
-
         write_json(out / "summary.json", summary)
     return summary
 
 
 def plot_replay(meter: TrafficMeter, out_dir: Path, window_s: float = PEAK_WINDOW_S) -> list[Path]:
     """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay."""
-    from .plots import plot_bus_traffic  # matplotlib (Agg) only when plotting
+    # matplotlib only when plotting; canconsensus.plots selects the Agg backend.
+    from . import plots  # noqa: PLC0415
 
-    import matplotlib.pyplot as plt  # noqa: I001 - after plots, which selects Agg
+    plt = plots.plt
+    plot_bus_traffic = plots.plot_bus_traffic
 
     paths = list(plot_bus_traffic(window_s, meter.windowed(window_s),
                                   meter.scenario.bitrate, out_dir))

@@ -46,6 +46,7 @@ _DEFAULTS: dict[str, Any] = {
     "states": {
         "coding": "differential", "position_bits": 12, "velocity_bits": 12,
         "position_step": 0.001, "velocity_step": 0.001,
+        "event_triggered": False, "heartbeat_steps": 10,
     },
     "sensor": {
         "position_resolution": 1e-6, "velocity_resolution": 1e-6,
@@ -65,7 +66,8 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
     "initial": ("leader_position", "leader_velocity", "positions", "velocities"),
     "quantizer": ("kind", "d", "delta", "rho", "u_th", "omega", "M"),
     "zoom": ("enabled", "k0", "eps", "theta", "psi", "pi", "zoom_out_steps"),
-    "states": ("coding", "position_bits", "velocity_bits", "position_step", "velocity_step"),
+    "states": ("coding", "position_bits", "velocity_bits", "position_step", "velocity_step",
+               "event_triggered", "heartbeat_steps"),
     "sensor": ("position_resolution", "velocity_resolution", "position_bits", "velocity_bits"),
     "plant": ("mass", "friction", "normal_force", "g", "force_max", "points"),
     "can": ("bitrate", "plant_io"),
@@ -172,6 +174,8 @@ class Scenario:
     psi_override: float | None
     pi_override: float | None
     state_coding: str
+    event_triggered: bool
+    heartbeat_steps: int
     differential: DifferentialCoding
     sensor_position_resolution: float
     sensor_velocity_resolution: float
@@ -257,6 +261,14 @@ class Scenario:
         if coding == "differential" and differential.position_bits + differential.velocity_bits > 51:
             raise c.fail("states", "position_bits + velocity_bits must fit 51 bits (one 8-byte frame)")
 
+        event = c.get("states", "event_triggered")
+        if not isinstance(event, bool):
+            raise c.fail("states.event_triggered", f"must be true or false, got {event!r}")
+        if event and coding == "float32":
+            raise c.fail("states.event_triggered", "needs differential or exact coding "
+                         "(it suppresses frames whose innovation codewords are zero)")
+        heartbeat = c.integer("states", "heartbeat_steps", 1, 65535)
+
         c.section("sensor")
         s_pr = c.number("sensor", "position_resolution", positive=True)
         s_vr = c.number("sensor", "velocity_resolution", positive=True)
@@ -294,7 +306,8 @@ class Scenario:
             seed=seed, graph=graph, leader_position=x10, leader_velocity=x20, positions=x1,
             velocities=x2, quantizer_kind=kind, quantizer_params=qparams, zoom_enabled=enabled,
             k0=k0, eps=eps, theta=theta, zoom_out_steps=zoom_out, psi_override=psi,
-            pi_override=pi, state_coding=coding, differential=differential,
+            pi_override=pi, state_coding=coding, event_triggered=event,
+            heartbeat_steps=heartbeat, differential=differential,
             sensor_position_resolution=s_pr, sensor_velocity_resolution=s_vr,
             sensor_position_bits=s_pb, sensor_velocity_bits=s_vb, points=tuple(points),
             bitrate=bitrate, plant_io=plant_io, settling_tolerance=tol,
@@ -313,6 +326,7 @@ class Scenario:
         zoom: bool | None = None,
         duration_s: float | None = None,
         state_coding: str | None = None,
+        event_triggered: bool | None = None,
         extra: Mapping[str, Any] | None = None,
     ) -> Scenario:
         """A copy with CLI-style overrides applied (validated again)."""
@@ -325,6 +339,8 @@ class Scenario:
             data["duration_s"] = duration_s
         if state_coding is not None:
             data["states"]["coding"] = state_coding
+        if event_triggered is not None:
+            data["states"]["event_triggered"] = event_triggered
         if extra:
             data = _merge(data, extra)
         return Scenario.from_dict(data, self.source)

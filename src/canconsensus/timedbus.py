@@ -128,7 +128,7 @@ from can import BusABC, BusState, CanOperationError, Message
 from can.bus import CanProtocol
 from can.typechecking import AutoDetectedConfig
 
-from canconsensus.wire import frame_bits_for_message
+from canconsensus.wire import CRC15_POLY, TAIL_BITS, frame_bits_for_message
 
 __all__ = [
     "BUS_OFF_RECOVERY_BITS",
@@ -178,6 +178,119 @@ def _priority(arbitration_id: int, is_extended: bool, is_remote: bool) -> int:
             | rtr
         )
     return (arbitration_id << 21) | (rtr << 20)
+
+
+# --------------------------------------------------------------------------
+# Fast exact frame length.  canconsensus.wire is the reference (bit by bit,
+# cached); a payload that varies every period misses any cache, and rebuilding
+# the bit list costs tens of microseconds, more than the whole delivery.  This
+# computes the same number from whole integers and byte tables: a byte-wise
+# CRC-15 (the register starts at 0, so leading zero padding changes nothing)
+# and a stuffing automaton whose state is (last bit, run length 1..4).  The
+# tests check it against wire.frame_bits for random and edge-case frames; any
+# frame outside the plain valid cases is handed to wire (which also raises
+# its ValueError for invalid ones).
+
+
+def _crc15_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
+        table.append(crc & 0x7FFF)
+    return tuple(table)
+
+
+def _stuff_tables() -> tuple[tuple[int, ...], ...]:
+    """tables[k][state * 256 + value]: feed the k-bit ``value`` (MSB first) from ``state``.
+
+    A state is ``last_bit * 4 + run - 1``; an entry is ``new_state * 16 + stuff_bits``.
+    """
+    tables: list[tuple[int, ...]] = [()]
+    for width in range(1, 9):
+        entries = []
+        for state in range(8):
+            for value in range(256):
+                if value >> width:
+                    entries.append(0)
+                    continue
+                last, run, count = state >> 2, (state & 3) + 1, 0
+                for i in range(width - 1, -1, -1):
+                    bit = (value >> i) & 1
+                    if bit == last:
+                        run += 1
+                        if run == 5:
+                            count += 1
+                            last, run = 1 - bit, 1
+                    else:
+                        last, run = bit, 1
+                entries.append(((last * 4 + run - 1) << 4) | count)
+        tables.append(tuple(entries))
+    return tuple(tables)
+
+
+_CRC15_TABLE: Final = _crc15_table()
+_STUFF_TABLES: Final = _stuff_tables()
+_STUFF_BYTE: Final = _STUFF_TABLES[8]
+
+
+def _fast_frame_bits(
+    arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes
+) -> int:
+    """Exact wire length (bit times, interframe space included), as wire.frame_bits."""
+    n = len(data)
+    if (
+        type(arbitration_id) is not int
+        or arbitration_id < 0
+        or arbitration_id > (0x1FFFFFFF if is_extended else 0x7FF)
+        or type(dlc) is not int
+        or not (
+            (n == 0 and 0 <= dlc <= 15)
+            if is_remote
+            else (dlc == n <= 8 or (n == 8 and 8 <= dlc <= 15))
+        )
+    ):
+        return -1
+    rtr = 64 if is_remote else 0
+    if is_extended:
+        # SOF base(11) SRR IDE ext(18) RTR r1 r0 DLC(4): 39 bits
+        seq = (
+            ((arbitration_id >> 18) << 27)
+            | (3 << 25)
+            | ((arbitration_id & 0x3FFFF) << 7)
+            | rtr
+            | dlc
+        )
+        width = 39
+    else:
+        # SOF ID(11) RTR IDE r0 DLC(4): 19 bits
+        seq = (arbitration_id << 7) | rtr | dlc
+        width = 19
+    if n:
+        seq = (seq << (8 * n)) | int.from_bytes(data, "big")
+        width += 8 * n
+    nbytes = (width + 7) // 8
+    crc = 0
+    table = _CRC15_TABLE
+    for byte in seq.to_bytes(nbytes, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ byte) & 0xFF]
+    seq = (seq << 15) | crc
+    # stuffing from the bit after SOF (state: last bit 0, run 1)
+    rest = width + 15 - 1
+    lead = rest & 7
+    state = 0
+    stuffed = 0
+    if lead:
+        entry = _STUFF_TABLES[lead][(seq >> (rest - lead)) & ((1 << lead) - 1)]
+        state, stuffed = entry >> 4, entry & 15
+        rest -= lead
+    stuff = _STUFF_BYTE
+    for byte in (seq & ((1 << rest) - 1)).to_bytes(rest >> 3, "big"):
+        entry = stuff[(state << 8) | byte]
+        state = entry >> 4
+        stuffed += entry & 15
+    return width + 15 + stuffed + TAIL_BITS
 
 
 def _check_bitrate(bitrate: object) -> int:
@@ -436,7 +549,11 @@ class Segment:
         cache = self._frame_cache
         info = cache.get(key)
         if info is None:
-            bits = frame_bits_for_message(msg)  # validates ID range, DLC and payload
+            bits = _fast_frame_bits(
+                msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, data
+            )
+            if bits < 0:  # not a plain valid frame: the reference decides (or raises)
+                bits = frame_bits_for_message(msg)
             info = (bits, _priority(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame))
             if len(cache) >= _CACHE_LIMIT:
                 cache.clear()

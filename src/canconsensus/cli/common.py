@@ -35,17 +35,23 @@ def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--states", choices=STATE_CODINGS, help="state coding on the wire (exact = wide signals)"
     )
+    group.add_argument(
+        "--event-triggered", action="store_true",
+        help="send a STATE frame only when its innovation is non-zero (plus heartbeats)",
+    )
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     scenario = load_scenario(args.scenario)
     if any(
-        getattr(args, name, None) for name in ("quantizer", "no_zoom", "duration", "states")
+        getattr(args, name, None)
+        for name in ("quantizer", "no_zoom", "duration", "states", "event_triggered")
     ):
         scenario = scenario.with_overrides(
             quantizer=args.quantizer,
             zoom=False if args.no_zoom else None,
             duration_s=args.duration,
             state_coding=args.states,
+            event_triggered=True if getattr(args, "event_triggered", False) else None,
         )
     return scenario

@@ -14,7 +14,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p = sub.add_parser("design", help="solve the Lyapunov design: eta, psi, pi")
     add_scenario_argument(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run, quantizer=None, no_zoom=False, duration=None, states=None)
+    p.set_defaults(func=run, quantizer=None, no_zoom=False, duration=None, states=None,
+                   event_triggered=False)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -64,11 +64,12 @@ class _AgentNode(Node):
 
     def _send_state(self) -> None:
         k = self.zoom.k(self.beta)
-        c1, c2, sat = self.ctrl.encode_state(*self.measurement, k)
-        self.send(
-            self.codec.state(self.agent, self.step, self.beta, c1, c2, sat,
-                             self.timestamp(self.step))
-        )
+        c1, c2, sat, send = self.ctrl.encode_state(*self.measurement, k, self.step)
+        if send:
+            self.send(
+                self.codec.state(self.agent, self.step, self.beta, c1, c2, sat,
+                                 self.timestamp(self.step))
+            )
         self.state_sent = True
 
     def _after_state(self) -> bool:
@@ -101,7 +102,11 @@ class _AgentNode(Node):
 
     def result(self) -> dict[str, Any]:
         out = super().result()
-        out.update(agent=self.agent, state_saturations=self.ctrl.state_saturations)
+        out.update(
+            agent=self.agent,
+            state_saturations=self.ctrl.state_saturations,
+            states_suppressed=self.ctrl.states_suppressed,
+        )
         return out
 
 
@@ -119,6 +124,11 @@ class FollowerNode(_AgentNode):
         super().__init__(agent, *args, **kwargs)
         self.u: list[float] = []
         self.qu: list[float] = []
+        self.event_triggered = self.scenario.event_triggered
+        self.heartbeat = self.scenario.heartbeat_steps
+        self.last_heard = dict.fromkeys(self.listens, 0)
+        self.states_silent = 0
+        self.heartbeats_missed = 0
 
     def _after_state(self) -> bool:
         if not all(self.has("STATE", j) for j in self.listens):
@@ -130,8 +140,16 @@ class FollowerNode(_AgentNode):
         for j in self.listens:
             values = self.take("STATE", j)
             if values is None:
-                self.frames_missing += 1  # hold the last estimate of j
+                if self.event_triggered:
+                    # Silence is a zero innovation; a whole heartbeat period of it is loss.
+                    self.states_silent += 1
+                    self.ctrl.receive_silence(j)
+                    if self.step - self.last_heard[j] > self.heartbeat:
+                        self.heartbeats_missed += 1
+                else:
+                    self.frames_missing += 1  # hold the last estimate of j
                 continue
+            self.last_heard[j] = self.step
             if self._float_states:
                 self.ctrl.receive_state(j, float(values["POS"]), float(values["VEL"]), 1.0)
             else:
@@ -152,7 +170,10 @@ class FollowerNode(_AgentNode):
 
     def result(self) -> dict[str, Any]:
         out = super().result()
-        out.update(u=self.u, qu=self.qu, input_saturations=self.ctrl.input_saturations)
+        out.update(
+            u=self.u, qu=self.qu, input_saturations=self.ctrl.input_saturations,
+            states_silent=self.states_silent, heartbeats_missed=self.heartbeats_missed,
+        )
         return out
 
 

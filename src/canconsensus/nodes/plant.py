@@ -34,7 +34,11 @@ class PlantNode(Node):
         self.zoom = s.make_zoom()
         self.n_agents = s.graph.n_agents
         self.followers = range(1, self.n_agents)
-        self._wait_states = s.state_coding != "float32"  # float32 frames carry no flag
+        # The plant waits for every STATE's saturation flag, unless STATE frames carry
+        # none (float32) or may be suppressed (event-triggered): then it takes those
+        # that arrived with the step's commands.
+        self._wait_states = s.state_coding != "float32" and not s.event_triggered
+        self._read_states = s.state_coding != "float32"
         self.beta = 0
         self.saturated = False
         self.saturated_steps = 0
@@ -53,7 +57,7 @@ class PlantNode(Node):
         self._t0: float | None = None
 
     def accepts(self, decoded: Decoded) -> bool:
-        return decoded.kind == "CMD" or (decoded.kind == "STATE" and self._wait_states)
+        return decoded.kind == "CMD" or (decoded.kind == "STATE" and self._read_states)
 
     def start(self) -> None:
         self._open_step()
@@ -115,7 +119,7 @@ class PlantNode(Node):
 
     def _close_step(self) -> None:
         saturated = False
-        if self._wait_states:
+        if self._read_states:
             for j in range(self.n_agents):
                 values = self.take("STATE", j)
                 if values is not None:

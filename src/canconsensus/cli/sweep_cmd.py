@@ -1,0 +1,149 @@
+"""``canconsensus sweep [SCENARIO]``: a bandwidth-versus-accuracy grid, every point over CAN."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+from ..errors import CanConsensusError
+from ..sweep import (
+    DEFAULT_TARGET_ERROR,
+    SWEEP_KINDS,
+    build_grid,
+    front_table,
+    load_base,
+    load_study,
+    run_sweep,
+)
+from .common import positive_float
+
+T = TypeVar("T")
+
+
+def _list_of(convert: Callable[[str], T], what: str) -> Callable[[str], tuple[T, ...]]:
+    def parse(text: str) -> tuple[T, ...]:
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}")
+        return tuple(convert(item) for item in items)
+
+    return parse
+
+
+def _kind(text: str) -> str:
+    if text not in SWEEP_KINDS:
+        raise argparse.ArgumentTypeError(
+            f"unknown quantizer {text!r}; choose from {', '.join(SWEEP_KINDS)}"
+        )
+    return text
+
+
+def _int_at_least(lo: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {value}")
+        return value
+
+    return parse
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="sweep quantizers, state bits and rates; bits/s on the wire vs consensus error",
+        description="Run a grid of co-simulations over CAN (one full run per point) and write "
+        "results.csv, results.json, pareto.png and pareto.txt to --out. Lists are "
+        "comma-separated; axes not given keep the default grid's values. Finished points are "
+        "kept in OUT/points/ and skipped by a rerun.",
+    )
+    p.add_argument("scenario", nargs="?", default=None,
+                   help="a built-in scenario (paper, single) or a TOML file "
+                   "(default: the study file's, else paper)")
+    p.add_argument("--out", type=Path, help="output folder (default: canconsensus-out/sweep-NAME)")
+    p.add_argument("--jobs", type=_int_at_least(1), metavar="N",
+                   help="worker processes on this machine (default: min(2, cores))")
+    p.add_argument("--study", type=Path, metavar="FILE",
+                   help="a TOML study file with a [sweep] table of lists (flags override it)")
+    p.add_argument("--scheduler", metavar="URL",
+                   help="run the points on an existing Dask cluster, e.g. tcp://127.0.0.1:8786 "
+                   "(needs pip install 'canconsensus[dask]')")
+    p.add_argument("--target-error", type=positive_float, metavar="E",
+                   help=f"final position error (m) for the headline (default {DEFAULT_TARGET_ERROR:g})")
+    p.add_argument("--no-plots", action="store_true", help="skip pareto.png")
+    g = p.add_argument_group("axes")
+    g.add_argument("--quantizers", type=_list_of(_kind, "quantizer kinds"), metavar="LIST",
+                   help=f"from {', '.join(SWEEP_KINDS)} (float32: 32-bit float states with "
+                   "the scenario's input quantizer)")
+    g.add_argument("--state-bits", type=_list_of(_int_at_least(2), "integers"), metavar="LIST",
+                   help="state codeword widths (position and velocity); steps scale as "
+                   "step * 2**(scenario_bits - bits) to keep the range")
+    g.add_argument("--period", type=_list_of(positive_float, "numbers"), metavar="LIST",
+                   help="control periods h (s)")
+    g.add_argument("--seeds", type=_list_of(_int_at_least(0), "integers"), metavar="LIST",
+                   help="scenario seeds")
+    g.add_argument("--omega", type=_list_of(positive_float, "numbers"), metavar="LIST",
+                   help="input quantizer uniform steps omega")
+    g.add_argument("--followers", type=_list_of(_int_at_least(1), "integers"), metavar="LIST",
+                   help="numbers of followers (the paper's graph, generalised: leader to 1 "
+                   "and N, i <-> i+1)")
+    g.add_argument("--loss", type=_list_of(_number, "numbers"), metavar="LIST",
+                   help="frame loss rates (not available yet)")
+    g.add_argument("--duration", type=positive_float, metavar="S", help="run length (s)")
+    p.set_defaults(func=run)
+
+
+_AXES = (("quantizers", "quantizers"), ("state_bits", "state_bits"), ("period", "periods"),
+         ("seeds", "seeds"), ("omega", "omegas"), ("followers", "followers"),
+         ("duration", "duration_s"))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.loss:
+        raise CanConsensusError("--loss: not available yet (frame loss is not modelled)")
+    study: dict[str, Any] = load_study(args.study) if args.study else {}
+    if study.get("loss"):
+        raise CanConsensusError(f"{args.study}: sweep.loss: not available yet "
+                                "(frame loss is not modelled)")
+    base = load_base(args.scenario, study)
+    axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error", "loss")}
+    for flag, name in _AXES:
+        value = getattr(args, flag, None)
+        if value is not None:
+            axes[name] = value
+    grid = build_grid(base, axes)
+    target = args.target_error or study.get("target_error") or DEFAULT_TARGET_ERROR
+    out: Path = args.out or Path("canconsensus-out") / f"sweep-{base.name}"
+    if args.scheduler:
+        where = f"on {args.scheduler}"
+    else:
+        where = f"with {args.jobs} job(s)" if args.jobs else "with the default jobs"
+    print(f"sweep: {base.name}: {len(grid.points())} grid entries {where} -> {out}",
+          file=sys.stderr)
+    outcome = run_sweep(
+        base, grid, out, jobs=args.jobs, scheduler=args.scheduler, target_error=target,
+        progress=sys.stderr, plots=not args.no_plots,
+    )
+    print(front_table(outcome.rows, outcome.headline), end="")
+    print(f"{outcome.total} points: {outcome.ran} ran, {outcome.skipped} resumed, "
+          f"{len(outcome.failed)} failed, wall time {outcome.wall_time_s:.1f} s -> {out}")
+    for failure in outcome.failed:
+        print(f"sweep: point {failure['point_id']} failed: {failure['error']}", file=sys.stderr)
+    if outcome.interrupted:
+        print(f"sweep: interrupted: kept {len(outcome.rows)} finished points of "
+              f"{outcome.total} in {out / 'points'}; rerun to finish", file=sys.stderr)
+        return 130
+    return 1 if outcome.failed else 0
