@@ -349,3 +349,21 @@ def test_bus_load_with_exact_frame_lengths() -> None:
     mean, peak = bus_load(frames, bitrate, window_s=0.1)
     assert mean == pytest.approx(100 * 126 / (bitrate * (0.099 + 126 / bitrate)))
     assert peak == pytest.approx(100 * 126 / (bitrate * 0.1))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    ident=st.integers(min_value=0, max_value=(1 << 29) - 1),
+    data=st.binary(max_size=8),
+    extended=st.booleans(),
+)
+def test_fast_path_equals_bitwise_definition(ident: int, data: bytes, extended: bool) -> None:
+    """The table CRC and run-wise stuffing equal the bit-by-bit definitions."""
+    from canconsensus import wire
+
+    if not extended:
+        ident &= 0x7FF
+    bits = wire._stuffable_bits(ident, data, extended, False, None)
+    stuffed = wire._count_stuff_bits(bits)
+    assert wire.stuff_bits(ident, data, extended) == stuffed
+    assert wire.frame_bits(ident, data, extended) == len(bits) + stuffed + wire.TAIL_BITS

@@ -176,7 +176,7 @@ class LogStream(Iterator[can.Message]):
         if d.first_bad_line is None:
             d.first_bad_line = lineno
             why = exc if isinstance(exc, str) else _exc_line(exc)
-            LOG.warning("%s: line %d: skipped garbage line (%s)", self.path, lineno, why)
+            LOG.info("%s: line %d: skipped garbage line (%s)", self.path, lineno, why)
             if not d.reason:
                 d.reason = f"garbage line {lineno}: {why}"
 
@@ -189,7 +189,7 @@ class LogStream(Iterator[can.Message]):
         d.line = line
         d.offset = offset
         d.frames_before = self.frames
-        LOG.warning("%s: damaged log: %s", self.path, d.note())
+        LOG.info("%s: damaged log: %s", self.path, d.note())
 
     def note(self, reason: str) -> None:
         """A damage remark that neither stops reading nor skips a line."""

@@ -440,3 +440,27 @@ def dump_toml(data: Mapping[str, Any]) -> str:
             lines.append(f"\n[{key}]")
             lines.extend(f"{k} = {_toml_value(v)}" for k, v in value.items())
     return "\n".join(lines) + "\n"
+
+
+def with_followers(base: Scenario, n_followers: int) -> Scenario:
+    """``base`` grown (or shrunk) to ``n_followers`` followers on a two-way chain.
+
+    The leader talks to the first and the last follower, neighbours along the
+    chain listen to each other both ways (the paper's graph for N = 3).
+    Initial states repeat the base scenario's pattern. Scaling studies and
+    sweeps over the number of followers use it.
+    """
+    if n_followers < 1:
+        raise ScenarioError(f"{base.source}: graph.followers: must be >= 1, got {n_followers}")
+    n = n_followers
+    edges = [[0, 1]] + ([[0, n]] if n > 1 else [])
+    for i in range(1, n):
+        edges += [[i, i + 1], [i + 1, i]]
+    data = copy.deepcopy(base.data)
+    data["name"] = f"{base.name}-n{n}"
+    data["graph"] = {"followers": n, "edges": edges}
+    pos, vel = list(base.positions), list(base.velocities)
+    data["initial"]["positions"] = [pos[i % len(pos)] for i in range(n)]
+    data["initial"]["velocities"] = [vel[i % len(vel)] for i in range(n)]
+    data["plant"].pop("points", None)
+    return Scenario.from_dict(data, base.source)

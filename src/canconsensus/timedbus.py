@@ -117,8 +117,9 @@ from __future__ import annotations
 
 import heapq
 import threading
+from array import array
 from collections import deque
-from collections.abc import Hashable, Iterator
+from collections.abc import Callable, Hashable, Iterator
 from enum import Enum
 from fractions import Fraction
 from math import lcm
@@ -182,63 +183,74 @@ def _priority(arbitration_id: int, is_extended: bool, is_remote: bool) -> int:
 
 # --------------------------------------------------------------------------
 # Fast exact frame length.  canconsensus.wire is the reference (bit by bit,
-# cached); a payload that varies every period misses any cache, and rebuilding
-# the bit list costs tens of microseconds, more than the whole delivery.  This
-# computes the same number from whole integers and byte tables: a byte-wise
-# CRC-15 (the register starts at 0, so leading zero padding changes nothing)
-# and a stuffing automaton whose state is (last bit, run length 1..4).  The
-# tests check it against wire.frame_bits for random and edge-case frames; any
+# cached); a payload that changes every period misses any cache, and
+# rebuilding the bit list there costs more than the whole delivery.  This
+# computes the same number on whole integers, 16 bits at a time: a CRC-15
+# table (the register starts at 0, so leading zero padding changes nothing;
+# feeding 16 bits ``w`` into register ``r`` is feeding ``(r << 1) ^ w`` into a
+# zero register) and a bit-stuffing automaton whose state is (last bit, run
+# length 1..4), padded in front with alternating bits that never stuff.  The
+# tests check it against wire.frame_bits on random and edge-case frames; any
 # frame outside the plain valid cases is handed to wire (which also raises
 # its ValueError for invalid ones).
 
 
-def _crc15_table() -> tuple[int, ...]:
-    table = []
+def _crc15_tables() -> array[int]:
+    byte_table = []
     for byte in range(256):
         crc = byte << 7
         for _ in range(8):
             crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
-        table.append(crc & 0x7FFF)
-    return tuple(table)
+        byte_table.append(crc & 0x7FFF)
+    # CRC of (hi, 0x00) and, by linearity, of (hi, lo) = that ^ CRC of (lo)
+    high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
+    return array("H", [h ^ low for h in high for low in byte_table])
 
 
-def _stuff_tables() -> tuple[tuple[int, ...], ...]:
-    """tables[k][state * 256 + value]: feed the k-bit ``value`` (MSB first) from ``state``.
+def _stuff_table() -> bytes:
+    """``table[state << 16 | chunk]`` = ``new_state << 4 | stuff_bits`` for a 16-bit chunk.
 
-    A state is ``last_bit * 4 + run - 1``; an entry is ``new_state * 16 + stuff_bits``.
+    A state is ``last_bit * 4 + run_length - 1`` (run length 1..4).
     """
-    tables: list[tuple[int, ...]] = [()]
-    for width in range(1, 9):
-        entries = []
-        for state in range(8):
-            for value in range(256):
-                if value >> width:
-                    entries.append(0)
-                    continue
-                last, run, count = state >> 2, (state & 3) + 1, 0
-                for i in range(width - 1, -1, -1):
-                    bit = (value >> i) & 1
-                    if bit == last:
-                        run += 1
-                        if run == 5:
-                            count += 1
-                            last, run = 1 - bit, 1
-                    else:
-                        last, run = bit, 1
-                entries.append(((last * 4 + run - 1) << 4) | count)
-        tables.append(tuple(entries))
-    return tuple(tables)
+    byte_table = bytearray()
+    for state in range(8):
+        for value in range(256):
+            last, run, count = state >> 2, (state & 3) + 1, 0
+            for i in range(7, -1, -1):
+                bit = (value >> i) & 1
+                if bit == last:
+                    run += 1
+                    if run == 5:  # stuff bit: the complement starts the next run
+                        count += 1
+                        last, run = 1 - bit, 1
+                else:
+                    last, run = bit, 1
+            byte_table.append(((last * 4 + run - 1) << 4) | count)
+    # second byte of a chunk, from the state (and count) the first byte left
+    rows = {
+        entry: bytes(
+            (byte_table[(entry >> 4) * 256 + low] & 0xF0)
+            | ((byte_table[(entry >> 4) * 256 + low] & 15) + (entry & 15))
+            for low in range(256)
+        )
+        for entry in set(byte_table)
+    }
+    return b"".join(rows[entry] for entry in byte_table)
 
 
-_CRC15_TABLE: Final = _crc15_table()
-_STUFF_TABLES: Final = _stuff_tables()
-_STUFF_BYTE: Final = _STUFF_TABLES[8]
+_CRC16: Final = _crc15_tables()
+_STUFF16: Final = _stuff_table()
+_STUFF_START: Final = 4 << 16  # last bit 1, run 1: the alternating pad then SOF (0) gives (0, 1)
+_ALTERNATING: Final = 0x5555  # pad bits, ending in 1
 
 
 def _fast_frame_bits(
     arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes
 ) -> int:
-    """Exact wire length (bit times, interframe space included), as wire.frame_bits."""
+    """Exact wire length (bit times, interframe space included), as wire.frame_bits.
+
+    Returns -1 for anything but a valid classic data or remote frame.
+    """
     n = len(data)
     if (
         type(arbitration_id) is not int
@@ -262,35 +274,32 @@ def _fast_frame_bits(
             | rtr
             | dlc
         )
-        width = 39
+        width = 39 + 8 * n
     else:
         # SOF ID(11) RTR IDE r0 DLC(4): 19 bits
         seq = (arbitration_id << 7) | rtr | dlc
-        width = 19
+        width = 19 + 8 * n
     if n:
         seq = (seq << (8 * n)) | int.from_bytes(data, "big")
-        width += 8 * n
-    nbytes = (width + 7) // 8
+    crc_table = _CRC16
     crc = 0
-    table = _CRC15_TABLE
-    for byte in seq.to_bytes(nbytes, "big"):
-        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ byte) & 0xFF]
-    seq = (seq << 15) | crc
-    # stuffing from the bit after SOF (state: last bit 0, run 1)
-    rest = width + 15 - 1
-    lead = rest & 7
-    state = 0
+    shift = ((width + 15) & ~15) - 16
+    while shift >= 0:
+        crc = crc_table[((crc << 1) ^ (seq >> shift)) & 0xFFFF]
+        shift -= 16
+    total = width + 15  # SOF .. last CRC bit
+    pad = -total & 15
+    seq = ((_ALTERNATING & ((1 << pad) - 1)) << total) | (seq << 15) | crc
+    stuff_table = _STUFF16
+    state = _STUFF_START
     stuffed = 0
-    if lead:
-        entry = _STUFF_TABLES[lead][(seq >> (rest - lead)) & ((1 << lead) - 1)]
-        state, stuffed = entry >> 4, entry & 15
-        rest -= lead
-    stuff = _STUFF_BYTE
-    for byte in (seq & ((1 << rest) - 1)).to_bytes(rest >> 3, "big"):
-        entry = stuff[(state << 8) | byte]
-        state = entry >> 4
+    shift = total + pad - 16
+    while shift >= 0:
+        entry = stuff_table[state | ((seq >> shift) & 0xFFFF)]
+        state = (entry >> 4) << 16
         stuffed += entry & 15
-    return width + 15 + stuffed + TAIL_BITS
+        shift -= 16
+    return total + stuffed + TAIL_BITS
 
 
 def _check_bitrate(bitrate: object) -> int:
@@ -301,20 +310,10 @@ def _check_bitrate(bitrate: object) -> int:
     return int(bitrate)
 
 
-class _Frame:
-    """A queued frame: its private copy, sender, wire length and arbitration key."""
-
-    __slots__ = ("bits", "bus", "msg", "priority", "queued", "seq")
-
-    def __init__(  # noqa: PLR0917 (hot path: positional on purpose)
-        self, bus: TimedBus, msg: Message, bits: int, priority: int, queued: int, seq: int
-    ) -> None:
-        self.bus = bus
-        self.msg = msg
-        self.bits = bits
-        self.priority = priority
-        self.queued = queued
-        self.seq = seq
+# A queued frame is the tuple (priority, queue time, seq, bits, sender, message);
+# as a tuple it orders itself for arbitration (seq is unique, so the comparison
+# never reaches the bus or the message).
+_Entry = tuple[int, int, int, int, "TimedBus", Message]
 
 
 class Segment:
@@ -335,11 +334,13 @@ class Segment:
         self._now = 0
         self._idle = 0  # end of the last transmission
         self._seq = 0
-        # Frames not yet admitted to an arbitration round: heap of (ready, seq, frame).
-        self._arrivals: list[tuple[int, int, _Frame]] = []
-        # Frames admitted to the current round: heap of (priority, queued, seq, frame).
-        self._arb: list[tuple[int, int, int, _Frame]] = []
-        self._arb_floor = 0  # start time of the round the frames in _arb were admitted to
+        # Frames admitted to the next arbitration round (a heap of entries) and
+        # the earliest time that round can start.
+        self._arb: list[_Entry] = []
+        self._arb_floor = 0
+        # Frames that cannot join that round (queued while a frame is on the
+        # wire, or held by bus-off): a heap of (ready time, seq, entry).
+        self._arrivals: list[tuple[int, int, _Entry]] = []
         self._buses: list[TimedBus] = []
         self._off: set[TimedBus] = set()  # buses currently bus-off
         self._rec_nonzero: set[TimedBus] = set()
@@ -376,7 +377,14 @@ class Segment:
         return self._idle / self.ticks_per_second
 
     def to_ticks(self, t: float) -> int:
-        """Seconds to ticks, rounded to the nearest tick (exact float conversion)."""
+        """Seconds to ticks, rounded to the nearest tick (as from the exact value of ``t``)."""
+        scaled = t * self.ticks_per_second
+        ticks = round(scaled)
+        # The float product is within one unit in the last place of the exact
+        # one; away from a half tick it rounds the same way, so only close
+        # calls (and huge values) need exact arithmetic.
+        if -(2**50) < scaled < 2**50 and abs(scaled - ticks) < 0.25:
+            return int(ticks)
         return round(Fraction(t) * self.ticks_per_second)
 
     def from_ticks(self, ticks: int) -> float:
@@ -393,8 +401,8 @@ class Segment:
         """Number of frames queued and not yet delivered (the one on the wire included)."""
         return len(self._arb) + len(self._arrivals)
 
-    def _select(self) -> tuple[_Frame, int] | None:
-        """The next frame to complete and its start time, without removing it.
+    def _select(self) -> tuple[_Entry, int] | None:
+        """The next frame to complete and its start time, without removing it from ``_arb``.
 
         Admits every frame queued by the start of the next arbitration round to
         that round; holds back frames of bus-off buses until their recovery.
@@ -411,75 +419,78 @@ class Segment:
                 start = ready if ready > idle else idle
             else:
                 return None
-            while arrivals and arrivals[0][0] <= start:
-                entry = _heappop(arrivals)
-                frame = entry[2]
-                off_until = frame.bus._off_until
-                if off_until > start:  # bus-off: wait for recovery
-                    _heappush(arrivals, (off_until, entry[1], frame))
+            if arrivals and arrivals[0][0] <= start:
+                while arrivals and arrivals[0][0] <= start:
+                    _, seq, entry = _heappop(arrivals)
+                    off_until = entry[4]._off_until
+                    if off_until > start:  # bus-off: wait for recovery
+                        _heappush(arrivals, (off_until, seq, entry))
+                    else:
+                        _heappush(arb, entry)
+                if not arb:
                     continue
-                _heappush(arb, (frame.priority, frame.queued, frame.seq, frame))
-            if not arb:
-                continue
             self._arb_floor = start
-            frame = arb[0][3]
-            off_until = frame.bus._off_until
+            entry = arb[0]
+            off_until = entry[4]._off_until
             if off_until > start:  # went bus-off after admission
                 _heappop(arb)
-                _heappush(arrivals, (off_until, frame.seq, frame))
+                _heappush(arrivals, (off_until, entry[2], entry))
                 continue
-            return frame, start
+            return entry, start
 
-    def _deliver(self, frame: _Frame, start: int) -> None:
-        tpb = self.ticks_per_bit
-        bits = frame.bits
-        end = start + bits * tpb
+    def _deliver(self, entry: _Entry, start: int) -> None:
+        _, queued, _, bits, bus, msg = entry
+        end = start + bits * self.ticks_per_bit
         self._idle = end
-        self._now = max(self._now, end)
+        if end > self._now:  # noqa: PLR1730 (hot path)
+            self._now = end
         if self._off:
             self._recover_due(end)
-        bus = frame.bus
-        msg = frame.msg
         msg.timestamp = end / self.ticks_per_second
-        msg.channel = self.channel
         for append in bus._peer_appends:
             append(msg)
-        if bus.receive_own_messages and bus._open:
-            echo = _copy_message(msg, msg.data)
+        if bus.receive_own_messages:
+            echo = _copy_message(msg, msg.data, self.channel)
             echo.timestamp = msg.timestamp
-            echo.channel = self.channel
             echo.is_rx = False
             bus._inbox.append(echo)
-        # fault confinement: successful transmission and receptions
+        # fault confinement: a successful transmission and receptions
         if bus._tec:
             bus._tec -= 1
         if self._rec_nonzero:
             self._successful_receptions(bus)
         # statistics
-        delay = start - frame.queued
-        per_id = self._per_id
+        delay = start - queued
         aid = msg.arbitration_id
-        row = per_id.get(aid)
+        row = self._per_id.get(aid)
         if row is None:
-            row = per_id[aid] = [0, 0, 0, 0]
+            row = self._per_id[aid] = [0, 0, 0, 0]
         row[0] += 1
         row[1] += bits
         row[2] += delay
-        row[3] = max(row[3], delay)
+        if delay > row[3]:  # noqa: PLR1730 (hot path)
+            row[3] = delay
         self._n_frames += 1
         self._n_bits += bits
         self._delay_total += delay
-        self._delay_max = max(self._delay_max, delay)
+        if delay > self._delay_max:  # noqa: PLR1730 (hot path)
+            self._delay_max = delay
 
     def advance(self) -> bool:
         """Complete the next transmission: move :attr:`now` to its end and deliver it.
 
         Returns ``False`` (and leaves time alone) if nothing is pending.
         """
+        arb = self._arb
+        if arb and not self._arrivals and not self._off:  # fast path: one round, no bus-off
+            idle = self._idle
+            floor = self._arb_floor
+            self._deliver(_heappop(arb), floor if floor > idle else idle)
+            return True
         selected = self._select()
         if selected is None:
             return False
-        _heappop(self._arb)
+        _heappop(arb)
         self._deliver(*selected)
         return True
 
@@ -491,11 +502,11 @@ class Segment:
             selected = self._select()
             if selected is None:
                 break
-            frame, start = selected
-            if start + frame.bits * tpb > limit:
+            entry, start = selected
+            if start + entry[3] * tpb > limit:
                 break
             _heappop(arb)
-            self._deliver(frame, start)
+            self._deliver(entry, start)
             count += 1
         self._now = max(self._now, limit)
         return count
@@ -529,8 +540,8 @@ class Segment:
         selected = self._select()
         if selected is None:
             return None
-        frame, start = selected
-        return start + frame.bits * self.ticks_per_bit
+        entry, start = selected
+        return start + entry[3] * self.ticks_per_bit
 
     def next_delivery_time(self) -> float | None:
         """End time, in seconds, of the next transmission, or ``None`` if nothing is pending.
@@ -561,8 +572,42 @@ class Segment:
         seq = self._seq
         self._seq = seq + 1
         now = self._now
-        frame = _Frame(bus, _copy_message(msg, data), info[0], info[1], now, seq)
-        _heappush(self._arrivals, (now, seq, frame))
+        # one private copy per frame, shared by all receivers (see _copy_message)
+        copy = _new_message(Message)
+        copy.timestamp = msg.timestamp
+        copy.arbitration_id = msg.arbitration_id
+        copy.is_extended_id = msg.is_extended_id
+        copy.is_remote_frame = msg.is_remote_frame
+        copy.is_error_frame = False
+        copy.channel = self.channel
+        copy.dlc = msg.dlc
+        copy.data = bytearray(data)
+        copy.is_fd = False
+        copy.is_rx = True
+        copy.bitrate_switch = False
+        copy.error_state_indicator = False
+        entry = (info[1], now, seq, info[0], bus, copy)
+        arb = self._arb
+        if arb:
+            floor = self._arb_floor
+            if floor > now:  # a round peeked for later (bus-off hold): the bus is idle now
+                self._reopen_round()
+            elif not self._arrivals and max(floor, self._idle) == now:
+                _heappush(arb, entry)  # joins the round that starts now
+                return
+        elif not self._arrivals:
+            _heappush(arb, entry)  # the bus is idle: a round starts now
+            self._arb_floor = now
+            return
+        _heappush(self._arrivals, (now, seq, entry))
+
+    def _reopen_round(self) -> None:
+        """Send the frames admitted to a round back to the arrivals (the round is undecided)."""
+        arrivals = self._arrivals
+        for entry in self._arb:
+            off_until = entry[4]._off_until
+            _heappush(arrivals, (max(entry[1], off_until), entry[2], entry))
+        self._arb.clear()
 
     # ------------------------------------------------------------ membership
 
@@ -574,9 +619,12 @@ class Segment:
         self._buses.remove(bus)
         self._off.discard(bus)
         self._rec_nonzero.discard(bus)
-        self._arrivals = [e for e in self._arrivals if e[2].bus is not bus]
+        self._drop(lambda entry: entry[4] is bus)
+
+    def _drop(self, condition: Callable[[_Entry], bool]) -> None:
+        self._arrivals = [e for e in self._arrivals if not condition(e[2])]
         heapq.heapify(self._arrivals)
-        self._arb = [e for e in self._arb if e[3].bus is not bus]
+        self._arb = [e for e in self._arb if not condition(e)]
         heapq.heapify(self._arb)
         self._rebuild_peers()
 
@@ -712,7 +760,7 @@ class Segment:
         }
 
 
-def _copy_message(msg: Message, data: bytes | bytearray) -> Message:
+def _copy_message(msg: Message, data: bytes | bytearray, channel: Hashable) -> Message:
     """A cheap copy of a classic CAN message (no constructor checks), marked as received."""
     copy = _new_message(Message)
     copy.timestamp = msg.timestamp
@@ -720,7 +768,7 @@ def _copy_message(msg: Message, data: bytes | bytearray) -> Message:
     copy.is_extended_id = msg.is_extended_id
     copy.is_remote_frame = msg.is_remote_frame
     copy.is_error_frame = False
-    copy.channel = msg.channel
+    copy.channel = channel
     copy.dlc = msg.dlc
     copy.data = bytearray(data)
     copy.is_fd = False
@@ -858,10 +906,7 @@ class TimedBus(BusABC):
         keep = None
         if selected is not None and selected[1] < segment._now:
             keep = selected[0]
-        segment._arrivals = [e for e in segment._arrivals if e[2].bus is not self or e[2] is keep]
-        heapq.heapify(segment._arrivals)
-        segment._arb = [e for e in segment._arb if e[3].bus is not self or e[3] is keep]
-        heapq.heapify(segment._arb)
+        segment._drop(lambda entry: entry[4] is self and entry is not keep)
 
     # ------------------------------------------------------ fault confinement
 

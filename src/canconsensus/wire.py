@@ -43,6 +43,7 @@ object with the attributes of a :class:`can.Message` is accepted by
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Sequence
 from functools import lru_cache
 from typing import Protocol
@@ -188,13 +189,85 @@ def _stuffable_bits(
     return tuple(bits)
 
 
+def _crc15_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
+        table.append(crc & 0x7FFF)
+    return tuple(table)
+
+
+_CRC15_TABLE = _crc15_table()
+_RUNS = re.compile(r"0+|1+")
+
+
+def _crc15_int(value: int, width: int) -> int:
+    """CRC-15 of the ``width`` bits of ``value`` (MSB first), byte-wise from a table.
+
+    Equal to :func:`crc15` on the same bits (the tests check it); the leading
+    ``width % 8`` bits go one at a time, the rest a byte at a time.
+    """
+    crc = 0
+    head = width % 8
+    for i in range(width - 1, width - 1 - head, -1):
+        nxt = ((value >> i) & 1) ^ (crc >> 14)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= CRC15_POLY
+    table = _CRC15_TABLE
+    for shift in range(width - head - 8, -8, -8):
+        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ (value >> shift)) & 0xFF]
+    return crc
+
+
+def _stuff_count_runs(bits: str) -> int:
+    """Stuff bits of a bit string, walking runs instead of bits.
+
+    A run of ``r`` equal bits that continues ``c`` equal bits already on the
+    line (a previous run or a stuff bit) gets ``(c + r) // 5`` stuff bits; when
+    it ends on one, that complementary stuff bit is the first bit of the next
+    run. Equal to :func:`_count_stuff_bits` (the tests check it).
+    """
+    count = 0
+    carry_value = ""
+    carry = 0
+    for match in _RUNS.finditer(bits):
+        run = match.group()
+        total = len(run) + (carry if run[0] == carry_value else 0)
+        count += total // 5
+        if total % 5 == 0:
+            carry_value, carry = ("1" if run[0] == "0" else "0"), 1
+        else:
+            carry_value, carry = run[0], total % 5
+    return count
+
+
+@lru_cache(maxsize=4096)
+def _header_value(arbitration_id: int, is_extended: bool, is_remote: bool) -> tuple[int, int]:
+    value = 0
+    header = _header_bits(arbitration_id, is_extended, is_remote)
+    for bit in header:
+        value = (value << 1) | bit
+    return value, len(header)
+
+
 @lru_cache(maxsize=16384)
 def _lengths(
     arbitration_id: int, data: bytes, is_extended: bool, is_remote: bool, dlc: int | None
 ) -> tuple[int, int]:
-    bits = _stuffable_bits(arbitration_id, data, is_extended, is_remote, dlc)
-    stuffed = _count_stuff_bits(bits)
-    return stuffed, len(bits) + stuffed + TAIL_BITS
+    code = _normalise_dlc(data, is_remote, dlc)
+    value, width = _header_value(arbitration_id, is_extended, is_remote)
+    value = (value << 4) | code
+    width += 4 + 8 * len(data)
+    if data:
+        value = (value << (8 * len(data))) | int.from_bytes(data, "big")
+    crc = _crc15_int(value, width)
+    value = (value << 15) | crc
+    width += 15
+    stuffed = _stuff_count_runs(format(value, f"0{width}b"))
+    return stuffed, width + stuffed + TAIL_BITS
 
 
 def frame_bit_sequence(

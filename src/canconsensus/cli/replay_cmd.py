@@ -1,0 +1,97 @@
+"""``canconsensus replay FILE``: decode and measure a traffic log, optionally play it back."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+import can
+import can.cli
+
+from ..outputs import write_json
+from ..replay import LOG_SUFFIXES, play, replay
+from .common import positive_float
+
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="decode, measure and plot a traffic log, or play it back onto a bus",
+        description="Read a traffic log (" + ", ".join(LOG_SUFFIXES) + "), decode every frame "
+        "through the DBC and report bits on the wire, bus load and the consensus accuracy of "
+        "the SENSOR frames, exactly as the live logger node measures a run. A damaged log "
+        "gives the figures of the frames before the damage and says where it is. With --play "
+        "the frames are sent on a python-can bus (default: virtual) with their original timing.",
+    )
+    p.add_argument("file", type=Path, metavar="FILE", help="the log to replay")
+    p.add_argument("--dbc", type=Path, metavar="DBC",
+                   help="DBC to decode with (default: the log's attached network.dbc, else the "
+                   "scenario's own)")
+    p.add_argument("--scenario", metavar="SCENARIO",
+                   help="built-in scenario or TOML file, for logs without an attached "
+                   "scenario.toml (default: paper)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write summary.json and plots here")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--play", action="store_true",
+                   help="also send the frames on the bus given by the bus arguments")
+    p.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
+                   help="playback speed factor (2 = twice as fast; default 1)")
+    can.cli.add_bus_arguments(p)
+    p.set_defaults(func=run, interface="virtual")
+
+
+def _percent(x: Any) -> str:
+    return f"{100 * x:.1f} %" if isinstance(x, float) and math.isfinite(x) else "n/a"
+
+
+def headline(summary: dict[str, Any]) -> str:
+    """One line: frames, bits/s, bus load, final error, unknown frames, damage."""
+    bps = summary.get("bits_per_second")
+    rate = f"{bps:,.0f} bit/s" if isinstance(bps, float) and math.isfinite(bps) else "n/a bit/s"
+    parts = [
+        f"{summary['source']}: {summary['frames']} frames, {rate} on the wire, "
+        f"bus load {_percent(summary.get('bus_load'))} "
+        f"(peak {_percent(summary.get('peak_bus_load'))})"
+    ]
+    if "final_position_error" in summary:
+        parts.append(
+            f"final error {summary['final_position_error']:.4g} m, "
+            f"{summary['final_velocity_error']:.4g} m/s"
+        )
+    else:
+        parts.append("no SENSOR frames, no accuracy figures")
+    if summary.get("unknown_frames"):
+        parts.append(f"{summary['unknown_frames']} frames unknown to the DBC")
+    if summary.get("damage_note"):
+        parts.append(f"DAMAGED: {summary['damage_note']}")
+    return "; ".join(parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = replay(
+        args.file,
+        dbc=args.dbc,
+        scenario=args.scenario,
+        out_dir=args.out,
+        plots=not args.no_plots,
+    )
+    print(headline(summary))
+    if not args.play:
+        return 0
+    bus = can.cli.create_bus_from_namespace(args)
+    try:
+        played = play(args.file, bus, speed=args.speed)
+    finally:
+        bus.shutdown()
+    t = played["timing_error_s"]
+    print(
+        f"played {played['frames']} frames in {played['wall_s']:.3f} s at speed "
+        f"{played['speed']:g} on {getattr(args, 'interface', '?')}: timing error "
+        f"p50 {1e6 * t['p50']:.0f} us, p99 {1e6 * t['p99']:.0f} us, max {1e6 * t['max']:.0f} us"
+    )
+    if args.out is not None:
+        summary["play"] = played
+        write_json(args.out / "summary.json", summary)
+    return 0

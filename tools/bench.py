@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""canconsensus benchmarks: ratios measured side by side in one run, printed as JSON.
+
+    python tools/bench.py            # everything (several minutes on 2 cores)
+    python tools/bench.py --quick    # fewer repeats, a 100k-frame log instead of 1M
+    python tools/bench.py --only cosim_vs_raw_virtual scaling
+
+Every figure is a ratio of medians over repeats measured in this run (ours
+against a baseline on the same machine at the same time), because these
+machines are shared and absolute timings drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from canconsensus.cosim import BusConfig, run_cosim
+from canconsensus.dbc import message_class
+from canconsensus.reference import run_reference
+from canconsensus.scenario import Scenario, load_scenario, with_followers
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def median_time(fn: Callable[[], Any], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _sender_index(arbitration_id: int, n_agents: int) -> int:
+    """Which of the run's buses sent a frame: 0 plant, 1 + i the controller of agent i."""
+    kind = message_class(arbitration_id)
+    if kind in ("SYNC", "SENSOR"):
+        return 0
+    return 1 + (arbitration_id & 0xFF)
+
+
+def record_schedule(scenario: Scenario) -> list[tuple[int, can.Message]]:
+    channel = "bench-schedule"
+    spy = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    try:
+        run_cosim(scenario, bus=BusConfig(channel=channel))
+        frames = []
+        while (msg := spy.recv(0)) is not None:
+            frames.append(msg)
+    finally:
+        spy.shutdown()
+    n_agents = scenario.graph.n_agents
+    return [
+        (_sender_index(m.arbitration_id, n_agents),
+         can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False,
+                     timestamp=m.timestamp))
+        for m in frames
+    ]
+
+
+def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
+    """The same frames over the same number of virtual buses, no codec, no control."""
+    buses = [can.Bus(interface="virtual", channel="bench-raw", preserve_timestamps=True)
+             for _ in range(n_buses)]
+    try:
+        for src, msg in schedule:
+            buses[src].send(msg)
+            for bus in buses:
+                while bus.recv(0) is not None:
+                    pass
+    finally:
+        for bus in buses:
+            bus.shutdown()
+
+
+def bench_cosim(repeats: int) -> dict[str, Any]:
+    paper = load_scenario("paper")
+    schedule = record_schedule(paper)
+    n_buses = paper.graph.n_agents + 2  # plant, every controller, logger
+    t_cosim = median_time(lambda: run_cosim(paper), repeats)
+    t_raw = median_time(lambda: raw_virtual(schedule, n_buses), repeats)
+    t_ref = median_time(lambda: run_reference(paper), repeats)
+    return {
+        "cosim_vs_raw_virtual": t_cosim / t_raw,
+        "cosim_vs_reference": t_cosim / t_ref,
+        "realtime_factor": paper.duration_s / t_cosim,
+        "frames": len(schedule),
+        "seconds": {"cosim": t_cosim, "raw_virtual": t_raw, "reference": t_ref},
+    }
+
+
+def bench_logging(repeats: int) -> dict[str, Any]:
+    paper = load_scenario("paper")
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = [Path(tmp) / "run.log", Path(tmp) / "run.mcap"]
+        t_logged = median_time(lambda: run_cosim(paper, log_paths=logs), repeats)
+    t_bare = median_time(lambda: run_cosim(paper), repeats)
+    return {"logging_overhead": t_logged / t_bare,
+            "seconds": {"with_log_and_mcap": t_logged, "without_logs": t_bare}}
+
+
+def bench_scaling(repeats: int) -> dict[str, Any]:
+    base = load_scenario("paper").with_overrides(zoom=False, duration_s=2.0)
+    sizes = [3, 10, 30, 60]
+    cost = {}
+    for n in sizes:
+        s = with_followers(base, n)
+        cost[n] = median_time(lambda s=s: run_cosim(s), repeats) / s.duration_s
+    exponent = float(np.polyfit(np.log(sizes), np.log([cost[n] for n in sizes]), 1)[0])
+    return {"scaling": {"seconds_per_simulated_second": {str(n): c for n, c in cost.items()},
+                        "fitted_exponent": exponent}}
+
+
+def bench_sweep(repeats: int) -> dict[str, Any]:
+    from canconsensus.sweep import SweepPoint, run_points  # type: ignore[attr-defined]
+
+    base = load_scenario("paper").with_overrides(duration_s=3.0)
+    points = [SweepPoint(quantizer=q, state_bits=b)  # type: ignore[call-arg]
+              for q in ("adaptive", "float32") for b in (6, 8, 10, 12, 14, 16, 18, 20)][:16]
+
+    def sweep(jobs: int) -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            run_points(base, points, Path(tmp), jobs=jobs)
+
+    t1 = median_time(lambda: sweep(1), repeats)
+    t2 = median_time(lambda: sweep(2), repeats)
+    return {"sweep_parallel_efficiency": t1 / (2 * t2), "seconds": {"jobs1": t1, "jobs2": t2}}
+
+
+def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
+    from canconsensus.replay import replay
+
+    paper = load_scenario("paper")
+    with tempfile.TemporaryDirectory() as tmp:
+        one = Path(tmp) / "one.log"
+        run_cosim(paper, log_paths=[one])
+        lines = one.read_text().splitlines()
+        big = Path(tmp) / "big.log"
+        with big.open("w") as fh:
+            written = 0
+            while written < frames:
+                chunk = lines[: frames - written]
+                fh.write("\n".join(chunk) + "\n")
+                written += len(chunk)
+        dbc = ROOT / "dbc" / "gwcf.dbc"
+
+        def ours() -> None:
+            replay(big, scenario="paper", plots=False)
+
+        def theirs() -> None:
+            with big.open("rb") as stdin:
+                subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc)],
+                               stdin=stdin, stdout=subprocess.DEVNULL, check=True)
+
+        t_ours = median_time(ours, repeats)
+        t_theirs = median_time(theirs, repeats)
+    return {"replay_vs_cantools_decode": t_theirs / t_ours, "replay_frames": frames,
+            "seconds": {"replay": t_ours, "cantools_decode": t_theirs}}
+
+
+def bench_timed(repeats: int) -> dict[str, Any]:
+    paper = load_scenario("paper")
+    t_virtual = median_time(lambda: run_cosim(paper), repeats)
+    t_timed = median_time(
+        lambda: run_cosim(paper, bus=BusConfig("timed", bitrate=paper.bitrate)), repeats
+    )
+    return {"timed_vs_virtual": t_timed / t_virtual,
+            "timed_realtime_factor": paper.duration_s / t_timed,
+            "seconds": {"timed": t_timed, "virtual": t_virtual}}
+
+
+SECTIONS = {
+    "cosim_vs_raw_virtual": bench_cosim,
+    "logging_overhead": bench_logging,
+    "scaling": bench_scaling,
+    "sweep_parallel_efficiency": bench_sweep,
+    "replay_vs_cantools_decode": bench_replay,
+    "timed_vs_virtual": bench_timed,
+}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller log")
+    parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="run these only")
+    args = parser.parse_args()
+    repeats = 1 if args.quick else 3
+    out: dict[str, Any] = {}
+    for name in args.only or SECTIONS:
+        fn = SECTIONS[name]
+        print(f"bench: {name} ...", file=sys.stderr, flush=True)
+        if fn is bench_replay:
+            result = fn(100_000 if args.quick else 1_000_000, 1)
+        else:
+            result = fn(repeats)
+        seconds = result.pop("seconds", None)
+        out.update(result)
+        if seconds is not None:
+            out.setdefault("seconds", {})[name] = seconds
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
