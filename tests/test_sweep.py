@@ -33,7 +33,6 @@ from canconsensus.sweep import (
     default_grid,
     headline,
     load_study,
-    paper_graph,
     point_id,
     point_scenario,
     run_sweep,
@@ -126,7 +125,8 @@ def test_headline_ratio_on_synthetic_rows() -> None:
     assert head["ratio"] == pytest.approx(110 / 150)
     assert head["backbone_ratio"] == pytest.approx(55 / 75)
     by_h = {e["control_period_s"]: e for e in head["by_period"]}
-    assert by_h[0.02]["ratio"] is None and by_h[0.02]["adaptive"]["bits_per_second"] == 60
+    assert by_h[0.02]["ratio"] is None
+    assert by_h[0.02]["adaptive"]["bits_per_second"] == 60
     assert by_h[0.02]["float32_best_error"] == 1.5e-3
     assert by_h[0.05]["adaptive"] is None
     assert "ratio 0.733" in head["message"]
@@ -136,10 +136,13 @@ def test_headline_picks_the_cheapest_period_and_reports_misses() -> None:
     rows = [row("adaptive", 0.01, 100.0, 1e-4), row(FLOAT32, 0.01, 200.0, 1e-4, None),
             row("adaptive", 0.02, 50.0, 1e-4), row(FLOAT32, 0.02, 80.0, 1e-4, None)]
     head = headline(rows, 1e-3)
-    assert head["control_period_s"] == 0.02 and head["ratio"] == pytest.approx(50 / 80)
+    assert head["control_period_s"] == 0.02
+    assert head["ratio"] == pytest.approx(50 / 80)
     missed = headline(rows, 1e-5)
-    assert missed["reached"] is False and missed["ratio"] is None
-    assert "no control period" in missed["message"] and "best adaptive 0.0001" in missed["message"]
+    assert missed["reached"] is False
+    assert missed["ratio"] is None
+    assert "no control period" in missed["message"]
+    assert "best adaptive 0.0001" in missed["message"]
     # Rows without figures (a failed or NaN point) are ignored.
     assert headline([row("adaptive", 0.01, math.nan, 1e-4)], 1e-3)["reached"] is False
 
@@ -166,15 +169,19 @@ def test_point_scenarios_and_stable_ids(paper) -> None:
     # step = 0.001 * 2**(12 - bits): the codeword range stays the scenario's.
     assert s8.differential.position_step == pytest.approx(0.016)
     assert s8.differential.velocity_step == pytest.approx(0.016)
-    assert s8.control_period_s == 0.02 and s8.state_coding == "differential"
+    assert s8.control_period_s == 0.02
+    assert s8.state_coding == "differential"
     f = point_scenario(paper, SweepPoint(FLOAT32, None, 0.01))
-    assert f.state_coding == FLOAT32 and f.quantizer_kind == paper.quantizer_kind
+    assert f.state_coding == FLOAT32
+    assert f.quantizer_kind == paper.quantizer_kind
     du = point_scenario(paper, SweepPoint("dynamic-uniform", 12, 0.01, omega=0.42))
-    assert du.quantizer_kind == "dynamic-uniform" and du.quantizer_params["omega"] == 0.42
+    assert du.quantizer_kind == "dynamic-uniform"
+    assert du.quantizer_params["omega"] == 0.42
     # Same scenario, same id (whatever the path to it); the id names the point.
     same = point_scenario(paper, SweepPoint("adaptive", 12, 0.01, followers=3))
     assert point_id(same) == point_id(paper.with_overrides())
-    assert point_id(s8) == point_id(point_scenario(load_scenario("paper"), SweepPoint("adaptive", 8, 0.02)))
+    again = point_scenario(load_scenario("paper"), SweepPoint("adaptive", 8, 0.02))
+    assert point_id(s8) == point_id(again)
     assert point_id(s8).startswith("adaptive-8b-h0.02-")
     assert point_id(s8) != point_id(point_scenario(paper, SweepPoint("adaptive", 8, 0.02, seed=1)))
     # float32 ignores the bits axis: one point per period.
@@ -182,11 +189,25 @@ def test_point_scenarios_and_stable_ids(paper) -> None:
     assert [p.quantizer for p in grid.points()] == [FLOAT32, "adaptive", "adaptive"]
 
 
+def test_event_triggered_axis(paper) -> None:
+    grid = build_grid(paper, {"quantizers": ("adaptive", FLOAT32), "state_bits": (8,),
+                              "periods": (0.02,), "event_triggered": (False, True)})
+    points = grid.points()
+    assert [(p.quantizer, p.event_triggered) for p in points] == [
+        ("adaptive", False), ("adaptive", True), (FLOAT32, None)]
+    et = point_scenario(paper, points[1])
+    assert et.event_triggered is True
+    assert point_id(et).startswith("adaptive-8b-et-h0.02-")
+    # float32 cannot skip frames: its points stay periodic even on an event-triggered base.
+    base_et = paper.with_overrides(event_triggered=True)
+    assert point_scenario(base_et, points[2]).event_triggered is False
+
+
 def test_followers_axis_generalises_the_paper_graph(paper) -> None:
-    assert [tuple(e) for e in paper_graph(3)] == [tuple(e) for e in paper.data["graph"]["edges"]]
     wide = paper.with_overrides(extra={"quantizer": {"M": 25600.0}})
     s = point_scenario(wide, SweepPoint("adaptive", 8, 0.01, followers=5))
-    assert s.n_followers == 5 and len(s.data["graph"]["edges"]) == 2 + 2 * 4
+    assert s.n_followers == 5
+    assert len(s.data["graph"]["edges"]) == 2 + 2 * 4
     assert s.positions == (-1.0, 2.0, 1.0, -1.0, 2.0)
     assert point_scenario(paper, SweepPoint("adaptive", 8, 0.01, followers=1)).n_followers == 1
     # The zoom design of a longer chain needs a wider range M: a clear error.
@@ -226,9 +247,11 @@ def test_study_file(paper, tmp_path: Path) -> None:
     """), encoding="utf-8")
     loaded = load_study(study)
     assert loaded["quantizers"] == ("adaptive", FLOAT32)
-    assert loaded["periods"] == (0.02,) and loaded["duration_s"] == 1.0
+    assert loaded["periods"] == (0.02,)
+    assert loaded["duration_s"] == 1.0
     grid = build_grid(paper, loaded)
-    assert len(grid.points()) == 3 and grid.duration_s == 1.0
+    assert len(grid.points()) == 3
+    assert grid.duration_s == 1.0
     bad = tmp_path / "bad.toml"
     bad.write_text("[sweep]\nbitz = [1]\n", encoding="utf-8")
     with pytest.raises(ScenarioError, match=r"bad.toml: sweep.bitz: unknown key"):
@@ -257,14 +280,16 @@ def test_results_files_and_resume(paper, tmp_path: Path) -> None:
                    "state_bits_per_second", "sync_bits_per_second", "point_id"):
         assert column in table[0], column
     results = json.loads((out / "results.json").read_text("utf-8"))
-    assert len(results["rows"]) == 3 and results["headline"]["target_error"] == 0.5
+    assert len(results["rows"]) == 3
+    assert results["headline"]["target_error"] == 0.5
     for r in results["rows"]:
         assert r["bits_per_second"] == pytest.approx(
             r["backbone_bits_per_second"] + r["plant_io_bits_per_second"])
         assert r["backbone_bits_per_second"] == pytest.approx(
             r["sync_bits_per_second"] + r["state_bits_per_second"])
     f32 = results["rows"][2]
-    assert f32["state_bits"] is None and f32["state_coding"] == FLOAT32
+    assert f32["state_bits"] is None
+    assert f32["state_coding"] == FLOAT32
     # float32 states cost more on the wire than 6-bit differential codewords.
     assert f32["state_bits_per_second"] > results["rows"][0]["state_bits_per_second"]
     assert (out / "pareto.txt").read_text("utf-8").startswith("Pareto front")
@@ -289,11 +314,13 @@ def test_results_files_and_resume(paper, tmp_path: Path) -> None:
 def test_parallel_jobs_match_serial(paper, tmp_path: Path) -> None:
     serial = run_sweep(paper, small_grid(paper), tmp_path / "one", jobs=1, plots=False)
     parallel = run_sweep(paper, small_grid(paper), tmp_path / "two", jobs=2, plots=False)
-    assert parallel.ran == 3 and not parallel.failed
+    assert parallel.ran == 3
+    assert not parallel.failed
     assert strip_wall(parallel.rows) == strip_wall(serial.rows)
     one = json.loads((tmp_path / "one" / "results.json").read_text("utf-8"))
     two = json.loads((tmp_path / "two" / "results.json").read_text("utf-8"))
-    assert one["headline"] == two["headline"] and one["pareto_front"] == two["pareto_front"]
+    assert one["headline"] == two["headline"]
+    assert one["pareto_front"] == two["pareto_front"]
 
 
 def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, capsys) -> None:
@@ -314,7 +341,8 @@ def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, cap
     assert code == 130
     assert "interrupted: kept 1 finished points of 3" in capsys.readouterr().err
     results = json.loads((out / "results.json").read_text("utf-8"))
-    assert results["interrupted"] is True and len(results["rows"]) == 1
+    assert results["interrupted"] is True
+    assert len(results["rows"]) == 1
     assert len(list((out / "points").glob("*.json"))) == 1
     monkeypatch.setattr(sweep, "run_point", real)
     finish = run_sweep(paper, small_grid(paper), out, jobs=1, plots=False)
@@ -333,7 +361,7 @@ def test_ctrl_c_on_a_process_pool(tmp_path: Path) -> None:
             sweep_cmd.add_subparser(sub)
             args = p.parse_args(["sweep", "paper", "--out", {str(out)!r}, "--jobs", "2",
                                  "--quantizers", "adaptive", "--state-bits", "4,6,8,10,12",
-                                 "--period", "0.01,0.02", "--duration", "2", "--no-plots"])
+                                 "--period", "0.01,0.02", "--duration", "4", "--no-plots"])
             sys.exit(args.func(args))
     """)
     script = tmp_path / "run.py"
@@ -360,7 +388,8 @@ def test_cli_end_to_end(tmp_path: Path, capsys) -> None:
                 "--target-error", "10"])
     assert code == 0
     printed = capsys.readouterr()
-    assert "Pareto front" in printed.out and "headline: final position error <= 10 m" in printed.out
+    assert "Pareto front" in printed.out
+    assert "headline: final position error <= 10 m" in printed.out
     assert "2/2 points" in printed.err
     results = json.loads((out / "results.json").read_text("utf-8"))
     assert results["headline"]["reached"] is True
@@ -384,7 +413,7 @@ def test_missing_dask_gives_one_clear_line(paper, tmp_path: Path, monkeypatch) -
 @pytest.mark.skipif(not HAVE_DASK, reason="dask.distributed not installed "
                     "(pip install 'canconsensus[dask]')")
 def test_dask_local_cluster_matches_serial(paper, tmp_path: Path) -> None:
-    from distributed import LocalCluster
+    from distributed import LocalCluster  # noqa: PLC0415 - optional
 
     serial = run_sweep(paper, small_grid(paper), tmp_path / "serial", jobs=1, plots=False)
     with LocalCluster(host="127.0.0.1", n_workers=2, threads_per_worker=1,
@@ -393,7 +422,8 @@ def test_dask_local_cluster_matches_serial(paper, tmp_path: Path) -> None:
         assert address.startswith("tcp://127.0.0.1:")
         remote = run_sweep(paper, small_grid(paper), tmp_path / "dask", scheduler=address,
                            plots=False)
-    assert remote.ran == 3 and not remote.failed
+    assert remote.ran == 3
+    assert not remote.failed
     assert strip_wall(remote.rows) == strip_wall(serial.rows)
     assert len(list((tmp_path / "dask" / "points").glob("*.json"))) == 3
 
@@ -410,3 +440,18 @@ def test_unreachable_scheduler_is_one_line(paper, tmp_path: Path, monkeypatch) -
 
 def test_default_jobs() -> None:
     assert 1 <= sweep.default_jobs() <= min(2, os.cpu_count() or 1)
+
+
+def test_headline_falls_back_to_the_tightest_common_error() -> None:
+    rows = [row("adaptive", 0.01, 100.0, 1.2e-3, 8), row("adaptive", 0.01, 120.0, 1.1e-3, 12),
+            row(FLOAT32, 0.01, 150.0, 1.3e-3, None),
+            row("adaptive", 0.02, 50.0, 0.9e-3, 10), row(FLOAT32, 0.02, 70.0, 1.05e-3, None)]
+    head = headline(rows, 1e-3)
+    assert head["reached"] is False
+    tight = head["tightest_common"]
+    # h = 0.01: both reach 1.3e-3; h = 0.02: both reach 1.05e-3 (the tightest).
+    assert tight["target_error"] == 1.05e-3
+    assert tight["control_period_s"] == 0.02
+    assert tight["ratio"] == pytest.approx(50 / 70)
+    assert "tightest error both reach" in head["message"]
+    assert headline(rows, 2e-3)["tightest_common"] is None

@@ -24,6 +24,10 @@ from .plant import HangingPoint, zoh_step
 from .quantizers import Quantizer
 from .scenario import Scenario
 from .statecodec import (
+    REFRESH_POSITION_BITS,
+    REFRESH_POSITION_RESOLUTION,
+    REFRESH_VELOCITY_BITS,
+    REFRESH_VELOCITY_RESOLUTION,
     DifferentialCodec,
     Float32Codec,
     sensor_raw,
@@ -36,10 +40,27 @@ __all__ = [
     "AgentController",
     "PlantSimulator",
     "StateCodec",
+    "StateWord",
     "make_state_codec",
+    "refresh_value",
 ]
 
 StateCodec = DifferentialCodec | Float32Codec
+
+
+@dataclass(frozen=True)
+class StateWord:
+    """What an agent sends of its state in one step.
+
+    ``kind`` is ``"STATE"`` (innovation codewords, or float32 values),
+    ``"REFRESH"`` (absolute raw integers) or None (suppressed by event
+    triggering: a zero innovation).
+    """
+
+    kind: str | None
+    c1: float
+    c2: float
+    saturated: bool
 
 
 def make_state_codec(scenario: Scenario) -> StateCodec:
@@ -119,6 +140,10 @@ class AgentController:
     state_saturations: int = field(default=0, init=False)
     input_saturations: int = field(default=0, init=False)
     states_suppressed: int = field(default=0, init=False)
+    safe_steps: int = field(default=0, init=False)
+    missed: dict[int, int] = field(init=False)
+    desync_since: dict[int, int | None] = field(init=False)
+    desync_steps: list[int] = field(init=False)
 
     def __post_init__(self) -> None:
         self.own = make_state_codec(self.scenario)
@@ -126,6 +151,10 @@ class AgentController:
             j: (a_ij, make_state_codec(self.scenario))
             for j, a_ij in self.scenario.graph.in_neighbours(self.agent)
         }
+        self.missed = dict.fromkeys(self.neighbours, 0)
+        self.desync_since = dict.fromkeys(self.neighbours, None)
+        self.desync_steps = []
+        self._safe = False
         if self.agent > 0 and self.quantizer is None:
             self.quantizer = self.scenario.make_quantizer()
 
@@ -133,49 +162,103 @@ class AgentController:
     def is_leader(self) -> bool:
         return self.agent == 0
 
-    def encode_state(
-        self, x1: float, x2: float, k: float, step: int = 0
-    ) -> tuple[float, float, bool, bool]:
-        """Codewords of this agent's measured state; updates the sender's estimate.
+    def encode_state(self, x1: float, x2: float, k: float, step: int = 0) -> StateWord:
+        """What this agent sends of its measured state at ``step``; updates its own estimate.
 
-        Returns ``(c1, c2, saturated, send)``. With event-triggered
-        transmission a frame whose innovation codewords are both zero is not
-        sent (its receivers add a zero innovation, exactly as the sender
-        does), except every ``heartbeat_steps`` steps, so that silence stays
-        distinguishable from loss.
+        * every ``refresh_steps`` steps (step 0 included) a REFRESH with the
+          absolute state, to which sender and receivers reset their estimates
+          (so a lost STATE frame costs at most one refresh period);
+        * otherwise a STATE with the innovation codewords; with event-triggered
+          transmission a STATE whose codewords are both zero is suppressed
+          (kind None: receivers add a zero innovation, exactly as the sender
+          does), except every ``heartbeat_steps`` steps, so that silence stays
+          distinguishable from loss.
         """
+        s = self.scenario
+        if s.refresh_steps and step % s.refresh_steps == 0:
+            rp, _ = sensor_raw(x1, REFRESH_POSITION_RESOLUTION, REFRESH_POSITION_BITS)
+            rv, _ = sensor_raw(x2, REFRESH_VELOCITY_RESOLUTION, REFRESH_VELOCITY_BITS)
+            self.own.reset(*refresh_value(rp, rv))  # type: ignore[union-attr]
+            return StateWord("REFRESH", rp, rv, False)
         c1, c2, saturated = self.own.encode(x1, x2, k)
         self.own.apply(c1, c2, k)  # type: ignore[arg-type]
         if saturated:
             self.state_saturations += 1
-        send = (
-            not self.scenario.event_triggered
-            or c1 != 0
-            or c2 != 0
-            or saturated
-            or step % self.scenario.heartbeat_steps == 0
-        )
-        if not send:
+        if (
+            s.event_triggered
+            and c1 == 0
+            and c2 == 0
+            and not saturated
+            and step % s.heartbeat_steps != 0
+        ):
             self.states_suppressed += 1
-        return c1, c2, saturated, send
+            return StateWord(None, c1, c2, False)
+        return StateWord("STATE", c1, c2, saturated)
 
-    def receive_silence(self, j: int) -> None:
-        """Neighbour j sent no STATE this step: under event triggering, a zero innovation."""
-        self.neighbours[j][1].apply(0, 0, 1.0)  # type: ignore[arg-type]
+    def receive(self, j: int, word: StateWord | None, k: float, step: int) -> None:
+        """Neighbour j's word of this step (None: nothing arrived by the deadline)."""
+        codec = self.neighbours[j][1]
+        if word is None:
+            # Nothing by the deadline: the estimate runs on by its prediction (a zero
+            # innovation; a float32 estimate just holds). Under event triggering that
+            # is what silence means; otherwise the frame was lost, and unless its
+            # innovation was zero the two estimates now differ until a REFRESH.
+            if isinstance(codec, DifferentialCodec):
+                codec.apply(0, 0, 1.0)
+            if self.scenario.event_triggered:
+                return
+            self.missed[j] += 1
+            if self.scenario.refresh_steps and self.desync_since[j] is None:
+                self.desync_since[j] = step
+            return
+        self.missed[j] = 0
+        if word.kind == "REFRESH":
+            codec.reset(*refresh_value(int(word.c1), int(word.c2)))  # type: ignore[union-attr]
+            since = self.desync_since[j]
+            if since is not None:
+                self.desync_steps.append(step - since)
+                self.desync_since[j] = None
+        elif word.kind is None:
+            codec.apply(0, 0, 1.0)  # type: ignore[arg-type]
+        else:
+            codec.apply(word.c1, word.c2, k)  # type: ignore[arg-type]
 
-    def receive_state(self, j: int, c1: float, c2: float, k: float) -> None:
-        """Decode neighbour j's STATE codewords into the local estimate of j."""
-        self.neighbours[j][1].apply(c1, c2, k)  # type: ignore[arg-type]
+    @property
+    def safe_mode(self) -> bool:
+        """Timed out on a neighbour, or back from a time-out without a fresh REFRESH."""
+        timeout = self.scenario.timeout_steps
+        if any(m >= timeout for m in self.missed.values()):
+            self._safe = True
+        elif self._safe and not any(d is not None for d in self.desync_since.values()):
+            self._safe = False
+        return self._safe
 
     def compute_input(self, x1: float, x2: float, k: float) -> tuple[float, int, float, bool]:
-        """Eq. 13 on own measurement and neighbour estimates; (u, index, q(u), saturated)."""
+        """Eq. 13 on own measurement and neighbour estimates; (u, index, q(u), saturated).
+
+        In safe mode (a neighbour timed out) the follower ignores its neighbours
+        and commands ``u = -(x2 - v0)``: it holds the leader's nominal speed v0
+        until every neighbour is back (and refreshed, when refreshes are on).
+        """
         assert self.quantizer is not None
-        u = consensus_input(
-            x1, x2, ((a_ij, codec.x1, codec.x2) for a_ij, codec in self.neighbours.values())
-        )
+        if self.safe_mode:
+            self.safe_steps += 1
+            u = -(x2 - self.scenario.leader_velocity)
+        else:
+            u = consensus_input(
+                x1, x2, ((a_ij, codec.x1, codec.x2) for a_ij, codec in self.neighbours.values())
+            )
         if not math.isfinite(u):
             u = math.copysign(self.quantizer.range(k) * 2, u) if not math.isnan(u) else 0.0
         index, saturated = self.quantizer.encode_flagged(u, k)
         if saturated:
             self.input_saturations += 1
         return u, index, self.quantizer.decode(index, k), saturated
+
+
+def refresh_value(raw_position: int, raw_velocity: int) -> tuple[float, float]:
+    """A REFRESH frame's raw integers as the estimate both sides reset to."""
+    return (
+        sensor_value(raw_position, REFRESH_POSITION_RESOLUTION),
+        sensor_value(raw_velocity, REFRESH_VELOCITY_RESOLUTION),
+    )

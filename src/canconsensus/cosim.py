@@ -252,7 +252,47 @@ def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode:
         "frames_missing": sum(int(r["frames_missing"]) for r in results.values()),
         "frames_late": sum(int(r["frames_late"]) for r in results.values()),
     }
+    counters.update(fault_counters(scenario, results))
     return RunResult(scenario, mode, traj, counters)
+
+
+def fault_counters(
+    scenario: Scenario, results: Mapping[str, Mapping[str, Any]]
+) -> dict[str, Any]:
+    """Injected faults and what the receivers made of them, over every node."""
+    events = [e for r in results.values() for e in r.get("fault_events", [])]
+    corrupted = {(e["id"], round(e["t"], 9)) for e in events if e["kind"] == "corrupted"}
+    rejected = {(int(i), float(t)) for r in results.values() for i, t in r.get("crc_rejected", [])}
+    detected = len(corrupted & rejected)
+    status: dict[str, int] = {}
+    for r in results.values():
+        for name, count in r.get("e2e_status", {}).items():
+            status[name] = status.get(name, 0) + int(count)
+    desync = [int(d) * scenario.control_period_s
+              for r in results.values() for d in r.get("desync_steps", [])]
+    first_miss = [r["first_miss_t"] for r in results.values() if r.get("first_miss_t") is not None]
+    out: dict[str, Any] = {
+        "frames_dropped": sum(e["kind"] == "lost" for e in events),
+        "frames_silenced": sum(e["kind"] == "silenced" for e in events),
+        "frames_corrupted": len(corrupted),
+        "corruptions_detected": detected,
+        "corruptions_undetected": len(corrupted) - detected,
+        "e2e_status": status,
+        "safe_mode_steps": sum(int(r.get("safe_steps", 0)) for r in results.values()),
+        "estimate_desync_s": {
+            "count": len(desync),
+            "mean": sum(desync) / len(desync) if desync else 0.0,
+            "max": max(desync, default=0.0),
+        },
+    }
+    silent = scenario.faults.silent
+    if silent and first_miss:
+        # Receivers notice a missing frame at the step's controller deadline, half a period in.
+        start = min(s.start_s for s in silent)
+        later = [t for t in first_miss if t >= start - 1e-12]
+        if later:
+            out["silence_detected_after_s"] = min(later) + 0.5 * scenario.control_period_s - start
+    return out
 
 
 def jitter_summary(sync_wall: Sequence[float], period: float) -> dict[str, float]:

@@ -7,6 +7,7 @@ ID         name         content
 =========  ===========  ==========================================================
 0x080      SYNC         step counter (16 bit) and the zoom epoch beta (CANopen SYNC)
 0x100 + i  STATE_i      agent i's state codewords, beta, saturation flag, counter
+0x180 + i  REFRESH_i    agent i's absolute state (``refresh_steps`` > 0): resets estimates
 0x200 + i  CMD_i        follower i's input codeword k q(u_i/k), beta, flag, counter
 0x300 + i  SENSOR_i     hanging point i's measured position and velocity, counter
 =========  ===========  ==========================================================
@@ -35,11 +36,19 @@ import cantools
 from cantools.database.can import Database, Message, Node, Signal
 from cantools.database.conversion import BaseConversion
 
+from .e2e import e2e_crc
 from .errors import DbcError
 from .scenario import Scenario
+from .statecodec import (
+    REFRESH_POSITION_BITS,
+    REFRESH_POSITION_RESOLUTION,
+    REFRESH_VELOCITY_BITS,
+    REFRESH_VELOCITY_RESOLUTION,
+)
 
 __all__ = [
     "CMD_BASE",
+    "REFRESH_BASE",
     "SENSOR_BASE",
     "STATE_BASE",
     "SYNC_ID",
@@ -52,6 +61,7 @@ __all__ = [
 
 SYNC_ID = 0x080
 STATE_BASE = 0x100
+REFRESH_BASE = 0x180
 CMD_BASE = 0x200
 SENSOR_BASE = 0x300
 COUNTER_BITS = 4
@@ -69,7 +79,7 @@ def agent_node(i: int) -> str:
 
 
 def message_class(arbitration_id: int) -> str:
-    """SYNC, STATE, CMD or SENSOR by ID range; OTHER for anything else."""
+    """SYNC, STATE (REFRESH included), CMD or SENSOR by ID range; OTHER for anything else."""
     if arbitration_id == SYNC_ID:
         return "SYNC"
     for base, name in ((STATE_BASE, "STATE"), (CMD_BASE, "CMD"), (SENSOR_BASE, "SENSOR")):
@@ -128,7 +138,14 @@ class _Layout:
         return max(1, math.ceil(self.start / 8))
 
 
-def _counter(lay: _Layout, prefix: str, receivers: list[str]) -> None:
+def _counter(lay: _Layout, prefix: str, receivers: list[str], e2e: bool = False) -> None:
+    if e2e:
+        lay.add(f"{prefix}_CRC", 8, signed=False, receivers=receivers,
+                comment="E2E Profile 1 CRC-8 (SAE J1850, poly 0x1D) over the data ID "
+                "(frame ID, low byte first) and bytes 1.. of the frame.")
+        lay.add(f"{prefix}_CNT", COUNTER_BITS, signed=False, receivers=receivers,
+                comment="E2E alive counter: the SYNC step modulo 16 this frame belongs to.")
+        return  # the signals go on in byte 1's high nibble, which the CRC covers
     lay.add(f"{prefix}_CNT", COUNTER_BITS, signed=False, receivers=receivers,
             comment="Step counter modulo 16: the SYNC step this frame belongs to.")
 
@@ -171,11 +188,14 @@ def build_database(scenario: Scenario) -> Database:
                     comment=f"Velocity of agent {j}, IEEE single (float32 baseline).")
         else:
             c = s.differential
+            if s.e2e:
+                _counter(lay, p, rx, e2e=True)
             lay.add(f"{p}_BETA", BETA_BITS, signed=True, receivers=rx,
                     comment="Zoom epoch the codewords were encoded with.")
             lay.add(f"{p}_SAT", 1, signed=False, receivers=rx,
                     comment="1 when an innovation saturated its codeword (asks for zoom-out).")
-            _counter(lay, p, rx)
+            if not s.e2e:
+                _counter(lay, p, rx)
             lay.add(f"{p}_POS", c.position_bits, signed=True, receivers=rx,
                     comment=f"Position innovation codeword of agent {j}: (x1 - prediction) / "
                     f"(k * {c.position_step!r} m), differential coding.")
@@ -185,16 +205,34 @@ def build_database(scenario: Scenario) -> Database:
         messages.append(Message(STATE_BASE + j, p, lay.length, lay.signals,
                                 senders=[agent_node(j)],
                                 comment=f"State of agent {j} for its neighbours."))
+        if s.refresh_steps:
+            lay = _Layout()
+            p = f"REFRESH_{j}"
+            _counter(lay, p, rx, e2e=s.e2e)
+            lay.add(f"{p}_POS", REFRESH_POSITION_BITS, signed=True,
+                    scale=REFRESH_POSITION_RESOLUTION, unit="m", receivers=rx,
+                    comment=f"Absolute position of agent {j}: sender and receivers reset "
+                    "their estimates to it (recovery after a lost STATE frame).")
+            lay.add(f"{p}_VEL", REFRESH_VELOCITY_BITS, signed=True,
+                    scale=REFRESH_VELOCITY_RESOLUTION, unit="m/s", receivers=rx,
+                    comment=f"Absolute velocity of agent {j}, as above.")
+            messages.append(Message(REFRESH_BASE + j, p, lay.length, lay.signals,
+                                    senders=[agent_node(j)],
+                                    comment=f"Absolute state of agent {j} every "
+                                    f"{s.refresh_steps} steps, in place of its STATE frame."))
 
     for i in range(1, n_agents):
         lay = _Layout()
         rx = [PLANT, LOGGER]
         p = f"CMD_{i}"
+        if s.e2e:
+            _counter(lay, p, rx, e2e=True)
         lay.add(f"{p}_BETA", BETA_BITS, signed=True, receivers=rx,
                 comment="Zoom epoch the command was quantized with.")
         lay.add(f"{p}_SAT", 1, signed=False, receivers=rx,
                 comment="1 when u_i lay beyond the quantizer range k M (asks for zoom-out).")
-        _counter(lay, p, rx)
+        if not s.e2e:
+            _counter(lay, p, rx)
         lay.add(f"{p}_Q", q.bits, signed=True, receivers=rx,
                 comment=f"Level index of k q(u_{i}/k), {s.quantizer_kind} quantizer "
                 f"({q.max_index} levels each side); the plant decodes it with k.")
@@ -270,9 +308,10 @@ def check_database(db: Database, scenario: Scenario, where: str = "DBC") -> None
 
 @dataclass(frozen=True)
 class Decoded:
-    kind: str  # SYNC, STATE, CMD, SENSOR
+    kind: str  # SYNC, STATE, REFRESH, CMD, SENSOR
     agent: int  # agent index (0 for SYNC)
     values: dict[str, Any]  # raw signal values by short name (COUNTER, BETA, POS, ...)
+    crc_ok: bool | None = None  # E2E check of a protected frame (None: unprotected)
 
 
 class FrameCodec:
@@ -288,14 +327,17 @@ class FrameCodec:
         self.db = db
         self.scenario = scenario
         self._by_id: dict[int, tuple[Message, str, int, dict[str, str]]] = {}
+        self._protected: set[int] = set()
         for m in db.messages:
-            kind = message_class(m.frame_id)
-            if kind == "OTHER":
+            kind, _, number = m.name.partition("_")
+            if kind not in ("SYNC", "STATE", "REFRESH", "CMD", "SENSOR"):
                 continue
-            agent = 0 if kind == "SYNC" else m.frame_id & 0xFF
+            agent = int(number) if number.isdigit() else 0
             prefix = f"{m.name}_"
             short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
             self._by_id[m.frame_id] = (m, kind, agent, short)
+            if "CRC" in short.values():
+                self._protected.add(m.frame_id)
         self._float_states = scenario.state_coding == "float32"
 
     def _message(self, frame_id: int) -> Message:
@@ -303,6 +345,11 @@ class FrameCodec:
 
     def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float) -> can.Message:
         m, _, _, _ = self._by_id[frame_id]
+        if frame_id in self._protected:
+            crc_name = f"{m.name}_CRC"
+            values[crc_name] = 0
+            data = m.encode(values, scaling=False, padding=False, strict=False)
+            values[crc_name] = e2e_crc(frame_id, data[1:], values[f"{m.name}_CNT"])
         data = m.encode(values, scaling=False, padding=False, strict=False)
         return can.Message(
             arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
@@ -328,6 +375,16 @@ class FrameCodec:
                 f"{p}_POS": int(c1), f"{p}_VEL": int(c2),
             }
         return self._frame(STATE_BASE + agent, values, timestamp)
+
+    def refresh(
+        self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
+    ) -> can.Message:
+        p = f"REFRESH_{agent}"
+        return self._frame(
+            REFRESH_BASE + agent,
+            {f"{p}_CNT": step % COUNTER_MOD, f"{p}_POS": raw_position, f"{p}_VEL": raw_velocity},
+            timestamp,
+        )
 
     def cmd(
         self, agent: int, step: int, beta: int, index: int, saturated: bool, timestamp: float
@@ -358,11 +415,16 @@ class FrameCodec:
         m, kind, agent, short = entry
         if len(msg.data) < m.length:
             return None
+        data = bytes(msg.data)
         try:
-            raw = m.decode(bytes(msg.data), decode_choices=False, scaling=False)
+            raw = m.decode(data, decode_choices=False, scaling=False)
         except Exception:  # a frame off the bus that the DBC cannot read
             return None
-        return Decoded(kind, agent, {short[name]: value for name, value in raw.items()})
+        values = {short[name]: value for name, value in raw.items()}
+        crc_ok = None
+        if msg.arbitration_id in self._protected:
+            crc_ok = e2e_crc(msg.arbitration_id, data[1:], int(values["CNT"])) == values["CRC"]
+        return Decoded(kind, agent, values, crc_ok)
 
     def known_ids(self) -> Iterable[int]:
         return self._by_id.keys()

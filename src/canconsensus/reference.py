@@ -55,13 +55,10 @@ def run_reference(scenario: Scenario) -> RunResult:
             traj.m2[n, i] = m2
         saturated = False
         for j in range(n_agents):
-            c1, c2, sat, send = ctrls[j].encode_state(meas[j][0], meas[j][1], k, n)
-            saturated |= sat
+            word = ctrls[j].encode_state(meas[j][0], meas[j][1], k, n)
+            saturated |= word.saturated
             for i in listeners[j]:
-                if send:
-                    ctrls[i].receive_state(j, c1, c2, k)
-                else:
-                    ctrls[i].receive_silence(j)
+                ctrls[i].receive(j, word, k, n)
         for i in range(1, n_agents):
             u, index, _, sat = ctrls[i].compute_input(meas[i][0], meas[i][1], k)
             saturated |= sat

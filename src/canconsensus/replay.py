@@ -61,7 +61,7 @@ import re
 import time
 import tomllib
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -70,6 +70,7 @@ import can
 import cantools
 import numpy as np
 from can.io import blf as _blf
+from cantools.database.can import Database
 
 from .dbc import FrameCodec, build_database, check_database, load_database, message_class
 from .errors import CanConsensusError, DbcError, LogFormatError, ParameterError, ScenarioError
@@ -129,10 +130,12 @@ class Damage:
         """One short human line, e.g. for the CLI headline."""
         parts = []
         if self.bad_lines:
-            parts.append(
-                f"{self.bad_lines} garbage line{'s' if self.bad_lines != 1 else ''} skipped "
-                f"(first at line {self.first_bad_line})"
-            )
+            plural = "s" if self.bad_lines != 1 else ""
+            if self.first_bad_line is not None:
+                parts.append(f"{self.bad_lines} garbage line{plural} skipped "
+                             f"(first at line {self.first_bad_line})")
+            else:
+                parts.append(f"{self.bad_lines} unreadable record{plural} skipped")
         if self.stopped:
             where = (
                 f"line {self.line}" if self.line is not None
@@ -272,10 +275,13 @@ def _candump_records(path: Path, stream: LogStream) -> Iterator[_Record | can.Me
             if n == 0:
                 continue
             # Fast path: "(ts) channel III#HEXDATA [R|T]", a standard data frame.
-            record = None
+            record: _Record | None = None
             is_rx = directions.get(parts[3]) if n == 4 else (True if n == 3 else None)
             frame = parts[2] if is_rx is not None else ""
-            if len(frame) >= 4 and frame[3] == "#" and frame[4:5] not in ("#", "R", "r"):
+            if (
+                is_rx is not None and len(frame) >= 4 and frame[3] == "#"
+                and frame[4:5] not in ("#", "R", "r")
+            ):
                 try:
                     ch = parts[1]
                     channel = channels.get(ch)
@@ -310,7 +316,7 @@ def _record_message(record: _Record) -> can.Message:
 
 def _read_candump(path: Path, stream: LogStream) -> Iterator[can.Message]:
     for record in _candump_records(path, stream):
-        yield _record_message(record) if type(record) is tuple else record  # type: ignore[arg-type,misc]
+        yield _record_message(record) if isinstance(record, tuple) else record
 
 
 # --------------------------------------------------------------------------------------
@@ -420,6 +426,8 @@ _OBJ_MIN_BODY = {
     _blf.CAN_FD_MESSAGE_64: _blf.CAN_FD_MSG_64_STRUCT.size,
 }
 _OBJ_HEADER_EXTRA = {1: _blf.OBJ_HEADER_V1_STRUCT.size, 2: _blf.OBJ_HEADER_V2_STRUCT.size}
+#: No object inside a container is this large; a bigger size field is corruption.
+_OBJ_MAX_SIZE = 16 * 2**20
 
 
 class _BadBlfObjectError(Exception):
@@ -454,6 +462,8 @@ def _first_bad_object(data: bytes) -> tuple[int, str] | None:
         minimum += _OBJ_MIN_BODY.get(obj_type, 0) if version in _OBJ_HEADER_EXTRA else 0
         if size < minimum:
             return pos, f"object of type {obj_type} claims {size} bytes (at least {minimum})"
+        if size > _OBJ_MAX_SIZE:
+            return pos, f"object of type {obj_type} claims {size} bytes"
         if pos + size > end:
             return None
         pos += size
@@ -481,7 +491,7 @@ class _GuardedBLFReader(_blf.BLFReader):
         yield from super()._parse_data(data[: bad[0]])
         raise _BadBlfObjectError(*bad)
 
-    def __iter__(self) -> Iterator[can.Message]:
+    def __iter__(self) -> Generator[can.Message, None, None]:
         stream = self._stream
         fh = self.file
         size = Path(fh.name).stat().st_size if hasattr(fh, "name") else None
@@ -671,8 +681,12 @@ class _Known:
     kind: str
     agent: int
     length: int
-    full: dict[str, str]  # short signal name -> DBC signal name
+    info_bits: int
     decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
+    counter: str | None  # DBC names of the signals the meter reads (short names
+    cnt: str | None  # COUNTER, CNT, POS, VEL in FrameCodec's Decoded.values)
+    pos: str | None
+    vel: str | None
 
 
 class _ReplayMeter(TrafficMeter):
@@ -689,17 +703,23 @@ class _ReplayMeter(TrafficMeter):
       it is known, since a plain (not multiplexed, not container) cantools
       message of enough bytes always decodes. SYNC and SENSOR frames, and
       any message that is not plain, are decoded by cantools as in
-      :meth:`FrameCodec.decode`.
+      :meth:`FrameCodec.decode`;
+    * the counters (frames, bits, by class, by channel) are summed per
+      (class, channel) and folded into :class:`TrafficMeter`'s fields by
+      :meth:`flush`, which :meth:`summary`, :meth:`windowed` and
+      :meth:`duration_s` call first.
 
     Frames of any other kind go through :meth:`TrafficMeter.add` unchanged.
     """
 
     _bits_cache: dict[tuple[int, bytes], int]
     _known: dict[int, _Known]
+    _acc: dict[tuple[str, Any], list[int]]
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._bits_cache = {}
+        self._acc = {}
         self._known = {}
         codec_ids = set(self.codec.known_ids())
         for m in self.codec.db.messages:
@@ -708,13 +728,18 @@ class _ReplayMeter(TrafficMeter):
                 continue
             plain = not m.is_multiplexed() and not m.is_container
             prefix = f"{m.name}_"
+            full = {sig.name[len(prefix):]: sig.name for sig in m.signals}
             self._known[m.frame_id] = _Known(
                 message=m,
                 kind=kind,
                 agent=0 if kind == "SYNC" else m.frame_id & 0xFF,
                 length=m.length,
-                full={sig.name[len(prefix):]: sig.name for sig in m.signals},
+                info_bits=self._info_bits_by_id.get(m.frame_id, 0),
                 decode_always=kind in ("SYNC", "SENSOR") or not plain,
+                counter=full.get("COUNTER"),
+                cnt=full.get("CNT"),
+                pos=full.get("POS"),
+                vel=full.get("VEL"),
             )
 
     def add_message(self, msg: can.Message) -> None:
@@ -725,25 +750,26 @@ class _ReplayMeter(TrafficMeter):
         ):
             self.add(msg, None)
         else:
-            self.add_standard(float(msg.timestamp), msg.channel, msg.arbitration_id,
-                              bytes(msg.data))
+            channel = msg.channel
+            self.add_standard(float(msg.timestamp),
+                              channel if isinstance(channel, str | int) else str(channel or ""),
+                              msg.arbitration_id, bytes(msg.data))
 
     def add_standard(
         self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes
     ) -> None:
         """Account for a standard data frame given by its fields (``dlc == len(data)``)."""
-        self.frames += 1
-        key = (arbitration_id, data)
-        bits = self._bits_cache.get(key)
+        bits = self._bits_cache.get((arbitration_id, data))
         if bits is None:
             try:
                 bits = exact_frame_bits(arbitration_id, data)
             except ValueError:
+                self.frames += 1
                 self.malformed_frames += 1
                 return
             if len(self._bits_cache) >= 1 << 16:
                 self._bits_cache.clear()
-            self._bits_cache[key] = bits
+            self._bits_cache[(arbitration_id, data)] = bits
         known = self._known.get(arbitration_id)
         raw: dict[str, Any] | None = None
         if known is not None:
@@ -754,31 +780,22 @@ class _ReplayMeter(TrafficMeter):
                     raw = known.message.decode(data, decode_choices=False, scaling=False)
                 except Exception:  # as FrameCodec.decode: a frame the DBC cannot read
                     known = None
-        if known is None:
-            self.unknown_frames += 1
-            kind = "OTHER"
-        else:
-            kind = known.kind
-        self.wire_bits += bits
-        self.payload_bits += 8 * len(data)
+        kind = "OTHER" if known is None else known.kind
+        acc = self._acc.get((kind, channel))
+        if acc is None:
+            acc = self._acc[(kind, channel)] = [0, 0, 0, 0]
+        acc[0] += 1
+        acc[1] += bits
+        acc[2] += len(data)
         if known is not None:
-            self.information_bits += self._info_bits_by_id.get(arbitration_id, 0)
-        c = self.by_class[kind]
-        c["frames"] += 1
-        c["wire_bits"] += bits
-        ch = self.by_channel[str(channel or "")]
-        ch["frames"] += 1
-        ch["wire_bits"] += bits
-        if self._first_ts is None:
-            self._first_ts = timestamp
-        self._last_ts = timestamp
+            acc[3] += known.info_bits
         self._times.append(timestamp)
         self._bits.append(bits)
         self._classes.append(kind)
-        if known is None or raw is None:
+        if raw is None or known is None:
             return
         if kind == "SYNC":
-            counter = int(raw[known.full["COUNTER"]])
+            counter = int(raw[known.counter])  # type: ignore[index]
             if self._sync_step is None:
                 self._sync_step = counter
             else:
@@ -788,14 +805,45 @@ class _ReplayMeter(TrafficMeter):
         elif kind == "SENSOR" and self._sync_step is not None:
             s = self.scenario
             step = self._sync_step
-            cnt_name = known.full.get("CNT")
-            cnt = raw.get(cnt_name) if cnt_name is not None else None
+            cnt = raw.get(known.cnt) if known.cnt is not None else None
             if cnt is not None and int(cnt) != step % 16:
                 step += (int(cnt) - step) % 16
             self._sensor.setdefault(step, {})[known.agent] = (
-                int(raw[known.full["POS"]]) * s.sensor_position_resolution,
-                int(raw[known.full["VEL"]]) * s.sensor_velocity_resolution,
+                int(raw[known.pos]) * s.sensor_position_resolution,  # type: ignore[index]
+                int(raw[known.vel]) * s.sensor_velocity_resolution,  # type: ignore[index]
             )
+
+    def flush(self) -> None:
+        """Fold the per-(class, channel) sums of :meth:`add_standard` into the meter."""
+        for (kind, channel), (n, bits, nbytes, info) in self._acc.items():
+            self.frames += n
+            self.wire_bits += bits
+            self.payload_bits += 8 * nbytes
+            self.information_bits += info
+            if kind == "OTHER":
+                self.unknown_frames += n
+            c = self.by_class[kind]
+            c["frames"] += n
+            c["wire_bits"] += bits
+            ch = self.by_channel[str(channel or "")]
+            ch["frames"] += n
+            ch["wire_bits"] += bits
+        self._acc.clear()
+        if self._times:
+            self._first_ts = self._times[0]
+            self._last_ts = self._times[-1]
+
+    def summary(self, bitrate: int | None = None) -> dict[str, Any]:
+        self.flush()
+        return super().summary(bitrate)
+
+    def windowed(self, window_s: float = PEAK_WINDOW_S) -> dict[str, list[int]]:
+        self.flush()
+        return super().windowed(window_s)
+
+    def duration_s(self) -> float:
+        self.flush()
+        return super().duration_s()
 
 
 # --------------------------------------------------------------------------------------
@@ -836,9 +884,28 @@ def _database_for(
             )
         except Exception as exc:  # cantools raises many types on a malformed DBC
             raise DbcError(f"{where}: not a valid DBC: {_exc_line(exc)}") from None
+        if not isinstance(db, Database):
+            raise DbcError(f"{where}: not a CAN database")
         check_database(db, scenario, where)
         return db, where
     return build_database(scenario), f"built from scenario {scenario.name!r}"
+
+
+#: The peak load bins frames in 0.1 s windows from the first timestamp on; refuse spans
+#: whose window array would not fit in memory (a stray absolute timestamp, say).
+MAX_WINDOWS = 10**7
+
+
+def _check_time_span(path: Path, meter: TrafficMeter) -> None:
+    times = np.asarray(meter._times, dtype=float)
+    first = meter._first_ts if meter._first_ts is not None else 0.0
+    span = float(np.max(times) - first) if times.size else 0.0
+    if not math.isfinite(span) or span / PEAK_WINDOW_S > MAX_WINDOWS:
+        raise LogFormatError(
+            f"{path}: timestamps run from {first:.6f} s to {float(np.max(times)):.6f} s; "
+            f"a span of more than {MAX_WINDOWS * PEAK_WINDOW_S:.0f} s cannot be binned "
+            "(a stray timestamp?)"
+        )
 
 
 def replay(
@@ -877,18 +944,20 @@ def replay(
     if stream.format == "log":
         add_standard = meter.add_standard
         for record in _candump_records(p, stream):
-            if type(record) is tuple:
+            if isinstance(record, tuple):
                 add_standard(record[0], record[1], record[2], record[3])
             else:
-                add_message(record)  # type: ignore[arg-type]
+                add_message(record)
     else:
         for msg in stream:
             add_message(msg)
+    meter.flush()
     elapsed = time.perf_counter() - started
     damage = stream.damage
     if meter.frames == 0:
         note = f": {damage.note()}" if damage is not None else ""
         raise LogFormatError(f"{p}: no CAN frames could be read{note}")
+    _check_time_span(p, meter)
     summary: dict[str, Any] = {
         "mode": "replay",
         "source": str(p),

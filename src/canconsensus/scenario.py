@@ -18,6 +18,7 @@ from typing import Any
 
 from .design import ZoomDesign, design_zoom
 from .errors import CanConsensusError, ScenarioError
+from .faults import FaultPlan, SilentInterval
 from .graph import CommunicationGraph
 from .plant import HangingPoint
 from .quantizers import QUANTIZER_NAMES, Quantizer, make_quantizer
@@ -57,11 +58,17 @@ _DEFAULTS: dict[str, Any] = {
     },
     "can": {"bitrate": 500000, "plant_io": "shared"},
     "metrics": {"settling_tolerance": 0.01},
+    "protection": {"e2e": False, "refresh_steps": 0, "timeout_steps": 3},
+    "faults": {
+        "loss": 0.0, "loss_sync": 0.0, "loss_state": 0.0, "loss_cmd": 0.0, "loss_sensor": 0.0,
+        "burst_length": 1, "corrupt": 0.0, "corrupt_bits": 1, "silent": [],
+    },
 }
 
 _SECTIONS: dict[str, tuple[str, ...]] = {
     "": ("name", "description", "duration_s", "control_period_s", "seed", "graph", "initial",
-         "quantizer", "zoom", "states", "sensor", "plant", "can", "metrics"),
+         "quantizer", "zoom", "states", "sensor", "plant", "can", "metrics", "protection",
+         "faults"),
     "graph": ("followers", "edges"),
     "initial": ("leader_position", "leader_velocity", "positions", "velocities"),
     "quantizer": ("kind", "d", "delta", "rho", "u_th", "omega", "M"),
@@ -72,6 +79,9 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
     "plant": ("mass", "friction", "normal_force", "g", "force_max", "points"),
     "can": ("bitrate", "plant_io"),
     "metrics": ("settling_tolerance",),
+    "protection": ("e2e", "refresh_steps", "timeout_steps"),
+    "faults": ("loss", "loss_sync", "loss_state", "loss_cmd", "loss_sensor", "burst_length",
+               "corrupt", "corrupt_bits", "silent"),
 }
 
 
@@ -185,6 +195,10 @@ class Scenario:
     bitrate: int
     plant_io: str
     settling_tolerance: float
+    e2e: bool
+    refresh_steps: int
+    timeout_steps: int
+    faults: FaultPlan
 
     # -- construction ---------------------------------------------------
     @classmethod
@@ -301,6 +315,19 @@ class Scenario:
         c.section("metrics")
         tol = c.number("metrics", "settling_tolerance", positive=True)
 
+        c.section("protection")
+        e2e = c.get("protection", "e2e")
+        if not isinstance(e2e, bool):
+            raise c.fail("protection.e2e", f"must be true or false, got {e2e!r}")
+        if e2e and coding != "differential":
+            raise c.fail("protection.e2e", "needs states.coding = 'differential' "
+                         "(float32 and exact STATE frames leave no room for CRC and counter)")
+        refresh = c.integer("protection", "refresh_steps", 0, 65535)
+        if refresh and coding == "float32":
+            raise c.fail("protection.refresh_steps", "float32 states are absolute already")
+        timeout = c.integer("protection", "timeout_steps", 1, 65535)
+        faults = _fault_plan(c, n)
+
         scenario = cls(
             data=data, source=source, name=name, duration_s=duration, control_period_s=period,
             seed=seed, graph=graph, leader_position=x10, leader_velocity=x20, positions=x1,
@@ -311,6 +338,7 @@ class Scenario:
             sensor_position_resolution=s_pr, sensor_velocity_resolution=s_vr,
             sensor_position_bits=s_pb, sensor_velocity_bits=s_vb, points=tuple(points),
             bitrate=bitrate, plant_io=plant_io, settling_tolerance=tol,
+            e2e=e2e, refresh_steps=refresh, timeout_steps=timeout, faults=faults,
         )
         if enabled:
             try:
@@ -386,6 +414,39 @@ class Scenario:
 
     def to_toml(self) -> str:
         return dump_toml(self.data)
+
+
+def _fault_plan(c: _Checker, n_followers: int) -> FaultPlan:
+    c.section("faults")
+    probability = {}
+    for key in ("loss", "loss_sync", "loss_state", "loss_cmd", "loss_sensor", "corrupt"):
+        p = c.number("faults", key, minimum=0.0)
+        if p > 1:
+            raise c.fail(f"faults.{key}", f"a probability must lie in [0, 1], got {p}")
+        probability[key] = p
+    loss = {kind: probability[f"loss_{kind.lower()}"] or probability["loss"]
+            for kind in ("SYNC", "STATE", "CMD", "SENSOR")}
+    burst = c.integer("faults", "burst_length", 1, 10_000)
+    bits = c.integer("faults", "corrupt_bits", 1, 64)
+    silent_raw = c.get("faults", "silent")
+    if not isinstance(silent_raw, list):
+        raise c.fail("faults.silent", "must be a list of {node, start_s, duration_s} tables")
+    nodes = {"leader", *[f"follower_{i}" for i in range(1, n_followers + 1)]}
+    silent = []
+    for k, entry in enumerate(silent_raw):
+        where = f"faults.silent[{k}]"
+        if not isinstance(entry, Mapping) or set(entry) != {"node", "start_s", "duration_s"}:
+            raise c.fail(where, "must be a table with node, start_s and duration_s")
+        if entry["node"] not in nodes:
+            raise c.fail(f"{where}.node", f"must be one of {', '.join(sorted(nodes))}")
+        for key in ("start_s", "duration_s"):
+            value = entry[key]
+            if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+                raise c.fail(f"{where}.{key}", f"must be a number >= 0, got {value!r}")
+        silent.append(SilentInterval(entry["node"], float(entry["start_s"]),
+                                     float(entry["duration_s"])))
+    return FaultPlan(loss=loss, burst_length=burst, corrupt=probability["corrupt"],
+                     corrupt_bits=bits, silent=tuple(silent))
 
 
 def load_scenario(spec: str | Path) -> Scenario:

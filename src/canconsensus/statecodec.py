@@ -35,6 +35,13 @@ __all__ = [
 
 _F32 = struct.Struct("<f")
 
+# REFRESH frames (absolute state): 28-bit position at 10 um (+-1342 m), 24-bit
+# velocity at 1 um/s (+-8.4 m/s); with the E2E header they fill 8 bytes.
+REFRESH_POSITION_BITS = 28
+REFRESH_POSITION_RESOLUTION = 1e-5
+REFRESH_VELOCITY_BITS = 24
+REFRESH_VELOCITY_RESOLUTION = 1e-6
+
 
 def float32(value: float) -> float:
     """Round to the nearest IEEE single, as a float32 CAN signal carries it."""
@@ -111,6 +118,11 @@ class DifferentialCodec:
         cp, sp = clamp_signed(_round((x1 - p1) / (k * c.position_step)), c.position_bits)
         cv, sv = clamp_signed(_round((x2 - p2) / (k * c.velocity_step)), c.velocity_bits)
         return cp, cv, sp or sv
+
+    def reset(self, x1: float, x2: float) -> None:
+        """Set the estimate to an absolute state (a REFRESH frame)."""
+        self.x1, self.x2 = x1, x2
+        self.primed = True
 
     def apply(self, cp: int, cv: int, k: float) -> tuple[float, float]:
         """Add a decoded innovation to the prediction; returns the new estimate."""

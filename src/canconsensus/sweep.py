@@ -19,12 +19,17 @@ The axes
 * ``periods``: the control period h (s), i.e. the message rate.
 * ``seeds``: the scenario seed (nothing in the co-simulation draws random
   numbers yet, so seeds give identical figures today).
+* ``event_triggered``: event-triggered STATE transmission on or off
+  (``states.event_triggered``: a frame whose innovation codewords are both
+  zero is not sent, but for heartbeats). float32 points never use it.
 * ``omegas``: the input quantizer's uniform step omega (``quantizer.omega``;
   it also changes the zoom design, psi and pi).
-* ``followers``: the number of followers N. The graph is the paper's,
-  generalised: the leader talks to followers 1 and N, and followers i and
-  i + 1 are linked both ways (for N = 3 this *is* the paper's graph); the
-  initial states repeat the scenario's own lists.
+* ``followers``: the number of followers N, by
+  :func:`canconsensus.scenario.with_followers`: the paper's graph,
+  generalised (the leader talks to followers 1 and N, followers i and i + 1
+  are linked both ways); the initial states repeat the scenario's own
+  lists. The scenario's own N leaves it unchanged. Longer chains need a
+  wider quantizer range M for the zoom design (an error says so).
 * ``loss``: frame loss; not available yet (an error if used).
 
 A point is identified by a stable hash of the scenario it runs (every
@@ -36,7 +41,6 @@ stays valid across reruns: a rerun skips every point that has one.
 from __future__ import annotations
 
 import concurrent.futures as cf
-from concurrent.futures.process import BrokenProcessPool
 import csv
 import hashlib
 import io
@@ -48,16 +52,18 @@ import signal
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from itertools import product
 from pathlib import Path
 from typing import Any, TextIO
 
+from . import __version__
 from .errors import CanConsensusError, ScenarioError
 from .outputs import write_json
 from .pareto import pareto_front
 from .quantizers import QUANTIZER_NAMES
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario, load_scenario, with_followers
 
 __all__ = [
     "DEFAULT_TARGET_ERROR",
@@ -71,7 +77,6 @@ __all__ = [
     "headline",
     "headline_text",
     "load_study",
-    "paper_graph",
     "plot_pareto",
     "point_scenario",
     "run_point",
@@ -94,8 +99,8 @@ ERROR_KEY = "final_position_error"
 
 PARAM_COLUMNS = (
     "point_id", "quantizer", "input_quantizer", "state_coding", "state_bits",
-    "position_step", "velocity_step", "control_period_s", "seed", "omega", "followers",
-    "duration_s",
+    "position_step", "velocity_step", "event_triggered", "control_period_s", "seed", "omega",
+    "followers", "duration_s",
 )
 TRAFFIC_COLUMNS = (
     "bits_per_second", "backbone_bits_per_second", "plant_io_bits_per_second",
@@ -118,6 +123,7 @@ class SweepGrid:
     seeds: tuple[int, ...] = (0,)
     omegas: tuple[float | None, ...] = (None,)  # None: the scenario's own omega
     followers: tuple[int | None, ...] = (None,)  # None: the scenario's own graph
+    event_triggered: tuple[bool | None, ...] = (None,)  # None: the scenario's own setting
     loss: tuple[float, ...] = ()
     duration_s: float | None = None  # None: the scenario's own duration
 
@@ -126,33 +132,37 @@ class SweepGrid:
             raise CanConsensusError(
                 "loss: not available yet (the co-simulation does not model frame loss)"
             )
-        for name in ("quantizers", "state_bits", "periods", "seeds", "omegas", "followers"):
+        for name in ("quantizers", "state_bits", "periods", "seeds", "omegas", "followers",
+                     "event_triggered"):
             if not getattr(self, name):
                 raise CanConsensusError(f"sweep: {name}: needs at least one value")
         for kind in self.quantizers:
             if kind not in SWEEP_KINDS:
                 raise CanConsensusError(
-                    f"sweep: quantizers: unknown kind {kind!r}; choose from {', '.join(SWEEP_KINDS)}"
+                    f"sweep: quantizers: unknown kind {kind!r}; "
+                    f"choose from {', '.join(SWEEP_KINDS)}"
                 )
 
     def points(self) -> list[SweepPoint]:
         out: list[SweepPoint] = []
-        for kind, bits, period, omega, followers, seed in product(
-            self.quantizers, self.state_bits, self.periods, self.omegas, self.followers,
-            self.seeds,
+        for kind, bits, event, period, omega, followers, seed in product(
+            self.quantizers, self.state_bits, self.event_triggered, self.periods, self.omegas,
+            self.followers, self.seeds,
         ):
+            f32 = kind == FLOAT32
             out.append(SweepPoint(
-                quantizer=kind, state_bits=None if kind == FLOAT32 else bits,
-                control_period_s=period, seed=seed, omega=omega, followers=followers,
-                duration_s=self.duration_s,
+                quantizer=kind, state_bits=None if f32 else bits,
+                event_triggered=None if f32 else event, control_period_s=period, seed=seed,
+                omega=omega, followers=followers, duration_s=self.duration_s,
             ))
-        return list(dict.fromkeys(out))  # float32 ignores the bits: drop its repeats
+        return list(dict.fromkeys(out))  # float32 ignores bits and events: drop its repeats
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "quantizers": list(self.quantizers), "state_bits": list(self.state_bits),
             "periods": list(self.periods), "seeds": list(self.seeds),
             "omegas": list(self.omegas), "followers": list(self.followers),
+            "event_triggered": list(self.event_triggered),
             "duration_s": self.duration_s,
         }
 
@@ -168,10 +178,13 @@ class SweepPoint:
     omega: float | None = None
     followers: int | None = None
     duration_s: float | None = None
+    event_triggered: bool | None = None
 
     def label(self) -> str:
         bits = "f32" if self.quantizer == FLOAT32 else f"{self.state_bits}b"
         parts = [self.quantizer, bits, f"h={self.control_period_s:g}"]
+        if self.event_triggered is not None:
+            parts.append("event-triggered" if self.event_triggered else "periodic")
         if self.omega is not None:
             parts.append(f"omega={self.omega:g}")
         if self.followers is not None:
@@ -181,14 +194,14 @@ class SweepPoint:
 
 
 def default_grid(scenario: Scenario) -> SweepGrid:
-    """The grid of ``canconsensus sweep SCENARIO`` without axis flags (16 points).
+    """The grid of ``canconsensus sweep SCENARIO`` without axis flags (14 points).
 
-    Adaptive and the float32 baseline (both with the scenario's input
-    quantizer settings) and the dynamic uniform quantizer of ref. [25], at
-    4, 8 and 12-bit state codewords, at the scenario's control period h
-    and at 2h; float32 at both periods. 2 x 2 x 3 + 2 = 14 points, plus
-    adaptive at the scenario's own state width (if it differs) at both
-    periods.
+    The adaptive quantizer, the dynamic uniform quantizer of ref. [25] and
+    the float32 baseline (with the scenario's input quantizer), at 4, 8 and
+    12-bit state codewords (3, 4 and 5-byte STATE frames), at the
+    scenario's control period h and at 2h: 2 x 3 x 2 + 2 = 14 points (float32
+    has no codeword width). A scenario whose own width is not among them
+    adds it (16 points).
     """
     h = scenario.control_period_s
     own = scenario.differential.position_bits
@@ -201,18 +214,6 @@ def default_grid(scenario: Scenario) -> SweepGrid:
     )
 
 
-def paper_graph(n: int) -> list[list[int]]:
-    """Edges of the paper's graph for n followers: 0->1, 0->n, i<->i+1."""
-    if n < 1:
-        raise CanConsensusError(f"followers: must be >= 1, got {n}")
-    edges = [[0, 1]]
-    if n > 1:
-        edges.append([0, n])
-    for i in range(1, n):
-        edges += [[i, i + 1], [i + 1, i]]
-    return edges
-
-
 def _scaled_step(step: float, own_bits: int, bits: int) -> float:
     return float(step) * 2.0 ** (own_bits - bits)
 
@@ -220,8 +221,8 @@ def _scaled_step(step: float, own_bits: int, bits: int) -> float:
 def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
     """The scenario a point runs: the base with the point's overrides (validated)."""
     extra: dict[str, Any] = {"control_period_s": point.control_period_s, "seed": point.seed}
-    coding = None
-    kind = point.quantizer
+    coding: str | None = None
+    kind: str | None = point.quantizer
     if kind == FLOAT32:
         coding, kind = FLOAT32, None  # the scenario's own input quantizer
     elif base.state_coding == FLOAT32:
@@ -236,36 +237,35 @@ def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
             "velocity_step": _scaled_step(
                 states["velocity_step"], states["velocity_bits"], point.state_bits),
         }
+    if point.quantizer == FLOAT32:
+        if getattr(base, "event_triggered", False):
+            extra.setdefault("states", {})["event_triggered"] = False  # float32 cannot
+    elif point.event_triggered is not None:
+        extra.setdefault("states", {})["event_triggered"] = point.event_triggered
     if point.omega is not None:
         extra["quantizer"] = {"omega": point.omega}
-    if point.followers is not None and point.followers != base.n_followers:
-        n = point.followers
-        if "points" in base.data.get("plant", {}):
-            raise ScenarioError(
-                f"{base.source}: plant.points: lists {base.n_followers + 1} hanging points; "
-                f"a sweep over followers needs a scenario without per-point plant tables"
-            )
-        extra["graph"] = {"followers": n, "edges": paper_graph(n)}
-        extra["initial"] = {
-            "positions": [base.positions[i % base.n_followers] for i in range(n)],
-            "velocities": [base.velocities[i % base.n_followers] for i in range(n)],
-        }
     try:
-        return base.with_overrides(
+        scenario = base.with_overrides(
             quantizer=kind, duration_s=point.duration_s, state_coding=coding, extra=extra
         )
+        if point.followers is not None and point.followers != scenario.n_followers:
+            scenario = with_followers(scenario, point.followers)
     except CanConsensusError as exc:
         raise type(exc)(f"sweep point {point.label()}: {exc}") from None
+    return scenario
 
 
 def point_id(scenario: Scenario) -> str:
     """Stable id of the scenario a point runs: readable prefix + hash of every parameter."""
     canonical = json.dumps(
-        {"format": POINT_FORMAT, "scenario": scenario.data}, sort_keys=True, default=str
+        {"format": POINT_FORMAT, "version": __version__, "scenario": scenario.data},
+        sort_keys=True, default=str,
     )
     digest = hashlib.sha256(canonical.encode("utf-8")).hexdigest()[:16]
     kind = FLOAT32 if scenario.state_coding == FLOAT32 else scenario.quantizer_kind
     bits = "f32" if scenario.state_coding == FLOAT32 else f"{scenario.differential.position_bits}b"
+    if getattr(scenario, "event_triggered", False):
+        bits += "-et"
     return f"{kind}-{bits}-h{scenario.control_period_s:g}-{digest}"
 
 
@@ -283,6 +283,7 @@ def _point_params(scenario: Scenario, pid: str) -> dict[str, Any]:
         "state_bits": s.differential.position_bits if finite else None,
         "position_step": s.differential.position_step if finite else None,
         "velocity_step": s.differential.velocity_step if finite else None,
+        "event_triggered": bool(getattr(s, "event_triggered", False)),
         "control_period_s": s.control_period_s,
         "seed": s.seed,
         "omega": s.make_quantizer_omega(),
@@ -332,8 +333,8 @@ def run_point(scenario_data: Mapping[str, Any], source: str) -> dict[str, Any]:
     Takes the resolved scenario as a plain dict so that a process pool or a
     Dask worker can receive it; runs on any machine with canconsensus.
     """
-    from .cosim import run_cosim  # python-can only where points run
-    from .outputs import summarize
+    from .cosim import run_cosim  # noqa: PLC0415 - python-can only where points run
+    from .outputs import summarize  # noqa: PLC0415
 
     scenario = Scenario.from_dict(scenario_data, source)
     started = time.perf_counter()
@@ -356,6 +357,7 @@ _STUDY_KEYS = {
     "scenario": "scenario", "quantizers": "quantizers", "state_bits": "state_bits",
     "period": "periods", "periods": "periods", "control_period_s": "periods",
     "seeds": "seeds", "omega": "omegas", "omegas": "omegas", "followers": "followers",
+    "event_triggered": "event_triggered",
     "loss": "loss", "duration": "duration_s", "duration_s": "duration_s",
     "target_error": "target_error",
 }
@@ -365,7 +367,8 @@ def load_study(path: Path) -> dict[str, Any]:
     """Read a study file's ``[sweep]`` table: lists of axis values (see :class:`SweepGrid`).
 
     Keys: scenario (a built-in name or a path relative to the study file),
-    quantizers, state_bits, period (or periods), seeds, omega, followers,
+    quantizers, state_bits, period (or periods), seeds, omega, followers, event_triggered
+    (booleans),
     loss, duration (a number), target_error (a number). Returns a dict
     keyed like SweepGrid's fields, plus ``scenario`` and ``target_error``.
     """
@@ -415,11 +418,17 @@ def _positive_number(value: Any, where: str) -> float:
 def _axis_value(name: str, value: Any, where: str) -> Any:
     if name == "quantizers":
         if value not in SWEEP_KINDS:
-            raise ScenarioError(f"{where}: unknown kind {value!r}; choose from {', '.join(SWEEP_KINDS)}")
+            raise ScenarioError(
+                f"{where}: unknown kind {value!r}; choose from {', '.join(SWEEP_KINDS)}"
+            )
         return value
     if name in ("state_bits", "seeds", "followers"):
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ScenarioError(f"{where}: must hold non-negative integers, got {value!r}")
+        return value
+    if name == "event_triggered":
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{where}: must hold true or false, got {value!r}")
         return value
     if name == "loss":
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -520,13 +529,14 @@ class _Progress:
         self.stream.flush()
 
     def close(self) -> None:
-        if self.tty and self.stream is not None and self.skipped + self.ran + self.failed < self.total:
+        unfinished = self.skipped + self.ran + self.failed < self.total
+        if self.tty and self.stream is not None and unfinished:
             self.stream.write("\n")
             self.stream.flush()
 
 
 def _clock(seconds: float) -> str:
-    seconds = max(0, int(round(seconds)))
+    seconds = max(0, round(seconds))
     h, rest = divmod(seconds, 3600)
     m, s = divmod(rest, 60)
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
@@ -562,7 +572,7 @@ def _run_serial(jobs: Sequence[Job], on_result: OnResult) -> bool:
             row = run_point(data, source)
         except KeyboardInterrupt:
             return True
-        except Exception as exc:  # noqa: BLE001 - one bad point must not end the sweep
+        except Exception as exc:
             on_result(pid, None, exc)
         else:
             on_result(pid, row, None)
@@ -604,7 +614,7 @@ def _run_pool(jobs: Sequence[Job], n_workers: int, on_result: OnResult) -> bool:
 def _dask_client(address: str) -> tuple[Any, Any]:
     """(client, the distributed module); one-line errors without Dask or a cluster."""
     try:
-        import distributed
+        import distributed  # noqa: PLC0415 - optional extra
     except ImportError:
         raise CanConsensusError(
             f"--scheduler {address}: Dask is not installed: pip install 'canconsensus[dask]'"
@@ -621,15 +631,14 @@ def _run_dask(jobs: Sequence[Job], address: str, on_result: OnResult) -> bool:
     futures: dict[Any, str] = {}
     try:
         for pid, data, source in jobs:
-            futures[client.submit(run_point, dict(data), source, key=f"canconsensus-{pid}-"
-                                  f"{os.getpid()}-{time.monotonic_ns()}", pure=False)] = pid
-        try:
-            for fut in distributed.as_completed(list(futures)):
-                exc = fut.exception()
-                on_result(futures[fut], None if exc else fut.result(), exc)
-        except KeyboardInterrupt:
-            client.cancel([f for f in futures if not f.done()])
-            return True
+            key = f"canconsensus-{pid}-{os.getpid()}-{time.monotonic_ns()}"
+            futures[client.submit(run_point, dict(data), source, key=key, pure=False)] = pid
+        for fut in distributed.as_completed(list(futures)):
+            exc = fut.exception()
+            on_result(futures[fut], None if exc else fut.result(), exc)
+    except KeyboardInterrupt:
+        client.cancel([f for f in futures if not f.done()])
+        return True
     finally:
         client.close()
     return False
@@ -791,7 +800,9 @@ def front_rows(rows: Sequence[Mapping[str, Any]], cost: str = COST_KEY) -> list[
 
 
 def _fmt_bits(row: Mapping[str, Any]) -> str:
-    return "f32" if row.get("state_bits") is None else str(row["state_bits"])
+    """The state codeword width; +et when event-triggered."""
+    bits = "f32" if row.get("state_bits") is None else str(row["state_bits"])
+    return bits + ("+et" if row.get("event_triggered") else "")
 
 
 def front_table(rows: Sequence[Mapping[str, Any]], head: Mapping[str, Any] | None = None) -> str:
@@ -831,7 +842,9 @@ def _sci(value: Any) -> str:
 # --------------------------------------------------------------------------- the headline
 
 
-def _cheapest(rows: Iterable[tuple[int, Mapping[str, Any]]]) -> tuple[int, Mapping[str, Any]] | None:
+def _cheapest(
+    rows: Iterable[tuple[int, Mapping[str, Any]]],
+) -> tuple[int, Mapping[str, Any]] | None:
     best = None
     for i, row in rows:
         key = (row[COST_KEY], row[ERROR_KEY], i)
@@ -841,13 +854,17 @@ def _cheapest(rows: Iterable[tuple[int, Mapping[str, Any]]]) -> tuple[int, Mappi
 
 
 def _brief(row: Mapping[str, Any]) -> dict[str, Any]:
-    keys = ("point_id", "quantizer", "input_quantizer", "state_coding", "state_bits", "omega",
+    keys = ("point_id", "quantizer", "input_quantizer", "state_coding", "state_bits",
+            "event_triggered", "omega",
             "seed", COST_KEY, BACKBONE_KEY, "plant_io_bits_per_second", ERROR_KEY)
     return {k: row.get(k) for k in keys}
 
 
 def headline(
-    rows: Sequence[Mapping[str, Any]], target_error: float = DEFAULT_TARGET_ERROR
+    rows: Sequence[Mapping[str, Any]],
+    target_error: float = DEFAULT_TARGET_ERROR,
+    *,
+    fallback: bool = True,
 ) -> dict[str, Any]:
     """Cheapest adaptive point against the cheapest float32 point reaching ``target_error``.
 
@@ -859,6 +876,10 @@ def headline(
     is cheaper); ``backbone_ratio`` is the same for SYNC + STATE traffic
     alone. The headline period is the one whose adaptive point is cheapest;
     every period is listed under ``by_period``.
+
+    When no period has both, ``tightest_common`` (with ``fallback``) holds
+    the same comparison at the tightest error that both kinds reach at one
+    period, ``min over h of max(best adaptive error, best float32 error)``.
     """
     valid = [
         (i, r) for i, r in enumerate(rows)
@@ -892,7 +913,8 @@ def headline(
     out: dict[str, Any] = {
         "target_error": target_error, "error": ERROR_KEY, "cost": COST_KEY,
         "reached": False, "control_period_s": None, "adaptive": None, FLOAT32: None,
-        "ratio": None, "backbone_ratio": None, "by_period": by_period,
+        "ratio": None, "backbone_ratio": None, "tightest_common": None,
+        "by_period": by_period,
     }
     both = [e for e in by_period if e["ratio"] is not None]
     if both:
@@ -900,6 +922,13 @@ def headline(
         out.update({k: best_entry[k] for k in
                     ("control_period_s", "adaptive", FLOAT32, "ratio", "backbone_ratio")})
         out["reached"] = True
+    elif fallback:
+        common = [max(e["adaptive_best_error"], e[f"{FLOAT32}_best_error"]) for e in by_period
+                  if e["adaptive_best_error"] is not None
+                  and e[f"{FLOAT32}_best_error"] is not None]
+        if common:
+            tight = headline(rows, min(common), fallback=False)
+            out["tightest_common"] = {k: v for k, v in tight.items() if k != "by_period"}
     out["message"] = headline_text(out)
     return out
 
@@ -910,8 +939,11 @@ def headline_text(head: Mapping[str, Any]) -> str:
     if head.get("reached"):
         a, f = head["adaptive"], head[FLOAT32]
         text = (
-            f"headline: final position error <= {target:g} m at h = {head['control_period_s']:g} s: "
-            f"adaptive ({a['state_bits']}-bit states) {a[COST_KEY]:,.0f} bit/s vs float32 "
+            f"headline: final position error <= {target:g} m "
+            f"at h = {head['control_period_s']:g} s: "
+            f"adaptive ({a['state_bits']}-bit states"
+            f"{', event-triggered' if a.get('event_triggered') else ''}) "
+            f"{a[COST_KEY]:,.0f} bit/s vs float32 "
             f"{f[COST_KEY]:,.0f} bit/s on the wire, ratio {head['ratio']:.3f}"
         )
         if head.get("backbone_ratio") is not None:
@@ -924,8 +956,12 @@ def headline_text(head: Mapping[str, Any]) -> str:
         bests.append(f"h = {e['control_period_s']:g} s: best adaptive {_sci(a_err)}, "
                      f"best float32 {_sci(f_err)}")
     detail = "; ".join(bests) if bests else "no finished points"
-    return (f"headline: no control period at which both an adaptive and a float32 point reach "
+    text = (f"headline: no control period at which both an adaptive and a float32 point reach "
             f"final position error <= {target:g} m ({detail})")
+    tight = head.get("tightest_common")
+    if tight and tight.get("reached"):
+        text += "\n  tightest error both reach: " + headline_text(tight).removeprefix("headline: ")
+    return text
 
 
 # --------------------------------------------------------------------------- the plot
@@ -946,13 +982,13 @@ def plot_pareto(
     One colour per quantizer (float32 in black), one marker per control
     period; each point is labelled with its state codeword width.
     """
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 - plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+    from matplotlib.lines import Line2D  # noqa: PLC0415
 
-    periods = sorted({r.get("control_period_s") for r in rows
+    periods = sorted({float(r["control_period_s"]) for r in rows
                       if isinstance(r.get("control_period_s"), int | float)})
     marker_of = {h: _MARKERS[i % len(_MARKERS)] for i, h in enumerate(periods)}
     kinds = [k for k in SWEEP_KINDS if any(r.get("quantizer") == k for r in rows)]
@@ -966,7 +1002,7 @@ def plot_pareto(
                 continue
             kind = row.get("quantizer")
             ax.scatter(x, y, color=_COLOURS.get(str(kind), "grey"),
-                       marker=marker_of.get(row.get("control_period_s"), "o"),
+                       marker=marker_of.get(float(row.get("control_period_s") or 0), "o"),
                        s=46, zorder=3, alpha=0.85,
                        edgecolors="none" if kind != FLOAT32 else "white")
             ax.annotate(_fmt_bits(row), (x, y), textcoords="offset points", xytext=(4, 4),

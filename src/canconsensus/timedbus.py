@@ -6,7 +6,10 @@ cannot tell whether a control period's frames fit on the wire.  :class:`TimedBus
 can: every frame occupies its :class:`Segment` for its exact wire length
 (:func:`canconsensus.wire.frame_bits_for_message`: stuff bits, CRC, EOF and the
 3-bit interframe space included) at the segment's bitrate, and frames waiting
-for the bus are ordered by CAN arbitration.
+for the bus are ordered by CAN arbitration.  (The length is computed by a
+table-driven equivalent of ``wire.frame_bits``, about ten times faster on a
+payload not seen before; the tests check the two agree, and anything unusual
+is handed to ``wire`` itself.)
 
 Usage::
 
@@ -72,13 +75,26 @@ Reactions.
     their inboxes between steps; :meth:`~Segment.advance_until` delivers a batch
     without giving anyone a chance to react in between.
 
+Moving time.
+    :meth:`Segment.advance` completes exactly one transmission.
+    :meth:`Segment.advance_until` ``(t)`` completes every transmission that
+    ends at or before ``t`` and then sets ``now = t`` (``t`` in the past: no
+    effect).  :meth:`Segment.set_time` ``(t)`` does the same but refuses to go
+    backwards (:class:`ValueError`); use it to step to the start of the next
+    control period.  A transmission that is still on the wire at ``t`` goes on:
+    frames queued at ``t`` wait for it, and a frame that has not started yet
+    competes with them in the next round.  When a period's frames do not fit
+    (overload), they stay pending and :meth:`Segment.next_delivery_time` lies
+    beyond the period's end; the backlog carries over.
+
 Receiving.
     :meth:`TimedBus.recv` never waits: it returns the next frame in the inbox,
     or ``None`` when the inbox is empty, whatever the timeout (in a
     single-threaded lockstep nobody could advance time while it waited, so
     waiting would only stall; ``timeout=None`` does not block either).
     Iterating over a bus drains its inbox and stops.  For the same reason a
-    :class:`can.Notifier` thread would spin on this bus; drive it in lockstep.
+    :class:`can.Notifier` thread would spin on this bus, and ``send_periodic``
+    (threads on the wall clock) is meaningless here; drive it in lockstep.
 
 Statistics.
     :meth:`Segment.stats` reports frames, bits, busy time, utilisation and,
@@ -119,7 +135,7 @@ import heapq
 import threading
 from array import array
 from collections import deque
-from collections.abc import Callable, Hashable, Iterator
+from collections.abc import Callable, Iterator
 from enum import Enum
 from fractions import Fraction
 from math import lcm
@@ -127,7 +143,7 @@ from typing import Any, Final
 
 from can import BusABC, BusState, CanOperationError, Message
 from can.bus import CanProtocol
-from can.typechecking import AutoDetectedConfig
+from can.typechecking import AutoDetectedConfig, Channel
 
 from canconsensus.wire import CRC15_POLY, TAIL_BITS, frame_bits_for_message
 
@@ -145,14 +161,14 @@ _PASSIVE_LIMIT: Final = 128
 _BUS_OFF_LIMIT: Final = 255
 _TEC_STEP: Final = 8
 _NOT_OFF: Final = -1
-_CACHE_LIMIT: Final = 65536
+_CACHE_LIMIT: Final = 16384
 
 _heappush = heapq.heappush
 _heappop = heapq.heappop
 _new_message = Message.__new__
 
 #: Segments by channel; guarded by ``_segments_lock``.
-_segments: Final[dict[Hashable, Segment]] = {}
+_segments: Final[dict[Any, Segment]] = {}
 _segments_lock: Final = threading.RLock()
 
 
@@ -185,17 +201,24 @@ def _priority(arbitration_id: int, is_extended: bool, is_remote: bool) -> int:
 # Fast exact frame length.  canconsensus.wire is the reference (bit by bit,
 # cached); a payload that changes every period misses any cache, and
 # rebuilding the bit list there costs more than the whole delivery.  This
-# computes the same number on whole integers, 16 bits at a time: a CRC-15
-# table (the register starts at 0, so leading zero padding changes nothing;
-# feeding 16 bits ``w`` into register ``r`` is feeding ``(r << 1) ^ w`` into a
-# zero register) and a bit-stuffing automaton whose state is (last bit, run
-# length 1..4), padded in front with alternating bits that never stuff.  The
-# tests check it against wire.frame_bits on random and edge-case frames; any
-# frame outside the plain valid cases is handed to wire (which also raises
-# its ValueError for invalid ones).
+# computes the same number on whole integers, 16 bits at a time, with the
+# header's share precomputed once per (ID, IDE, RTR, DLC):
+# - CRC-15 is linear with a zero start, so CRC(header, data) =
+#   CRC(header followed by zeros) ^ CRC(data), and CRC(data) is the XOR of one
+#   table look-up per 16-bit word of the data (a table per word position);
+# - bit stuffing is an automaton whose state is (last bit, run length 1..4),
+#   run over 16-bit chunks; the stuffed region is padded in front with
+#   alternating bits (which never stuff) to a whole number of chunks, and the
+#   state after the chunks that hold only pad and header bits is cached.
+# The tests check it against wire.frame_bits on random and edge-case frames;
+# any frame outside the plain valid cases is handed to wire (which also
+# raises its ValueError for invalid ones).
+
+_WORD: Final = 0xFFFF
 
 
-def _crc15_tables() -> array[int]:
+def _crc15_word_tables() -> tuple[array[int], ...]:
+    """``tables[j][w]``: CRC-15 contribution of the 16-bit word ``w`` followed by ``16 j`` zeros."""
     byte_table = []
     for byte in range(256):
         crc = byte << 7
@@ -204,7 +227,11 @@ def _crc15_tables() -> array[int]:
         byte_table.append(crc & 0x7FFF)
     # CRC of (hi, 0x00) and, by linearity, of (hi, lo) = that ^ CRC of (lo)
     high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
-    return array("H", [h ^ low for h in high for low in byte_table])
+    word = array("H", [h ^ low for h in high for low in byte_table])
+    tables = [word]
+    for _ in range(3):  # feeding 16 zero bits into register r = looking up (r << 1)
+        tables.append(array("H", [word[c << 1] for c in tables[-1]]))
+    return tuple(tables)
 
 
 def _stuff_table() -> bytes:
@@ -238,20 +265,24 @@ def _stuff_table() -> bytes:
     return b"".join(rows[entry] for entry in byte_table)
 
 
-_CRC16: Final = _crc15_tables()
+_CRC_WORDS: Final = _crc15_word_tables()
+_CRC_W0: Final = _CRC_WORDS[0]
+_CRC_W1: Final = _CRC_WORDS[1]
+_CRC_W2: Final = _CRC_WORDS[2]
+_CRC_W3: Final = _CRC_WORDS[3]
 _STUFF16: Final = _stuff_table()
-_STUFF_START: Final = 4 << 16  # last bit 1, run 1: the alternating pad then SOF (0) gives (0, 1)
 _ALTERNATING: Final = 0x5555  # pad bits, ending in 1
 
+# (arbitration_id, is_extended, is_remote, dlc, n) ->
+#   (header CRC share, stuffing state << 16, stuff bits so far, header bits left,
+#    their value, fixed bits of the frame)
+_headers: Final[dict[tuple[int, bool, bool, int, int], tuple[int, int, int, int, int, int]]] = {}
 
-def _fast_frame_bits(
-    arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes
-) -> int:
-    """Exact wire length (bit times, interframe space included), as wire.frame_bits.
 
-    Returns -1 for anything but a valid classic data or remote frame.
-    """
-    n = len(data)
+def _header(
+    arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, n: int
+) -> tuple[int, int, int, int, int, int] | None:
+    """Precompute the header's share of a frame's length (``None`` if the frame is invalid)."""
     if (
         type(arbitration_id) is not int
         or arbitration_id < 0
@@ -263,43 +294,84 @@ def _fast_frame_bits(
             else (dlc == n <= 8 or (n == 8 and 8 <= dlc <= 15))
         )
     ):
-        return -1
+        return None
     rtr = 64 if is_remote else 0
     if is_extended:
         # SOF base(11) SRR IDE ext(18) RTR r1 r0 DLC(4): 39 bits
-        seq = (
+        head = (
             ((arbitration_id >> 18) << 27)
             | (3 << 25)
             | ((arbitration_id & 0x3FFFF) << 7)
             | rtr
             | dlc
         )
-        width = 39 + 8 * n
+        width = 39
     else:
         # SOF ID(11) RTR IDE r0 DLC(4): 19 bits
-        seq = (arbitration_id << 7) | rtr | dlc
-        width = 19 + 8 * n
-    if n:
-        seq = (seq << (8 * n)) | int.from_bytes(data, "big")
-    crc_table = _CRC16
+        head = (arbitration_id << 7) | rtr | dlc
+        width = 19
+    # CRC share: the header followed by 8n zero bits, fed 16 bits at a time
     crc = 0
-    shift = ((width + 15) & ~15) - 16
+    shifted = head << (8 * n)
+    shift = ((width + 8 * n + 15) & ~15) - 16
     while shift >= 0:
-        crc = crc_table[((crc << 1) ^ (seq >> shift)) & 0xFFFF]
+        crc = _CRC_W0[((crc << 1) ^ (shifted >> shift)) & _WORD]
         shift -= 16
-    total = width + 15  # SOF .. last CRC bit
-    pad = -total & 15
-    seq = ((_ALTERNATING & ((1 << pad) - 1)) << total) | (seq << 15) | crc
-    stuff_table = _STUFF16
-    state = _STUFF_START
+    # stuffing over the whole chunks that hold only pad and header bits
+    region = width + 8 * n + 15  # SOF .. last CRC bit
+    pad = -region & 15
+    lead = ((_ALTERNATING & ((1 << pad) - 1)) << width) | head
+    lead_width = pad + width
+    left = lead_width & 15
+    state = 4 << 16  # last bit 1, run 1: after the alternating pad
     stuffed = 0
-    shift = total + pad - 16
-    while shift >= 0:
-        entry = stuff_table[state | ((seq >> shift) & 0xFFFF)]
+    shift = lead_width - 16
+    while shift >= left:
+        entry = _STUFF16[state | ((lead >> shift) & _WORD)]
         state = (entry >> 4) << 16
         stuffed += entry & 15
         shift -= 16
-    return total + stuffed + TAIL_BITS
+    return crc, state, stuffed, left, lead & ((1 << left) - 1), region + TAIL_BITS
+
+
+def _fast_frame_bits(
+    arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes
+) -> int:
+    """Exact wire length (bit times, interframe space included), as wire.frame_bits.
+
+    Returns -1 for anything but a valid classic data or remote frame.
+    """
+    n = len(data)
+    key = (arbitration_id, is_extended, is_remote, dlc, n)
+    header = _headers.get(key)
+    if header is None:
+        header = _header(arbitration_id, is_extended, is_remote, dlc, n)
+        if header is None:
+            return -1
+        if len(_headers) >= _CACHE_LIMIT:
+            _headers.clear()
+        _headers[key] = header
+    crc, state, stuffed, left, value, fixed = header
+    if n:
+        d = int.from_bytes(data, "big")
+        crc ^= _CRC_W0[d & _WORD]
+        if n > 2:
+            crc ^= _CRC_W1[(d >> 16) & _WORD]
+            if n > 4:
+                crc ^= _CRC_W2[(d >> 32) & _WORD]
+                if n > 6:
+                    crc ^= _CRC_W3[d >> 48]
+        tail = (((value << (8 * n)) | d) << 15) | crc
+    else:
+        tail = (value << 15) | crc
+    table = _STUFF16
+    shift = left + 8 * n - 1  # + 15 - 16
+    while shift >= 0:
+        entry = table[state | ((tail >> shift) & _WORD)]
+        state = (entry >> 4) << 16
+        stuffed += entry & 15
+        shift -= 16
+    return fixed + stuffed
 
 
 def _check_bitrate(bitrate: object) -> int:
@@ -324,7 +396,14 @@ class Segment:
     timing, arbitration and delivery semantics.
     """
 
-    def __init__(self, channel: Hashable, bitrate: int) -> None:
+    _stats_since: int
+    _n_frames: int
+    _n_bits: int
+    _delay_total: int
+    _delay_max: int
+    _per_id: dict[int, list[int]]
+
+    def __init__(self, channel: Channel, bitrate: int) -> None:
         self.channel: Final = channel
         self.bitrate: Final[int] = _check_bitrate(bitrate)
         #: Clock resolution: ticks per second (a multiple of both 10**9 and the bitrate).
@@ -714,7 +793,7 @@ class Segment:
         self._delay_total = 0
         self._delay_max = 0
         # arbitration_id -> [frames, bits, total delay ticks, max delay ticks]
-        self._per_id: dict[int, list[int]] = {}
+        self._per_id = {}
 
     def stats(self) -> dict[str, Any]:
         """Traffic statistics since creation or :meth:`reset_stats`; times in seconds.
@@ -760,7 +839,7 @@ class Segment:
         }
 
 
-def _copy_message(msg: Message, data: bytes | bytearray, channel: Hashable) -> Message:
+def _copy_message(msg: Message, data: bytes | bytearray, channel: Channel) -> Message:
     """A cheap copy of a classic CAN message (no constructor checks), marked as received."""
     copy = _new_message(Message)
     copy.timestamp = msg.timestamp
@@ -778,7 +857,7 @@ def _copy_message(msg: Message, data: bytes | bytearray, channel: Hashable) -> M
     return copy
 
 
-def get_segment(channel: Hashable) -> Segment:
+def get_segment(channel: Channel) -> Segment:
     """The segment currently shared by the open buses on ``channel`` (KeyError if none)."""
     with _segments_lock:
         return _segments[channel]
@@ -803,7 +882,7 @@ class TimedBus(BusABC):
 
     def __init__(
         self,
-        channel: Hashable = "seg0",
+        channel: Channel = "seg0",
         bitrate: int | None = 500_000,
         receive_own_messages: bool = False,
         can_filters: Any = None,

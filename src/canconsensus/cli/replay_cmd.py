@@ -10,6 +10,7 @@ from typing import Any
 import can
 import can.cli
 
+from ..errors import CanConsensusError
 from ..outputs import write_json
 from ..replay import LOG_SUFFIXES, play, replay
 from .common import positive_float
@@ -80,7 +81,16 @@ def run(args: argparse.Namespace) -> int:
     print(headline(summary))
     if not args.play:
         return 0
-    bus = can.cli.create_bus_from_namespace(args)
+    try:
+        bus = can.cli.create_bus_from_namespace(args)
+    except argparse.ArgumentError as exc:
+        cause = exc.__cause__ or exc
+        why = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+        channel = getattr(args, "channel", None)
+        where = f" channel {channel!r}" if channel is not None else ""
+        raise CanConsensusError(
+            f"--play: cannot open the {getattr(args, 'interface', '?')} bus{where}: {why}"
+        ) from None
     try:
         played = play(args.file, bus, speed=args.speed)
     finally:

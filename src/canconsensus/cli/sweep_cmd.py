@@ -54,6 +54,15 @@ def _int_at_least(lo: int) -> Callable[[str], int]:
     return parse
 
 
+def _switch(text: str) -> bool:
+    value = text.lower()
+    if value in ("on", "true", "yes", "1"):
+        return True
+    if value in ("off", "false", "no", "0"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+
+
 def _number(text: str) -> float:
     try:
         return float(text)
@@ -82,7 +91,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="run the points on an existing Dask cluster, e.g. tcp://127.0.0.1:8786 "
                    "(needs pip install 'canconsensus[dask]')")
     p.add_argument("--target-error", type=positive_float, metavar="E",
-                   help=f"final position error (m) for the headline (default {DEFAULT_TARGET_ERROR:g})")
+                   help="final position error (m) for the headline "
+                   f"(default {DEFAULT_TARGET_ERROR:g})")
     p.add_argument("--no-plots", action="store_true", help="skip pareto.png")
     g = p.add_argument_group("axes")
     g.add_argument("--quantizers", type=_list_of(_kind, "quantizer kinds"), metavar="LIST",
@@ -100,6 +110,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     g.add_argument("--followers", type=_list_of(_int_at_least(1), "integers"), metavar="LIST",
                    help="numbers of followers (the paper's graph, generalised: leader to 1 "
                    "and N, i <-> i+1)")
+    g.add_argument("--event-triggered", type=_list_of(_switch, "on/off values"), metavar="LIST",
+                   help="event-triggered STATE transmission: off, on or off,on "
+                   "(float32 points are always periodic)")
     g.add_argument("--loss", type=_list_of(_number, "numbers"), metavar="LIST",
                    help="frame loss rates (not available yet)")
     g.add_argument("--duration", type=positive_float, metavar="S", help="run length (s)")
@@ -108,6 +121,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 _AXES = (("quantizers", "quantizers"), ("state_bits", "state_bits"), ("period", "periods"),
          ("seeds", "seeds"), ("omega", "omegas"), ("followers", "followers"),
+         ("event_triggered", "event_triggered"),
          ("duration", "duration_s"))
 
 

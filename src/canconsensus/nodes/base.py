@@ -11,11 +11,14 @@ in flight; real time: the deadline passed).
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Mapping
 from typing import Any
 
 import can
 
+from ..e2e import E2EReceiver, E2EStatus
+from ..faults import FaultInjector
 from ..dbc import COUNTER_MOD, SYNC_COUNTER_BITS, Decoded, FrameCodec, message_class
 from ..scenario import Scenario
 
@@ -58,6 +61,11 @@ class Node:
         self.last_step = scenario.n_steps
         self.period = scenario.control_period_s
         self._pending: dict[tuple[str, int, int], dict[str, Any]] = {}
+        plan = scenario.faults
+        self.faults = FaultInjector(plan, scenario.seed, self.name) if plan.active else None
+        self.crc_rejected: list[tuple[int, float]] = []
+        self.e2e_status: Counter[str] = Counter()
+        self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_late = 0
         self.frames_missing = 0
@@ -72,7 +80,14 @@ class Node:
         return seen
 
     def send(self, msg: can.Message) -> None:
-        self.buses[bus_for_class(message_class(msg.arbitration_id))].send(msg)
+        kind = message_class(msg.arbitration_id)
+        if self.faults is not None:
+            data = self.faults.transmit(self.step * self.period, kind, msg.arbitration_id,
+                                        bytes(msg.data))
+            if data is None:
+                return
+            msg.data = bytearray(data)
+        self.buses[bus_for_class(kind)].send(msg)
         self.frames_sent += 1
 
     def timestamp(self, step: int) -> float:
@@ -105,6 +120,16 @@ class Node:
         if decoded is None:
             self.frames_unknown += 1
             return
+        if decoded.crc_ok is not None:
+            if not decoded.crc_ok:  # never apply a corrupted value
+                self.crc_rejected.append((msg.arbitration_id, round(float(msg.timestamp), 9)))
+                self.e2e_status["ERROR"] += 1
+                return
+            receiver = self._e2e.setdefault(msg.arbitration_id, E2EReceiver(15, 16))
+            status = receiver.check(int(decoded.values["CNT"]), True)
+            self.e2e_status[status.name] += 1
+            if status is E2EStatus.REPEATED:  # never apply a repeated value
+                return
         if decoded.kind == "SYNC":
             step = self._sync_step(int(decoded.values["COUNTER"]))
         elif "CNT" in decoded.values:
@@ -157,9 +182,21 @@ class Node:
         """The awaited frames did not come; proceed without them. True if it progressed."""
         return False
 
+    @property
+    def name(self) -> str:
+        agent = getattr(self, "agent", None)
+        return f"follower_{agent}" if self.role == "follower" else self.role
+
     def result(self) -> dict[str, Any]:
+        events = self.faults.events if self.faults is not None else []
         return {
             "role": self.role,
+            "fault_events": [
+                {"t": e.t, "node": e.node, "kind": e.kind, "id": e.arbitration_id,
+                 "detail": e.detail} for e in events
+            ],
+            "crc_rejected": self.crc_rejected,
+            "e2e_status": dict(self.e2e_status),
             "frames_sent": self.frames_sent,
             "frames_late": self.frames_late,
             "frames_missing": self.frames_missing,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..control import AgentController, measured
+from ..control import AgentController, StateWord, measured
 from ..dbc import Decoded
 from .base import Node
 
@@ -24,8 +24,8 @@ class _AgentNode(Node):
     deadline_rank = 0
 
     def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
         self.agent = agent
+        super().__init__(*args, **kwargs)
         self.ctrl = AgentController(self.scenario, agent)
         self.zoom = self.scenario.make_zoom()  # only to turn beta into k
         self.listens = tuple(self.ctrl.neighbours)
@@ -39,7 +39,7 @@ class _AgentNode(Node):
             return True
         if decoded.kind == "SENSOR":
             return decoded.agent == self.agent
-        return decoded.kind == "STATE" and decoded.agent in self.listens
+        return decoded.kind in ("STATE", "REFRESH") and decoded.agent in self.listens
 
     def advance(self) -> None:
         while not self.done and self._try_step():
@@ -64,12 +64,13 @@ class _AgentNode(Node):
 
     def _send_state(self) -> None:
         k = self.zoom.k(self.beta)
-        c1, c2, sat, send = self.ctrl.encode_state(*self.measurement, k, self.step)
-        if send:
-            self.send(
-                self.codec.state(self.agent, self.step, self.beta, c1, c2, sat,
-                                 self.timestamp(self.step))
-            )
+        word = self.ctrl.encode_state(*self.measurement, k, self.step)
+        ts = self.timestamp(self.step)
+        if word.kind == "STATE":
+            self.send(self.codec.state(self.agent, self.step, self.beta, word.c1, word.c2,
+                                       word.saturated, ts))
+        elif word.kind == "REFRESH":
+            self.send(self.codec.refresh(self.agent, self.step, int(word.c1), int(word.c2), ts))
         self.state_sent = True
 
     def _after_state(self) -> bool:
@@ -129,32 +130,32 @@ class FollowerNode(_AgentNode):
         self.last_heard = dict.fromkeys(self.listens, 0)
         self.states_silent = 0
         self.heartbeats_missed = 0
+        self.first_miss_t: float | None = None
 
     def _after_state(self) -> bool:
-        if not all(self.has("STATE", j) for j in self.listens):
+        if not all(self.has("STATE", j) or self.has("REFRESH", j) for j in self.listens):
             return False
         self._command(missing_ok=False)
         return True
 
     def _command(self, missing_ok: bool) -> None:
         for j in self.listens:
-            values = self.take("STATE", j)
-            if values is None:
+            word = self._word(j)
+            if word is None:
                 if self.event_triggered:
                     # Silence is a zero innovation; a whole heartbeat period of it is loss.
                     self.states_silent += 1
-                    self.ctrl.receive_silence(j)
                     if self.step - self.last_heard[j] > self.heartbeat:
                         self.heartbeats_missed += 1
                 else:
                     self.frames_missing += 1  # hold the last estimate of j
-                continue
-            self.last_heard[j] = self.step
-            if self._float_states:
-                self.ctrl.receive_state(j, float(values["POS"]), float(values["VEL"]), 1.0)
+                    if self.first_miss_t is None:
+                        self.first_miss_t = self.step * self.period
+                k_j = 1.0
             else:
-                k_j = self.zoom.k(int(values["BETA"]))
-                self.ctrl.receive_state(j, int(values["POS"]), int(values["VEL"]), k_j)
+                self.last_heard[j] = self.step
+                k_j = self.zoom.k(word[1])
+            self.ctrl.receive(j, None if word is None else word[0], k_j, self.step)
         k = self.zoom.k(self.beta)
         u, index, qu, sat = self.ctrl.compute_input(*self.measurement, k)
         self.u.append(u)
@@ -162,6 +163,19 @@ class FollowerNode(_AgentNode):
         self.send(self.codec.cmd(self.agent, self.step, self.beta, index, sat,
                                  self.timestamp(self.step)))
         self._next_step()
+
+    def _word(self, j: int) -> tuple[StateWord, int] | None:
+        """Neighbour j's word of the current step and its beta, if it arrived."""
+        values = self.take("REFRESH", j)
+        if values is not None:
+            return StateWord("REFRESH", int(values["POS"]), int(values["VEL"]), False), 0
+        values = self.take("STATE", j)
+        if values is None:
+            return None
+        if self._float_states:
+            return StateWord("STATE", float(values["POS"]), float(values["VEL"]), False), 0
+        return (StateWord("STATE", int(values["POS"]), int(values["VEL"]), bool(values["SAT"])),
+                int(values["BETA"]))
 
     def _deadline_after_state(self) -> bool:
         self._command(missing_ok=True)
@@ -173,6 +187,8 @@ class FollowerNode(_AgentNode):
         out.update(
             u=self.u, qu=self.qu, input_saturations=self.ctrl.input_saturations,
             states_silent=self.states_silent, heartbeats_missed=self.heartbeats_missed,
+            safe_steps=self.ctrl.safe_steps, desync_steps=self.ctrl.desync_steps,
+            first_miss_t=self.first_miss_t,
         )
         return out
 

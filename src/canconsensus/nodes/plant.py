@@ -57,7 +57,9 @@ class PlantNode(Node):
         self._t0: float | None = None
 
     def accepts(self, decoded: Decoded) -> bool:
-        return decoded.kind == "CMD" or (decoded.kind == "STATE" and self._read_states)
+        return decoded.kind == "CMD" or (
+            decoded.kind in ("STATE", "REFRESH") and self._read_states
+        )
 
     def start(self) -> None:
         self._open_step()
@@ -99,7 +101,9 @@ class PlantNode(Node):
     def _complete(self) -> bool:
         if not all(self.has("CMD", i) for i in self.followers):
             return False
-        return not self._wait_states or all(self.has("STATE", j) for j in range(self.n_agents))
+        return not self._wait_states or all(
+            self.has("STATE", j) or self.has("REFRESH", j) for j in range(self.n_agents)
+        )
 
     def advance(self) -> None:
         while not self.done and self._complete():
@@ -112,7 +116,9 @@ class PlantNode(Node):
             if not self.has("CMD", i):
                 self.frames_missing += 1
         if self._wait_states:
-            self.frames_missing += sum(not self.has("STATE", j) for j in range(self.n_agents))
+            self.frames_missing += sum(
+                not (self.has("STATE", j) or self.has("REFRESH", j)) for j in range(self.n_agents)
+            )
         self._close_step()
         self.advance()
         return True
@@ -121,6 +127,7 @@ class PlantNode(Node):
         saturated = False
         if self._read_states:
             for j in range(self.n_agents):
+                self.take("REFRESH", j)  # absolute states carry no saturation flag
                 values = self.take("STATE", j)
                 if values is not None:
                     saturated |= bool(values["SAT"])

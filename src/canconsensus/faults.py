@@ -1,0 +1,124 @@
+"""Seeded fault injection: which frames a node's transmitter loses, corrupts or withholds.
+
+Pure decisions, no I/O: every sending node owns a :class:`FaultInjector`
+seeded from the scenario seed and the node's name, so the same scenario and
+seed give the same faults, frame for frame, in one process or many.
+
+Faults (scenario section ``[faults]``, CLI ``--loss``, ``--corrupt``,
+``--silent``):
+
+* loss: each frame of a message class is lost with a probability; with
+  ``burst_length`` > 1 a loss starts a burst of that many frames of the
+  same source;
+* corruption: flips ``corrupt_bits`` random bits of the data field of a
+  STATE or CMD frame (a fault past the CAN controller's CRC, e.g. in a
+  gateway, which only end-to-end protection can catch);
+* silence: a node sends no STATE frame over an interval, then returns.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import random
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["FaultEvent", "FaultInjector", "FaultPlan", "SilentInterval"]
+
+CLASSES = ("SYNC", "STATE", "CMD", "SENSOR")
+
+
+@dataclass(frozen=True)
+class SilentInterval:
+    node: str  # "leader", "follower_2", ...
+    start_s: float
+    duration_s: float
+
+    def covers(self, t: float) -> bool:
+        return self.start_s <= t < self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class FaultPlan:
+    loss: dict[str, float] = field(default_factory=dict)  # by message class
+    burst_length: int = 1
+    corrupt: float = 0.0
+    corrupt_bits: int = 1
+    silent: tuple[SilentInterval, ...] = ()
+
+    @property
+    def active(self) -> bool:
+        return bool(any(self.loss.values()) or self.corrupt > 0 or self.silent)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "loss": dict(self.loss),
+            "burst_length": self.burst_length,
+            "corrupt": self.corrupt,
+            "corrupt_bits": self.corrupt_bits,
+            "silent": [
+                {"node": s.node, "start_s": s.start_s, "duration_s": s.duration_s}
+                for s in self.silent
+            ],
+        }
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    t: float
+    node: str
+    kind: str  # "lost", "corrupted", "silenced"
+    arbitration_id: int
+    detail: str = ""
+
+
+class FaultInjector:
+    """The fault decisions of one node's transmitter."""
+
+    def __init__(self, plan: FaultPlan, seed: int, node: str) -> None:
+        self.plan = plan
+        self.node = node
+        digest = hashlib.sha256(f"{seed}/{node}".encode()).digest()
+        self._rng = random.Random(int.from_bytes(digest[:8], "little"))
+        self._burst: dict[int, int] = {}
+        self.events: list[FaultEvent] = []
+        self._silent = tuple(s for s in plan.silent if s.node == node)
+
+    def transmit(
+        self, t: float, kind: str, arbitration_id: int, data: bytes
+    ) -> bytes | None:
+        """The data that reaches the bus, or None if the frame is lost or withheld."""
+        if kind == "STATE" and any(s.covers(t) for s in self._silent):
+            self.events.append(FaultEvent(t, self.node, "silenced", arbitration_id))
+            return None
+        left = self._burst.get(arbitration_id, 0)
+        if left > 0:
+            self._burst[arbitration_id] = left - 1
+            self.events.append(FaultEvent(t, self.node, "lost", arbitration_id, "burst"))
+            return None
+        p = self.plan.loss.get(kind, 0.0)
+        if p > 0 and self._rng.random() < p:
+            self._burst[arbitration_id] = self.plan.burst_length - 1
+            self.events.append(FaultEvent(t, self.node, "lost", arbitration_id))
+            return None
+        if self.plan.corrupt > 0 and kind in ("STATE", "CMD") and data:
+            if self._rng.random() < self.plan.corrupt:
+                flipped = bytearray(data)
+                positions = self._rng.sample(range(8 * len(data)), min(self.plan.corrupt_bits,
+                                                                         8 * len(data)))
+                for pos in positions:
+                    flipped[pos // 8] ^= 1 << (pos % 8)
+                self.events.append(FaultEvent(
+                    t, self.node, "corrupted", arbitration_id,
+                    "bits " + ",".join(str(p) for p in sorted(positions)),
+                ))
+                return bytes(flipped)
+        return data
+
+    def counts(self) -> dict[str, int]:
+        out = {"frames_dropped": 0, "frames_corrupted": 0, "frames_silenced": 0}
+        for e in self.events:
+            key = {"lost": "frames_dropped", "corrupted": "frames_corrupted",
+                   "silenced": "frames_silenced"}[e.kind]
+            out[key] += 1
+        return out
