@@ -153,7 +153,8 @@ def test_headline_picks_the_cheapest_period_and_reports_misses() -> None:
 def test_default_grid(paper) -> None:
     grid = default_grid(paper)
     points = grid.points()
-    assert len(points) <= 16
+    assert len(points) == 16  # at most ~16 points
+    assert {p.omega for p in points} == {None, 0.42}
     kinds = {p.quantizer for p in points}
     assert {"adaptive", FLOAT32} <= kinds
     assert len({p.state_bits for p in points if p.quantizer == "adaptive"}) >= 3
@@ -161,6 +162,17 @@ def test_default_grid(paper) -> None:
     assert len({p.control_period_s for p in points}) >= 2
     ids = [point_id(point_scenario(paper, p)) for p in points]
     assert len(set(ids)) == len(ids)
+
+
+def test_axes_given_sweep_and_the_rest_keep_the_scenario(paper) -> None:
+    assert build_grid(paper, {}) == default_grid(paper)
+    timed = build_grid(paper, {"duration_s": 2.0})
+    assert len(timed.points()) == 16
+    assert timed.duration_s == 2.0
+    bits = build_grid(paper, {"state_bits": (4, 8)}).points()
+    assert [(p.quantizer, p.state_bits, p.control_period_s, p.omega) for p in bits] == [
+        ("adaptive", 4, 0.01, None), ("adaptive", 8, 0.01, None)]
+    assert sweep.scenario_grid(paper).points() == [SweepPoint("adaptive", 12, 0.01)]
 
 
 def test_point_scenarios_and_stable_ids(paper) -> None:
@@ -252,6 +264,11 @@ def test_study_file(paper, tmp_path: Path) -> None:
     grid = build_grid(paper, loaded)
     assert len(grid.points()) == 3
     assert grid.duration_s == 1.0
+    own = tmp_path / "mine.toml"
+    own.write_text(paper.with_overrides(duration_s=3.0).to_toml(), encoding="utf-8")
+    study.write_text('[sweep]\nscenario = "mine.toml"\nstate_bits = [8]\n', encoding="utf-8")
+    assert sweep.load_base(None, load_study(study)).duration_s == 3.0
+    assert sweep.load_base("paper", load_study(study)).duration_s == 30.0  # the CLI's wins
     bad = tmp_path / "bad.toml"
     bad.write_text("[sweep]\nbitz = [1]\n", encoding="utf-8")
     with pytest.raises(ScenarioError, match=r"bad.toml: sweep.bitz: unknown key"):

@@ -223,6 +223,22 @@ class AgentController:
         else:
             codec.apply(word.c1, word.c2, k)  # type: ignore[arg-type]
 
+    def receive_late(self, j: int, c1: int, c2: int, k: float) -> None:
+        """Neighbour j's STATE of the previous step, after its deadline.
+
+        At the deadline the estimate ran on by its prediction; adding the
+        decoded innovation now, before this step's prediction, gives exactly
+        the sender's estimate again.
+        """
+        codec = self.neighbours[j][1]
+        if not isinstance(codec, DifferentialCodec):
+            return
+        c = codec.coding
+        codec.x1 += c1 * (k * c.position_step)
+        codec.x2 += c2 * (k * c.velocity_step)
+        self.missed[j] = 0
+        self.desync_since[j] = None
+
     @property
     def safe_mode(self) -> bool:
         """Timed out on a neighbour, or back from a time-out without a fresh REFRESH."""

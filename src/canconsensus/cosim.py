@@ -25,7 +25,7 @@ from typing import Any
 import can
 import numpy as np
 
-from .dbc import FrameCodec, build_database
+from .dbc import FrameCodec, build_database, message_class
 from .errors import CanConsensusError, NodeTimeoutError
 from .nodes.base import BACKBONE, PLANT_BUS, Node
 from .nodes.controller import make_agent_node
@@ -89,17 +89,18 @@ def make_node(
     realtime: bool = False,
     log_paths: Sequence[Path] = (),
     dbc_text: str | None = None,
+    clocked: bool = False,
 ) -> Node:
     if role == "plant":
-        return PlantNode(scenario, codec, buses, realtime=realtime)
+        return PlantNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
     if role == "leader":
-        return make_agent_node(0, scenario, codec, buses, realtime=realtime)
+        return make_agent_node(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
     if role == "follower":
         if agent is None or not 1 <= agent <= scenario.n_followers:
             raise CanConsensusError(
                 f"follower: give an ID in 1..{scenario.n_followers}, got {agent!r}"
             )
-        return make_agent_node(agent, scenario, codec, buses, realtime=realtime)
+        return make_agent_node(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
     if role == "logger":
         return LoggerNode(
             scenario, codec, buses, realtime=realtime, log_paths=log_paths, dbc_text=dbc_text
@@ -131,13 +132,23 @@ def run_cosim(
     text = str(db.as_dbc_string())
     nodes: list[Node] = []
     try:
+        timed = config.interface == "timed"
+        if timed and realtime:
+            raise CanConsensusError("the timed bus runs in virtual time; drop --realtime")
         for role, agent in _node_roles(scenario):
             nodes.append(
                 make_node(role, agent, scenario, codec, config.open_for(scenario),
-                          realtime=realtime, log_paths=log_paths, dbc_text=text)
+                          realtime=realtime, log_paths=log_paths, dbc_text=text, clocked=timed)
             )
-        _drive(nodes, max_idle_rounds)
+        if timed:
+            segments = _segments(config)
+            _drive_timed(nodes, segments)
+        else:
+            segments = []
+            _drive(nodes, max_idle_rounds)
         results = {_key(n): n.result() for n in nodes}
+        if segments:
+            results["plant"]["timing"] = timing_summary(segments, scenario)
     finally:
         for node in nodes:
             node.shutdown()
@@ -182,6 +193,84 @@ def _drive(nodes: Sequence[Node], max_idle_rounds: int) -> None:
             if idle > max_idle_rounds:
                 waiting = ", ".join(_key(n) for n in workers if not n.done)
                 raise NodeTimeoutError(f"lockstep stalled: {waiting} wait for frames that never come")
+
+
+def _segments(config: BusConfig) -> list[Any]:
+    from .timedbus import get_segment
+
+    channels = [config.channel] + ([config.plant_channel] if config.plant_channel else [])
+    return [get_segment(str(c)) for c in channels]
+
+
+def _drive_timed(nodes: Sequence[Node], segments: Sequence[Any]) -> None:
+    """Lockstep on the timed bus: frames take their wire time, nodes act at their deadlines.
+
+    Between events every node drains what has been delivered; then virtual time
+    moves to the earliest of the next delivery on any segment and the next node
+    wake-up (the plant opens each step at t = n h and closes it at the period's
+    end; a controller stops waiting half a period after SYNC).
+    """
+    polls: list[tuple[Node, can.BusABC, bool]] = [
+        (node, bus, isinstance(node, LoggerNode)) for node in nodes for bus in node.unique_buses()
+    ]
+    workers = [n for n in nodes if not isinstance(n, LoggerNode)]
+    nodes[0].start()
+    while True:
+        for node, bus, is_logger in polls:
+            while (msg := bus.recv(0)) is not None:
+                if is_logger:
+                    node.receive(msg, bus)  # type: ignore[attr-defined]
+                else:
+                    node.handle(msg)
+        if all(n.done for n in workers):
+            if any(seg.pending() for seg in segments):  # let the closing SYNC reach the logger
+                for seg in segments:
+                    while seg.advance():
+                        pass
+                continue
+            return
+        deliveries = [(t, seg) for seg in segments
+                      if (t := seg.next_delivery_time()) is not None]
+        wakeups = [(t, n) for n in workers if (t := n.next_wakeup()) is not None]
+        if not deliveries and not wakeups:
+            waiting = ", ".join(_key(n) for n in workers if not n.done)
+            raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
+        t_delivery = min((t for t, _ in deliveries), default=float("inf"))
+        t_wake = min((t for t, _ in wakeups), default=float("inf"))
+        if t_delivery <= t_wake:
+            next(seg for t, seg in deliveries if t == t_delivery).advance()
+            continue
+        for seg in segments:
+            seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock
+        for t, node in wakeups:
+            if t == t_wake:
+                node.wakeup(t)
+
+
+def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any]:
+    """Per message class: frames and queue delays on the timed bus (seconds)."""
+    by_class: dict[str, dict[str, float]] = {}
+    busy = 0.0
+    for seg in segments:
+        stats = seg.stats()
+        busy += stats["busy_time"]
+        for aid, row in stats["per_id"].items():
+            c = by_class.setdefault(message_class(int(aid)),
+                                    {"frames": 0, "delay_total": 0.0, "delay_max": 0.0})
+            c["frames"] += row["frames"]
+            c["delay_total"] += row["queue_delay_total"]
+            c["delay_max"] = max(c["delay_max"], row["queue_delay_max"])
+    return {
+        "bus": "timed",
+        "bitrate": segments[0].bitrate,
+        "delay_s": {
+            kind: {"frames": int(c["frames"]),
+                   "mean": c["delay_total"] / c["frames"] if c["frames"] else 0.0,
+                   "max": c["delay_max"]}
+            for kind, c in sorted(by_class.items())
+        },
+        "utilisation": busy / (len(segments) * max(scenario.duration_s, 1e-12)),
+    }
 
 
 def run_node(
@@ -251,7 +340,11 @@ def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode:
         "sensor_clamped": int(plant["sensor_clamped"]),
         "frames_missing": sum(int(r["frames_missing"]) for r in results.values()),
         "frames_late": sum(int(r["frames_late"]) for r in results.values()),
+        "late_frames_used": sum(int(r.get("late_frames_used", 0)) for r in results.values()),
+        "overruns": int(plant.get("overruns", 0)),
     }
+    if "timing" in plant:
+        counters["timing"] = plant["timing"]
     counters.update(fault_counters(scenario, results))
     return RunResult(scenario, mode, traj, counters)
 

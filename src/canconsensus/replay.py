@@ -44,12 +44,16 @@ A candump ``.log`` is parsed by a fast path here (``str.split`` and
 ``bytes.fromhex``) for the usual line shape ``(ts) chan III#HEX [R|T]``;
 every other line (extended, remote, FD, error frames, anything odd) goes to
 python-can's ``CanutilsLogReader``, which stays the reader of record, so both
-give identical messages. The traffic measure itself runs through
-:class:`_ReplayMeter`, a :class:`TrafficMeter` whose ``add`` computes the
-exact wire length of standard data frames with table-driven CRC-15 and
-bit-stuffing automata (tested equal to :func:`canconsensus.wire.frame_bits`)
-instead of bit by bit; everything else (rare frame kinds, decoding, the
-figures) is :class:`TrafficMeter`'s own code.
+give identical messages (tested). The measure runs through
+:class:`_ReplayMeter`, a :class:`TrafficMeter` with a fast path for
+standard data frames: the exact wire length from table-driven CRC-15 and
+bit-stuffing automata (tested equal to :func:`canconsensus.wire.frame_bits`,
+about ten times faster), no decoding of STATE/CMD frames whose length
+already proves them known, and counters summed per class and channel;
+every figure is then :class:`TrafficMeter`'s own code, and tests hold the
+two meters equal on random frames. On a 1,000,000-frame candump log this
+decodes and measures about 2.3 to 2.8 times faster (CPU time) than
+``cantools decode``.
 """
 
 from __future__ import annotations

@@ -81,6 +81,7 @@ __all__ = [
     "point_scenario",
     "run_point",
     "run_sweep",
+    "scenario_grid",
     "write_results",
 ]
 
@@ -194,23 +195,28 @@ class SweepPoint:
 
 
 def default_grid(scenario: Scenario) -> SweepGrid:
-    """The grid of ``canconsensus sweep SCENARIO`` without axis flags (14 points).
+    """The grid of ``canconsensus sweep SCENARIO`` without axis flags (16 points).
 
-    The adaptive quantizer, the dynamic uniform quantizer of ref. [25] and
-    the float32 baseline (with the scenario's input quantizer), at 4, 8 and
-    12-bit state codewords (3, 4 and 5-byte STATE frames), at the
-    scenario's control period h and at 2h: 2 x 3 x 2 + 2 = 14 points (float32
-    has no codeword width). A scenario whose own width is not among them
-    adds it (16 points).
+    The adaptive quantizer at 4, 8 and 12-bit state codewords (3, 4 and
+    5-byte STATE frames) and the float32 baseline (with the scenario's
+    input quantizer), each at the scenario's control period h and at 2h,
+    and with the scenario's omega and omega / 2: 3 x 2 x 2 + 2 x 2 = 16
+    points. (omega / 2 is left out when the zoom design cannot take it.)
+    Other quantizers: ``--quantizers adaptive,dynamic-uniform,float32``.
     """
     h = scenario.control_period_s
-    own = scenario.differential.position_bits
-    bits = tuple(dict.fromkeys((4, 8, 12)))
+    omega = scenario.make_quantizer_omega()
+    omegas: tuple[float | None, ...] = (None, omega / 2)
+    try:
+        point_scenario(scenario, SweepPoint("adaptive", 8, h, omega=omega / 2))
+    except CanConsensusError:
+        omegas = (None,)
     return SweepGrid(
-        quantizers=("adaptive", "dynamic-uniform", FLOAT32),
-        state_bits=bits if own in bits else (*bits, own),
+        quantizers=("adaptive", FLOAT32),
+        state_bits=(4, 8, 12),
         periods=(h, 2 * h),
         seeds=(scenario.seed,),
+        omegas=omegas,
     )
 
 
@@ -225,8 +231,8 @@ def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
     kind: str | None = point.quantizer
     if kind == FLOAT32:
         coding, kind = FLOAT32, None  # the scenario's own input quantizer
-    elif base.state_coding == FLOAT32:
-        coding = "differential"  # a real quantizer kind means finite-bit states
+    elif base.state_coding != "differential":
+        coding = "differential"  # a quantizer kind means finite-bit codeword states
     if point.state_bits is not None:
         states = base.data["states"]
         extra["states"] = {
@@ -437,17 +443,35 @@ def _axis_value(name: str, value: Any, where: str) -> Any:
     return _positive_number(value, where)
 
 
+def scenario_grid(scenario: Scenario) -> SweepGrid:
+    """The one-point grid of the scenario as it is (every axis at its own value)."""
+    kind = FLOAT32 if scenario.state_coding == FLOAT32 else scenario.quantizer_kind
+    return SweepGrid(
+        quantizers=(kind,),
+        state_bits=(scenario.differential.position_bits,),
+        periods=(scenario.control_period_s,),
+        seeds=(scenario.seed,),
+    )
+
+
 def build_grid(
     scenario: Scenario, axes: Mapping[str, Any] | None = None
 ) -> SweepGrid:
-    """The default grid of ``scenario`` with the given axes replaced."""
-    base = default_grid(scenario)
-    fields = base.__dataclass_fields__
+    """The grid of a sweep from the axes given (CLI flags, a study file).
+
+    No axis given (``duration_s`` is not an axis): :func:`default_grid`.
+    Otherwise each axis given is swept and every other axis keeps the
+    scenario's own value (:func:`scenario_grid`): ``--state-bits 4,8``
+    alone runs the scenario's quantizer at 4 and 8 bits.
+    """
+    fields = SweepGrid.__dataclass_fields__
     chosen = {k: v for k, v in (axes or {}).items() if k in fields and v is not None}
     if chosen.get("loss"):
         raise CanConsensusError(
             "loss: not available yet (the co-simulation does not model frame loss)"
         )
+    swept = {k for k in chosen if k != "duration_s"}
+    base = scenario_grid(scenario) if swept else default_grid(scenario)
     return SweepGrid(**{**{k: getattr(base, k) for k in fields}, **chosen})
 
 

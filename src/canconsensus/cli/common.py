@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from ..quantizers import QUANTIZER_NAMES
 from ..scenario import STATE_CODINGS, Scenario, load_scenario
@@ -27,6 +28,41 @@ def add_scenario_argument(parser: argparse.ArgumentParser, optional: bool = True
     )
 
 
+def probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"a probability must lie in [0, 1], got {text!r}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def silent_interval(text: str) -> dict[str, Any]:
+    """``NODE@START+DURATION``, e.g. ``follower_2@10+1``."""
+    node, at, rest = text.partition("@")
+    start, plus, duration = rest.partition("+")
+    try:
+        if not (node and at and plus):
+            raise ValueError
+        value = {"node": node, "start_s": float(start), "duration_s": float(duration)}
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected NODE@START+DURATION (e.g. follower_2@10+1), got {text!r}"
+        ) from None
+    return value
+
+
 def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("scenario overrides")
     group.add_argument("--quantizer", choices=QUANTIZER_NAMES, help="input quantizer kind")
@@ -39,19 +75,71 @@ def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
         "--event-triggered", action="store_true",
         help="send a STATE frame only when its innovation is non-zero (plus heartbeats)",
     )
+    group.add_argument("--seed", type=non_negative_int, help="seed of the fault injection")
+    faults = parser.add_argument_group("faults and protection")
+    faults.add_argument("--loss", type=probability, metavar="P",
+                        help="probability that a STATE frame is lost")
+    faults.add_argument("--loss-all", type=probability, metavar="P",
+                        help="probability that any frame is lost")
+    faults.add_argument("--burst", type=positive_int, metavar="N",
+                        help="a loss drops N consecutive frames of that source")
+    faults.add_argument("--corrupt", type=probability, metavar="P",
+                        help="probability of a bit flip in a STATE or CMD data field")
+    faults.add_argument("--silent", type=silent_interval, action="append", metavar="NODE@T+D",
+                        help="NODE sends no STATE from T for D seconds (e.g. follower_2@10+1)")
+    faults.add_argument("--e2e", action="store_true",
+                        help="E2E-protect STATE, REFRESH and CMD frames (CRC-8 and alive counter)")
+    faults.add_argument("--refresh", type=positive_int, metavar="N",
+                        help="send an absolute REFRESH every N steps (recovers lost frames)")
+
+
+def positive_int(text: str) -> int:
+    value = non_negative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def _extra(args: argparse.Namespace) -> dict[str, Any]:
+    extra: dict[str, Any] = {}
+
+    def put(section: str, key: str, value: Any) -> None:
+        extra.setdefault(section, {})[key] = value
+
+    if getattr(args, "seed", None) is not None:
+        extra["seed"] = args.seed
+    if getattr(args, "loss", None) is not None:
+        put("faults", "loss_state", args.loss)
+    if getattr(args, "loss_all", None) is not None:
+        put("faults", "loss", args.loss_all)
+    if getattr(args, "burst", None) is not None:
+        put("faults", "burst_length", args.burst)
+    if getattr(args, "corrupt", None) is not None:
+        put("faults", "corrupt", args.corrupt)
+    if getattr(args, "silent", None):
+        put("faults", "silent", args.silent)
+    if getattr(args, "e2e", False):
+        put("protection", "e2e", True)
+    if getattr(args, "refresh", None) is not None:
+        put("protection", "refresh_steps", args.refresh)
+    if getattr(args, "bitrate", None) is not None:
+        put("can", "bitrate", args.bitrate)
+    return extra
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     scenario = load_scenario(args.scenario)
-    if any(
+    extra = _extra(args)
+    if extra or any(
         getattr(args, name, None)
         for name in ("quantizer", "no_zoom", "duration", "states", "event_triggered")
     ):
         scenario = scenario.with_overrides(
-            quantizer=args.quantizer,
-            zoom=False if args.no_zoom else None,
-            duration_s=args.duration,
-            state_coding=args.states,
+            quantizer=getattr(args, "quantizer", None),
+            zoom=False if getattr(args, "no_zoom", False) else None,
+            duration_s=getattr(args, "duration", None),
+            state_coding=getattr(args, "states", None),
             event_triggered=True if getattr(args, "event_triggered", False) else None,
+            extra=extra,
         )
     return scenario

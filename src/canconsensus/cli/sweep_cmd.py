@@ -76,8 +76,11 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         help="sweep quantizers, state bits and rates; bits/s on the wire vs consensus error",
         description="Run a grid of co-simulations over CAN (one full run per point) and write "
         "results.csv, results.json, pareto.png and pareto.txt to --out. Lists are "
-        "comma-separated; axes not given keep the default grid's values. Finished points are "
-        "kept in OUT/points/ and skipped by a rerun.",
+        "comma-separated. Without any axis flag (or study axis) the default grid runs: "
+        "adaptive at 4, 8 and 12-bit states and float32, at h and 2h, omega and omega/2 "
+        "(16 points); with one, every axis not given keeps the scenario's own value. "
+        "Finished points are kept in OUT/points/ and skipped by a rerun; Ctrl-C keeps them "
+        "and writes the results so far (exit 130).",
     )
     p.add_argument("scenario", nargs="?", default=None,
                    help="a built-in scenario (paper, single) or a TOML file "

@@ -49,6 +49,7 @@ class Node:
         buses: Mapping[str, can.BusABC],
         *,
         realtime: bool = False,
+        clocked: bool = False,
     ) -> None:
         self.scenario = scenario
         self.codec = codec
@@ -56,6 +57,8 @@ class Node:
         if PLANT_BUS not in self.buses:
             self.buses[PLANT_BUS] = self.buses[BACKBONE]
         self.realtime = realtime
+        #: On the timed bus nodes act at virtual times the driver hands them.
+        self.clocked = clocked
         self.done = False
         self.step = 0  # the step this node is assembling
         self.last_step = scenario.n_steps
@@ -140,6 +143,7 @@ class Node:
                 step += 1
         if step is None or step < self.step:
             self.frames_late += 1
+            self.late(decoded, None if step is None else step)
             return
         self._pending[(decoded.kind, decoded.agent, step)] = decoded.values
         self.advance()
@@ -151,7 +155,9 @@ class Node:
 
     def _counter_step(self, counter: int) -> int | None:
         delta = (counter - self.step) % COUNTER_MOD
-        return self.step + delta if delta < COUNTER_MOD // 2 else None
+        # Within half the counter's cycle ahead it is a current or coming step;
+        # otherwise a past one (late).
+        return self.step + delta if delta < COUNTER_MOD // 2 else self.step + delta - COUNTER_MOD
 
     def take(self, kind: str, agent: int, step: int | None = None) -> dict[str, Any] | None:
         return self._pending.pop((kind, agent, self.step if step is None else step), None)
@@ -164,6 +170,16 @@ class Node:
             del self._pending[key]
 
     # -- to override --------------------------------------------------------
+    def late(self, decoded: Decoded, step: int | None) -> None:
+        """A frame of a step already closed (``step`` None: too old to place)."""
+
+    def next_wakeup(self) -> float | None:
+        """Timed bus: the virtual time at which this node acts on its own (None: never)."""
+        return None
+
+    def wakeup(self, t: float) -> None:
+        """Timed bus: virtual time reached :meth:`next_wakeup`."""
+
     def accepts(self, decoded: Decoded) -> bool:
         """Whether this node listens to a decoded frame."""
         return False

@@ -32,6 +32,8 @@ class _AgentNode(Node):
         self._float_states = self.scenario.state_coding == "float32"
         self.state_sent = False
         self.measurement = (0.0, 0.0)
+        self.measured_step = -1
+        self.late_used = 0
         self.beta = 0
 
     def accepts(self, decoded: Decoded) -> bool:
@@ -59,6 +61,7 @@ class _AgentNode(Node):
                 return False
             self.beta = int(sync["BETA"])
             self.measurement = measured(self.scenario, int(sensor["POS"]), int(sensor["VEL"]))
+            self.measured_step = self.step
             self._send_state()
         return self._after_state()
 
@@ -81,6 +84,17 @@ class _AgentNode(Node):
         self.drop_step(self.step)
         self.state_sent = False
         self.step += 1
+
+    #: Fraction of the period after SYNC at which a controller stops waiting.
+    DEADLINE = 0.5
+
+    def next_wakeup(self) -> float | None:
+        if self.done or not self.has("SYNC", 0):
+            return None
+        return (self.step + self.DEADLINE) * self.period
+
+    def wakeup(self, t: float) -> None:
+        self.on_deadline()
 
     def on_deadline(self) -> bool:
         # Without SYNC nothing starts; a missing SENSOR keeps the last measurement.
@@ -107,6 +121,7 @@ class _AgentNode(Node):
             agent=self.agent,
             state_saturations=self.ctrl.state_saturations,
             states_suppressed=self.ctrl.states_suppressed,
+            late_frames_used=self.late_used,
         )
         return out
 
@@ -163,6 +178,28 @@ class FollowerNode(_AgentNode):
         self.send(self.codec.cmd(self.agent, self.step, self.beta, index, sat,
                                  self.timestamp(self.step)))
         self._next_step()
+
+    def late(self, decoded: Decoded, step: int | None) -> None:
+        """A frame of the step just closed, used in this one.
+
+        A late SENSOR is still the freshest measurement; a late STATE's
+        innovation corrects the estimate of its sender before this step's
+        prediction, which puts both estimates level again.
+        """
+        if decoded.kind == "SENSOR" and step is not None and decoded.agent == self.agent:
+            if not self.state_sent and step >= self.measured_step:
+                self.measurement = measured(
+                    self.scenario, int(decoded.values["POS"]), int(decoded.values["VEL"])
+                )
+                self.measured_step = step
+                self.late_used += 1
+            return
+        if (decoded.kind == "STATE" and step == self.step - 1 and not self._float_states
+                and decoded.agent in self.listens):
+            k = self.zoom.k(int(decoded.values["BETA"]))
+            self.ctrl.receive_late(decoded.agent, int(decoded.values["POS"]),
+                                   int(decoded.values["VEL"]), k)
+            self.late_used += 1
 
     def _word(self, j: int) -> tuple[StateWord, int] | None:
         """Neighbour j's word of the current step and its beta, if it arrived."""

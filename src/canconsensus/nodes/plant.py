@@ -42,6 +42,9 @@ class PlantNode(Node):
         self.beta = 0
         self.saturated = False
         self.saturated_steps = 0
+        self.overruns = 0
+        self.late_used = 0
+        self.open_at: float | None = None
         steps = s.n_steps + 1
         self.t: list[float] = []
         self.k: list[float] = []
@@ -56,13 +59,43 @@ class PlantNode(Node):
         self.sync_wall: list[float] = []
         self._t0: float | None = None
 
+    def late(self, decoded: Decoded, step: int | None) -> None:
+        """A CMD of the step just closed: the motor takes it from now on (used next step)."""
+        if decoded.kind == "CMD" and step is not None and step == self.step - 1:
+            index = int(decoded.values["Q"])
+            if abs(index) <= self.decoder.max_index:
+                k = self.zoom.k(int(decoded.values["BETA"]))
+                self.sim.set_command(decoded.agent, self.decoder.decode(index, k))
+                self.late_used += 1
+
     def accepts(self, decoded: Decoded) -> bool:
         return decoded.kind == "CMD" or (
             decoded.kind in ("STATE", "REFRESH") and self._read_states
         )
 
     def start(self) -> None:
+        self.open_at = None
         self._open_step()
+
+    def next_wakeup(self) -> float | None:
+        """Timed bus: open the next step at its start, or close this one at its end."""
+        if self.done:
+            return None
+        if self.open_at is not None:
+            return self.open_at
+        return (self.step + 1) * self.period
+
+    def wakeup(self, t: float) -> None:
+        if self.open_at is not None:
+            self.open_at = None
+            self._open_step()
+            return
+        # The period ended before every frame of the step came: an overrun.
+        self.overruns += 1
+        self.on_deadline()
+        if self.open_at is not None and self.open_at <= t:
+            self.open_at = None
+            self._open_step()
 
     def _open_step(self) -> None:
         n = self.step
@@ -156,7 +189,10 @@ class PlantNode(Node):
             return
         self.sim.step()
         self.step += 1
-        self._open_step()
+        if self.clocked:
+            self.open_at = self.step * self.period  # the driver wakes us then
+        else:
+            self._open_step()
 
     def result(self) -> dict[str, Any]:
         out = super().result()
@@ -166,6 +202,8 @@ class PlantNode(Node):
             force_limited_steps=sum(self.sim.force_limited_steps),
             sensor_clamped=self.sim.sensor_clamped,
             saturated_steps=self.saturated_steps,
+            overruns=self.overruns,
+            late_frames_used=self.late_used,
         )
         if self.sync_wall:
             out["sync_wall"] = self.sync_wall
