@@ -65,9 +65,9 @@ def test_canmatrix_reads_the_dbc() -> None:
     canmatrix_formats = pytest.importorskip("canmatrix.formats")
     db = canmatrix_formats.loadp_flat(str(GOLDEN))
     frames = {f.name: f for f in db.frames}
-    assert len(frames) == 12
+    assert len(frames) == 16  # SYNC, STATE and REFRESH x4, CMD x3, SENSOR x4
     assert frames["SYNC"].arbitration_id.id == SYNC_ID
-    assert frames["CMD_1"].size == 4
+    assert frames["CMD_1"].size == 5
     sig = frames["STATE_2"].signal_by_name("STATE_2_POS")
     assert sig.size == 12
     assert sig.is_signed
@@ -79,7 +79,14 @@ def test_codec_round_trip(paper: Scenario) -> None:
     d = codec.decode(msg)
     assert d is not None
     assert (d.kind, d.agent) == ("STATE", 2)
+    crc = d.values.pop("CRC")
     assert d.values == {"BETA": -3, "SAT": 1, "CNT": 1, "POS": 2047, "VEL": -2047}
+    assert d.crc_ok is True
+    assert msg.data[0] == crc  # E2E Profile 1: the CRC in byte 0, the counter in byte 1
+    assert msg.data[1] & 0x0F == 17 % 16
+    bad = can.Message(arbitration_id=msg.arbitration_id, data=bytes([msg.data[0] ^ 1]) + bytes(msg.data[1:]),
+                      is_extended_id=False)
+    assert codec.decode(bad).crc_ok is False  # type: ignore[union-attr]
     s = codec.decode(codec.sensor(0, 5, 123456789, -654321, 0.05))
     assert s is not None
     assert s.values == {"CNT": 5, "POS": 123456789, "VEL": -654321}
@@ -95,7 +102,7 @@ def test_mismatched_dbc_is_one_clear_error(tmp_path: Path, paper: Scenario) -> N
     with pytest.raises(DbcError, match=r"STATE_0_POS is 8 bits.*needs 12 bits"):
         load_database(path, paper)
     text = GOLDEN.read_text("utf-8")
-    start = text.index("BO_ 514 CMD_2")
+    start = text.index("BO_ 514 CMD_2")  # 0x202
     end = text.index("BO_", start + 3)
     missing = tmp_path / "missing.dbc"
     missing.write_text(text[:start] + text[end:], encoding="utf-8")

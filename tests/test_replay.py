@@ -5,7 +5,8 @@ Golden data in tests/data/replay/:
 * ``mixed.log``: one candump line of every shape python-can's reader knows
   (fast-path lines and the ones left to python-can), for parser equality.
 * ``paper_0.5s.mcap`` / ``.log``: a 0.5 s run of the paper scenario, with
-  ``paper_0.5s.live.json``, the live logger node's figures of that run.
+  ``paper_0.5s.live.json``, the live logger node's figures of that run, and
+  ``paper_0.5s.toml``, the scenario it ran (the MCAP file carries it too).
   Regenerate all three together with ``run_cosim(load_scenario("paper")
   .with_overrides(duration_s=0.5), log_paths=[...])`` and
   ``node_results["logger"]["traffic"]`` if the wire format changes.
@@ -228,7 +229,8 @@ def test_golden_run() -> None:
     live = json.loads((DATA / "paper_0.5s.live.json").read_text())
     got = replay(DATA / "paper_0.5s.mcap")
     assert_same_figures(got, live, peak_exact=True)
-    got = replay(DATA / "paper_0.5s.log")
+    # A candump log holds no scenario: give the one it was recorded with.
+    got = replay(DATA / "paper_0.5s.log", scenario=DATA / "paper_0.5s.toml")
     assert_same_figures(got, live, peak_exact=False)
 
 

@@ -227,15 +227,26 @@ def test_followers_axis_generalises_the_paper_graph(paper) -> None:
         point_scenario(paper, SweepPoint("adaptive", 8, 0.01, followers=5))
 
 
-def test_loss_is_not_available_yet(paper, tmp_path: Path) -> None:
-    with pytest.raises(CanConsensusError, match="not available yet"):
-        build_grid(paper, {"loss": (0.01,)})
-    with pytest.raises(CanConsensusError, match="not available yet"):
-        cli(["sweep", "paper", "--out", str(tmp_path), "--loss", "0.01"])
+def test_loss_axis(paper, tmp_path: Path) -> None:
+    grid = small_grid(paper, quantizers=("adaptive",), state_bits=(8,), loss=(0.0, 0.3),
+                      seeds=(0, 1))
+    assert [(p.loss, p.seed) for p in grid.points()] == [(0.0, 0), (0.0, 1), (0.3, 0), (0.3, 1)]
+    lossy = point_scenario(paper, grid.points()[2])
+    assert lossy.faults.loss["STATE"] == 0.3
+    assert "-loss0.3-h0.02-" in point_id(lossy)
+    out = run_sweep(paper, grid, tmp_path / "loss", jobs=1, plots=False)
+    clean0, clean1, lossy0, lossy1 = out.rows
+    assert [r["loss"] for r in out.rows] == [0.0, 0.0, 0.3, 0.3]
+    # Without loss the seed changes nothing; with loss frames go missing.
+    assert strip_wall([clean0])[0] == {**strip_wall([clean1])[0], "seed": 0,
+                                       "point_id": clean0["point_id"]}
+    for r in (lossy0, lossy1):
+        assert r["frames_missing"] > 0
+        assert r["state_bits_per_second"] < clean0["state_bits_per_second"]
     study = tmp_path / "study.toml"
-    study.write_text("[sweep]\nloss = [0.1]\n", encoding="utf-8")
-    with pytest.raises(CanConsensusError, match="not available yet"):
-        cli(["sweep", "--study", str(study), "--out", str(tmp_path)])
+    study.write_text("[sweep]\nloss = [1.5]\n", encoding="utf-8")
+    with pytest.raises(ScenarioError, match=r"sweep.loss: must hold probabilities"):
+        load_study(study)
 
 
 def test_bad_points_fail_before_any_run(paper, tmp_path: Path) -> None:

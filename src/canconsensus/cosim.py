@@ -244,6 +244,10 @@ def _drive_timed(nodes: Sequence[Node], segments: Sequence[Any]) -> None:
             seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock
         for t, node in wakeups:
             if t == t_wake:
+                if isinstance(node, PlantNode) and node.closing_due and any(
+                    seg.pending() for seg in segments
+                ):
+                    node.overruns += 1  # the step's frames did not fit in its period
                 node.wakeup(t)
 
 

@@ -682,7 +682,8 @@ class _Known:
     """What :class:`FrameCodec` knows of one DBC message, for the fast path."""
 
     message: Any  # cantools Message
-    kind: str
+    cls: str  # traffic class by ID range (message_class), as TrafficMeter counts it
+    kind: str  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
     agent: int
     length: int
     info_bits: int
@@ -725,20 +726,19 @@ class _ReplayMeter(TrafficMeter):
         self._bits_cache = {}
         self._acc = {}
         self._known = {}
-        codec_ids = set(self.codec.known_ids())
-        for m in self.codec.db.messages:
-            kind = message_class(m.frame_id)
-            if kind == "OTHER" or m.frame_id not in codec_ids:
-                continue
+        messages = {m.frame_id: m for m in self.codec.db.messages}
+        for frame_id, kind, agent in self.codec.catalogue():
+            m = messages[frame_id]
             plain = not m.is_multiplexed() and not m.is_container
             prefix = f"{m.name}_"
             full = {sig.name[len(prefix):]: sig.name for sig in m.signals}
-            self._known[m.frame_id] = _Known(
+            self._known[frame_id] = _Known(
                 message=m,
+                cls=message_class(frame_id),
                 kind=kind,
-                agent=0 if kind == "SYNC" else m.frame_id & 0xFF,
+                agent=agent,
                 length=m.length,
-                info_bits=self._info_bits_by_id.get(m.frame_id, 0),
+                info_bits=self._info_bits_by_id.get(frame_id, 0),
                 decode_always=kind in ("SYNC", "SENSOR") or not plain,
                 counter=full.get("COUNTER"),
                 cnt=full.get("CNT"),
@@ -784,10 +784,14 @@ class _ReplayMeter(TrafficMeter):
                     raw = known.message.decode(data, decode_choices=False, scaling=False)
                 except Exception:  # as FrameCodec.decode: a frame the DBC cannot read
                     known = None
-        kind = "OTHER" if known is None else known.kind
-        acc = self._acc.get((kind, channel))
+        if known is None:
+            self.unknown_frames += 1
+            cls = "OTHER"
+        else:
+            cls = known.cls
+        acc = self._acc.get((cls, channel))
         if acc is None:
-            acc = self._acc[(kind, channel)] = [0, 0, 0, 0]
+            acc = self._acc[(cls, channel)] = [0, 0, 0, 0]
         acc[0] += 1
         acc[1] += bits
         acc[2] += len(data)
@@ -795,9 +799,10 @@ class _ReplayMeter(TrafficMeter):
             acc[3] += known.info_bits
         self._times.append(timestamp)
         self._bits.append(bits)
-        self._classes.append(kind)
+        self._classes.append(cls)
         if raw is None or known is None:
             return
+        kind = known.kind
         if kind == "SYNC":
             counter = int(raw[known.counter])  # type: ignore[index]
             if self._sync_step is None:
@@ -819,14 +824,12 @@ class _ReplayMeter(TrafficMeter):
 
     def flush(self) -> None:
         """Fold the per-(class, channel) sums of :meth:`add_standard` into the meter."""
-        for (kind, channel), (n, bits, nbytes, info) in self._acc.items():
+        for (cls, channel), (n, bits, nbytes, info) in self._acc.items():
             self.frames += n
             self.wire_bits += bits
             self.payload_bits += 8 * nbytes
             self.information_bits += info
-            if kind == "OTHER":
-                self.unknown_frames += n
-            c = self.by_class[kind]
+            c = self.by_class[cls]
             c["frames"] += n
             c["wire_bits"] += bits
             ch = self.by_channel[str(channel or "")]

@@ -367,6 +367,12 @@ class Scenario:
             data["duration_s"] = duration_s
         if state_coding is not None:
             data["states"]["coding"] = state_coding
+            if state_coding != "differential":
+                # float32 and exact STATE frames have no room for the E2E header,
+                # and float32 states are absolute: no refresh either.
+                data["protection"]["e2e"] = False
+                if state_coding == "float32":
+                    data["protection"]["refresh_steps"] = 0
         if event_triggered is not None:
             data["states"]["event_triggered"] = event_triggered
         if extra:

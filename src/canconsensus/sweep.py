@@ -17,8 +17,8 @@ The axes
   scenario, 12 bits at 1 mm: ``step = 0.001 * 2**(12 - bits)``). It does not
   apply to ``float32`` points.
 * ``periods``: the control period h (s), i.e. the message rate.
-* ``seeds``: the scenario seed (nothing in the co-simulation draws random
-  numbers yet, so seeds give identical figures today).
+* ``seeds``: the scenario seed. It seeds the fault injection only: without
+  faults (``loss``), seeds give identical figures.
 * ``event_triggered``: event-triggered STATE transmission on or off
   (``states.event_triggered``: a frame whose innovation codewords are both
   zero is not sent, but for heartbeats). float32 points never use it.
@@ -30,7 +30,9 @@ The axes
   are linked both ways); the initial states repeat the scenario's own
   lists. The scenario's own N leaves it unchanged. Longer chains need a
   wider quantizer range M for the zoom design (an error says so).
-* ``loss``: frame loss; not available yet (an error if used).
+* ``loss``: the probability that a STATE frame is lost
+  (``faults.loss_state``, as ``canconsensus run --loss``); the losses are
+  drawn from the scenario seed, so with loss the seeds axis matters.
 
 A point is identified by a stable hash of the scenario it runs (every
 parameter, after the overrides), so two grid entries that run the same
@@ -101,7 +103,7 @@ ERROR_KEY = "final_position_error"
 PARAM_COLUMNS = (
     "point_id", "quantizer", "input_quantizer", "state_coding", "state_bits",
     "position_step", "velocity_step", "event_triggered", "control_period_s", "seed", "omega",
-    "followers", "duration_s",
+    "followers", "loss", "duration_s",
 )
 TRAFFIC_COLUMNS = (
     "bits_per_second", "backbone_bits_per_second", "plant_io_bits_per_second",
@@ -125,16 +127,12 @@ class SweepGrid:
     omegas: tuple[float | None, ...] = (None,)  # None: the scenario's own omega
     followers: tuple[int | None, ...] = (None,)  # None: the scenario's own graph
     event_triggered: tuple[bool | None, ...] = (None,)  # None: the scenario's own setting
-    loss: tuple[float, ...] = ()
+    loss: tuple[float | None, ...] = (None,)  # None: the scenario's own faults
     duration_s: float | None = None  # None: the scenario's own duration
 
     def __post_init__(self) -> None:
-        if self.loss:
-            raise CanConsensusError(
-                "loss: not available yet (the co-simulation does not model frame loss)"
-            )
         for name in ("quantizers", "state_bits", "periods", "seeds", "omegas", "followers",
-                     "event_triggered"):
+                     "event_triggered", "loss"):
             if not getattr(self, name):
                 raise CanConsensusError(f"sweep: {name}: needs at least one value")
         for kind in self.quantizers:
@@ -146,15 +144,15 @@ class SweepGrid:
 
     def points(self) -> list[SweepPoint]:
         out: list[SweepPoint] = []
-        for kind, bits, event, period, omega, followers, seed in product(
+        for kind, bits, event, period, omega, followers, loss, seed in product(
             self.quantizers, self.state_bits, self.event_triggered, self.periods, self.omegas,
-            self.followers, self.seeds,
+            self.followers, self.loss, self.seeds,
         ):
             f32 = kind == FLOAT32
             out.append(SweepPoint(
                 quantizer=kind, state_bits=None if f32 else bits,
                 event_triggered=None if f32 else event, control_period_s=period, seed=seed,
-                omega=omega, followers=followers, duration_s=self.duration_s,
+                omega=omega, followers=followers, duration_s=self.duration_s, loss=loss,
             ))
         return list(dict.fromkeys(out))  # float32 ignores bits and events: drop its repeats
 
@@ -163,7 +161,7 @@ class SweepGrid:
             "quantizers": list(self.quantizers), "state_bits": list(self.state_bits),
             "periods": list(self.periods), "seeds": list(self.seeds),
             "omegas": list(self.omegas), "followers": list(self.followers),
-            "event_triggered": list(self.event_triggered),
+            "event_triggered": list(self.event_triggered), "loss": list(self.loss),
             "duration_s": self.duration_s,
         }
 
@@ -180,6 +178,7 @@ class SweepPoint:
     followers: int | None = None
     duration_s: float | None = None
     event_triggered: bool | None = None
+    loss: float | None = None
 
     def label(self) -> str:
         bits = "f32" if self.quantizer == FLOAT32 else f"{self.state_bits}b"
@@ -190,6 +189,8 @@ class SweepPoint:
             parts.append(f"omega={self.omega:g}")
         if self.followers is not None:
             parts.append(f"N={self.followers}")
+        if self.loss is not None:
+            parts.append(f"loss={self.loss:g}")
         parts.append(f"seed={self.seed}")
         return " ".join(parts)
 
@@ -250,6 +251,8 @@ def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
         extra.setdefault("states", {})["event_triggered"] = point.event_triggered
     if point.omega is not None:
         extra["quantizer"] = {"omega": point.omega}
+    if point.loss is not None:
+        extra["faults"] = {"loss_state": point.loss}
     try:
         scenario = base.with_overrides(
             quantizer=kind, duration_s=point.duration_s, state_coding=coding, extra=extra
@@ -272,6 +275,8 @@ def point_id(scenario: Scenario) -> str:
     bits = "f32" if scenario.state_coding == FLOAT32 else f"{scenario.differential.position_bits}b"
     if getattr(scenario, "event_triggered", False):
         bits += "-et"
+    if _state_loss(scenario) > 0:
+        bits += f"-loss{_state_loss(scenario):g}"
     return f"{kind}-{bits}-h{scenario.control_period_s:g}-{digest}"
 
 
@@ -290,12 +295,18 @@ def _point_params(scenario: Scenario, pid: str) -> dict[str, Any]:
         "position_step": s.differential.position_step if finite else None,
         "velocity_step": s.differential.velocity_step if finite else None,
         "event_triggered": bool(getattr(s, "event_triggered", False)),
+        "loss": _state_loss(s),
         "control_period_s": s.control_period_s,
         "seed": s.seed,
         "omega": s.make_quantizer_omega(),
         "followers": s.n_followers,
         "duration_s": s.n_steps * s.control_period_s,
     }
+
+
+def _state_loss(scenario: Scenario) -> float:
+    faults = getattr(scenario, "faults", None)
+    return float(getattr(faults, "loss", {}).get("STATE", 0.0)) if faults is not None else 0.0
 
 
 def _flatten_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
@@ -315,7 +326,8 @@ def _flatten_summary(summary: Mapping[str, Any]) -> dict[str, Any]:
 def _traffic_columns(traffic: Mapping[str, Any]) -> dict[str, Any]:
     out = {key: traffic.get(key) for key in TRAFFIC_COLUMNS}
     by_class = traffic.get("by_class", {})
-    for cls in ("SYNC", "STATE", "CMD", "SENSOR"):
+    for cls in ("SYNC", "STATE", "CMD", "SENSOR", *sorted(set(by_class) - {
+            "SYNC", "STATE", "CMD", "SENSOR"})):
         out[f"{cls.lower()}_bits_per_second"] = by_class.get(cls, {}).get("bits_per_second", 0.0)
     return out
 
@@ -437,8 +449,8 @@ def _axis_value(name: str, value: Any, where: str) -> Any:
             raise ScenarioError(f"{where}: must hold true or false, got {value!r}")
         return value
     if name == "loss":
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ScenarioError(f"{where}: must hold numbers, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= 1:
+            raise ScenarioError(f"{where}: must hold probabilities in [0, 1], got {value!r}")
         return float(value)
     return _positive_number(value, where)
 
@@ -466,10 +478,6 @@ def build_grid(
     """
     fields = SweepGrid.__dataclass_fields__
     chosen = {k: v for k, v in (axes or {}).items() if k in fields and v is not None}
-    if chosen.get("loss"):
-        raise CanConsensusError(
-            "loss: not available yet (the co-simulation does not model frame loss)"
-        )
     swept = {k for k in chosen if k != "duration_s"}
     base = scenario_grid(scenario) if swept else default_grid(scenario)
     return SweepGrid(**{**{k: getattr(base, k) for k in fields}, **chosen})
@@ -717,6 +725,7 @@ def run_sweep(
             failed.append({"point_id": pid, "error": f"{type(exc).__name__}: {message}"})
             bar.update(failed=True)
             return
+        row["point_id"] = pid  # the id this machine gave it (a worker's may differ)
         rows[pid] = row
         write_json(points_dir / f"{pid}.json",
                    {"format": POINT_FORMAT, "point_id": pid, "row": row})
@@ -957,6 +966,11 @@ def headline(
     return out
 
 
+def _omega(row: Mapping[str, Any]) -> str:
+    value = row.get("omega")
+    return f", omega {value:g}" if isinstance(value, int | float) else ""
+
+
 def headline_text(head: Mapping[str, Any]) -> str:
     """One line (or two) saying what the headline found."""
     target = head.get("target_error")
@@ -966,8 +980,8 @@ def headline_text(head: Mapping[str, Any]) -> str:
             f"headline: final position error <= {target:g} m "
             f"at h = {head['control_period_s']:g} s: "
             f"adaptive ({a['state_bits']}-bit states"
-            f"{', event-triggered' if a.get('event_triggered') else ''}) "
-            f"{a[COST_KEY]:,.0f} bit/s vs float32 "
+            f"{', event-triggered' if a.get('event_triggered') else ''}{_omega(a)}) "
+            f"{a[COST_KEY]:,.0f} bit/s vs float32 ({_omega(f).removeprefix(', ')}) "
             f"{f[COST_KEY]:,.0f} bit/s on the wire, ratio {head['ratio']:.3f}"
         )
         if head.get("backbone_ratio") is not None:
@@ -989,6 +1003,19 @@ def headline_text(head: Mapping[str, Any]) -> str:
 
 
 # --------------------------------------------------------------------------- the plot
+
+_VARIED_LABELS = {"omega": "omega", "followers": "N followers", "loss": "STATE loss",
+                  "seed": "seed"}
+
+
+def _point_label(row: Mapping[str, Any], varied: Sequence[str]) -> str:
+    parts = [_fmt_bits(row)]
+    for key in varied:
+        value = row.get(key)
+        prefix = {"omega": "ω", "followers": "N", "loss": "p", "seed": "s"}[key]
+        parts.append(f"{prefix}{value:g}" if isinstance(value, int | float) else f"{prefix}?")
+    return " ".join(parts)
+
 
 _COLOURS = {
     "adaptive": "tab:blue", "dynamic-uniform": "tab:orange", "logarithmic": "tab:green",
@@ -1016,6 +1043,7 @@ def plot_pareto(
                       if isinstance(r.get("control_period_s"), int | float)})
     marker_of = {h: _MARKERS[i % len(_MARKERS)] for i, h in enumerate(periods)}
     kinds = [k for k in SWEEP_KINDS if any(r.get("quantizer") == k for r in rows)]
+    varied = [k for k in _VARIED_LABELS if len({r.get(k) for r in rows}) > 1]
     fig, axes = plt.subplots(1, 2, figsize=(12, 5), sharey=True)
     for ax, cost, title in ((axes[0], COST_KEY, "all traffic on the wire"),
                             (axes[1], BACKBONE_KEY, "backbone only (SYNC + STATE)")):
@@ -1029,7 +1057,8 @@ def plot_pareto(
                        marker=marker_of.get(float(row.get("control_period_s") or 0), "o"),
                        s=46, zorder=3, alpha=0.85,
                        edgecolors="none" if kind != FLOAT32 else "white")
-            ax.annotate(_fmt_bits(row), (x, y), textcoords="offset points", xytext=(4, 4),
+            ax.annotate(_point_label(row, varied), (x, y), textcoords="offset points",
+                        xytext=(4, 4),
                         fontsize=7, color=_COLOURS.get(str(kind), "grey"))
             plotted = True
         front = [(x, y) for x, y in (_xy(r, cost) for r in front_rows(rows, cost))
@@ -1054,7 +1083,10 @@ def plot_pareto(
     if target_error:
         handles.append(Line2D([], [], color="grey", ls=":", label=f"target {target_error:g} m"))
     axes[1].legend(handles=handles, fontsize=8, loc="best")
-    fig.suptitle("Bandwidth vs consensus accuracy (labels: state codeword bits)")
+    bits_label = "state codeword bits" + (
+        " (+et: event-triggered)" if any(r.get("event_triggered") for r in rows) else "")
+    what = ", ".join([bits_label] + [_VARIED_LABELS[k] for k in varied])
+    fig.suptitle(f"Bandwidth vs consensus accuracy (labels: {what})")
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)

@@ -12,6 +12,12 @@ from ..cosim import BusConfig
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     can.cli.add_bus_arguments(parser)
     parser.add_argument(
+        "--bus",
+        choices=("virtual", "timed"),
+        help="in-process bus: python-can's virtual bus (default) or our timed bus, which "
+        "models bitrate, arbitration and delays in virtual time (same as -i timed)",
+    )
+    parser.add_argument(
         "--plant-channel",
         metavar="CHANNEL",
         help="second channel for plant I/O when the scenario sets can.plant_io = 'separate'",
@@ -23,8 +29,9 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     for name in ("fd", "data_bitrate", "timing"):
         if name in args:
             kwargs[name] = getattr(args, name)
+    interface = getattr(args, "interface", None) or getattr(args, "bus", None) or "virtual"
     return BusConfig(
-        interface=getattr(args, "interface", "virtual"),
+        interface=interface,
         channel=getattr(args, "channel", None),
         plant_channel=getattr(args, "plant_channel", None),
         bitrate=getattr(args, "bitrate", None),

@@ -55,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         formats = args.log_formats or ["log", "mcap"]
         log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
         config = bus_config(args)
+        if args.processes and config.interface == "timed":
+            raise CanConsensusError("the timed bus lives in one process; drop --processes")
         if args.processes:
             result, nodes = run_processes(
                 scenario, out, bus=config, realtime=args.realtime, log_paths=log_paths
@@ -86,6 +88,15 @@ def headline(summary: dict[str, Any], traffic: dict[str, Any] | None, out: Path)
     if traffic is not None:
         parts.append(f"{traffic['bits_per_second']:,.0f} bit/s on the wire")
         parts.append(f"bus load {100 * traffic['bus_load']:.1f}% (peak {100 * traffic['peak_bus_load']:.1f}%)")
+    if summary.get("frames_dropped") or summary.get("frames_corrupted") or summary.get(
+        "frames_silenced"
+    ):
+        parts.append(
+            f"{summary['frames_dropped']} lost, {summary['frames_corrupted']} corrupted "
+            f"({summary['corruptions_detected']} detected), {summary['frames_silenced']} silenced"
+        )
+    if summary.get("overruns"):
+        parts.append(f"{summary['overruns']} overruns")
     parts.append(f"final position error {summary['final_position_error']:.3g} m")
     settle = summary.get("settling_time_s")
     parts.append(f"settled at {settle:.2f} s" if settle is not None else "not settled")

@@ -8,7 +8,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ..errors import CanConsensusError
 from ..sweep import (
     DEFAULT_TARGET_ERROR,
     SWEEP_KINDS,
@@ -63,11 +62,14 @@ def _switch(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
 
 
-def _number(text: str) -> float:
+def _probability(text: str) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"a probability must lie in [0, 1], got {text!r}")
+    return value
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -116,27 +118,23 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     g.add_argument("--event-triggered", type=_list_of(_switch, "on/off values"), metavar="LIST",
                    help="event-triggered STATE transmission: off, on or off,on "
                    "(float32 points are always periodic)")
-    g.add_argument("--loss", type=_list_of(_number, "numbers"), metavar="LIST",
-                   help="frame loss rates (not available yet)")
+    g.add_argument("--loss", type=_list_of(_probability, "probabilities"), metavar="LIST",
+                   help="probabilities that a STATE frame is lost (as run --loss; drawn "
+                   "from the seed)")
     g.add_argument("--duration", type=positive_float, metavar="S", help="run length (s)")
     p.set_defaults(func=run)
 
 
 _AXES = (("quantizers", "quantizers"), ("state_bits", "state_bits"), ("period", "periods"),
          ("seeds", "seeds"), ("omega", "omegas"), ("followers", "followers"),
-         ("event_triggered", "event_triggered"),
+         ("event_triggered", "event_triggered"), ("loss", "loss"),
          ("duration", "duration_s"))
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.loss:
-        raise CanConsensusError("--loss: not available yet (frame loss is not modelled)")
     study: dict[str, Any] = load_study(args.study) if args.study else {}
-    if study.get("loss"):
-        raise CanConsensusError(f"{args.study}: sweep.loss: not available yet "
-                                "(frame loss is not modelled)")
     base = load_base(args.scenario, study)
-    axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error", "loss")}
+    axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error")}
     for flag, name in _AXES:
         value = getattr(args, flag, None)
         if value is not None:

@@ -77,6 +77,11 @@ class PlantNode(Node):
         self.open_at = None
         self._open_step()
 
+    @property
+    def closing_due(self) -> bool:
+        """The next wake-up closes a step at its period's end (rather than opening one)."""
+        return self.open_at is None and not self.done
+
     def next_wakeup(self) -> float | None:
         """Timed bus: open the next step at its start, or close this one at its end."""
         if self.done:
@@ -90,8 +95,7 @@ class PlantNode(Node):
             self.open_at = None
             self._open_step()
             return
-        # The period ended before every frame of the step came: an overrun.
-        self.overruns += 1
+        # The period ended before every frame of the step came.
         self.on_deadline()
         if self.open_at is not None and self.open_at <= t:
             self.open_at = None

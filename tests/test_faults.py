@@ -1,0 +1,138 @@
+"""Faults and protection on the paper scenario: seeded, measured, asserted."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import pytest
+
+from canconsensus.cosim import BusConfig, run_cosim
+from canconsensus.dbc import FrameCodec, build_database
+from canconsensus.outputs import summarize
+from canconsensus.reference import run_reference
+from canconsensus.scenario import Scenario
+
+
+@pytest.fixture(scope="module")
+def lossless(paper: Scenario) -> float:
+    return float(summarize(run_cosim(paper)[0])["final_position_error"])
+
+
+def faulty(paper: Scenario, **faults: object) -> Scenario:
+    return paper.with_overrides(extra={"seed": 1, "faults": faults})
+
+
+def test_ten_percent_state_loss_still_reaches_consensus(paper: Scenario, lossless: float) -> None:
+    result, _ = run_cosim(faulty(paper, loss_state=0.1))
+    summary = summarize(result)
+    assert summary["frames_dropped"] > 1000
+    assert summary["final_position_error"] <= 2 * lossless
+    # Lost innovations desynchronise estimates until the next REFRESH (every 0.5 s).
+    desync = summary["estimate_desync_s"]
+    assert desync["count"] > 0
+    assert desync["max"] <= 1.5
+
+
+def test_same_seed_same_faults(paper: Scenario) -> None:
+    s = faulty(paper.with_overrides(duration_s=3.0), loss_state=0.2, corrupt=0.1)
+    a, b = run_cosim(s)[0], run_cosim(s)[0]
+    assert a.trajectory.equal(b.trajectory)
+    assert a.counters == b.counters
+    other = run_cosim(s.with_overrides(extra={"seed": 2}))[0]
+    assert other.counters["frames_dropped"] != a.counters["frames_dropped"]
+
+
+def test_single_bit_corruption_is_always_detected(paper: Scenario, tmp_path: Path) -> None:
+    log = tmp_path / "run.log"
+    s = faulty(paper.with_overrides(duration_s=10.0), corrupt=0.05, corrupt_bits=1)
+    result, nodes = run_cosim(s, log_paths=[log])
+    summary = summarize(result)
+    assert summary["frames_corrupted"] > 50
+    assert summary["corruptions_detected"] == summary["frames_corrupted"]
+    assert summary["corruptions_undetected"] == 0
+    # From the log: every CMD frame that fails its CRC was kept from the motor.
+    codec = FrameCodec(build_database(s), s)
+    decoder = s.make_quantizer()
+    applied = result.trajectory.qu
+    bad_cmds = 0
+    for msg in can.LogReader(str(log)):
+        d = codec.decode(msg)
+        if d is None or d.kind != "CMD":
+            continue
+        step = round(msg.timestamp / s.control_period_s)
+        value = decoder.decode(max(-decoder.max_index, min(decoder.max_index, int(d.values["Q"]))),
+                               result.trajectory.k[step])
+        if d.crc_ok:
+            assert applied[step, d.agent] == value
+        else:
+            bad_cmds += 1
+            assert applied[step, d.agent] != value or value == applied[step - 1, d.agent]
+    assert bad_cmds > 0
+
+
+def test_unprotected_corruption_goes_undetected(paper: Scenario) -> None:
+    s = faulty(paper.with_overrides(duration_s=3.0, extra={"protection": {"e2e": False}}),
+               corrupt=0.05)
+    summary = summarize(run_cosim(s)[0])
+    assert summary["frames_corrupted"] > 0
+    assert summary["corruptions_detected"] == 0
+    assert summary["corruptions_undetected"] == summary["frames_corrupted"]
+
+
+def test_silent_follower_is_detected_falls_back_and_rejoins(
+    paper: Scenario, lossless: float
+) -> None:
+    s = faulty(paper, silent=[{"node": "follower_2", "start_s": 10.0, "duration_s": 1.0}])
+    result, nodes = run_cosim(s)
+    summary = summarize(result)
+    h = paper.control_period_s
+    assert summary["frames_silenced"] == 100
+    assert summary["silence_detected_after_s"] <= 1.5 * h
+    # Its neighbours (followers 1 and 3) fell back to holding the nominal speed ...
+    assert nodes["follower_1"]["safe_steps"] > 0
+    assert nodes["follower_3"]["safe_steps"] > 0
+    # ... for the silence plus at most one refresh period, then rejoined.
+    refresh = paper.refresh_steps
+    for f in ("follower_1", "follower_3"):
+        assert nodes[f]["safe_steps"] <= 100 + refresh
+    assert summary["final_position_error"] <= 2 * lossless
+
+
+def test_timed_bus_equals_reference_when_it_fits(paper: Scenario) -> None:
+    s = paper.with_overrides(duration_s=5.0)
+    result, _ = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    assert result.trajectory.equal(run_reference(s).trajectory)
+    assert result.counters["overruns"] == 0
+    timing = result.counters["timing"]
+    assert timing["bitrate"] == 500_000
+    assert set(timing["delay_s"]) == {"SYNC", "STATE", "CMD", "SENSOR"}
+    assert timing["delay_s"]["SYNC"]["max"] == 0.0  # highest priority, idle bus at t = n h
+    assert timing["delay_s"]["SENSOR"]["mean"] > timing["delay_s"]["CMD"]["mean"]
+
+
+def test_timed_bus_overruns_when_the_schedule_does_not_fit(paper: Scenario) -> None:
+    s = paper.with_overrides(duration_s=2.0, extra={"can": {"bitrate": 50_000}})
+    result, _ = run_cosim(s, bus=BusConfig("timed", bitrate=50_000))
+    assert result.counters["overruns"] > 0.9 * s.n_steps
+    assert result.counters["frames_late"] > 0
+
+
+def test_timed_bus_cli_with_loss(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "canconsensus", "run", "--bus", "timed", "--bitrate", "250000",
+         "--loss", "0.1", "--seed", "1", "--duration", "5", "--no-plots", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=300, check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "lost" in proc.stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["mode"] == "timed"
+    assert summary["frames_dropped"] > 0
+    assert summary["bitrate"] == 250_000
+    assert summary["overruns"] == 0
+    assert "delay_s" in summary["timing"]
