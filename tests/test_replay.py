@@ -40,15 +40,13 @@ from canconsensus.dbc import FrameCodec, build_database, dbc_text
 from canconsensus.errors import CanConsensusError, DbcError, LogFormatError, ParameterError
 from canconsensus.mcap_log import McapWriter
 from canconsensus.replay import (
-    _ReplayMeter,
-    exact_frame_bits,
     play,
     read_log,
     replay,
 )
 from canconsensus.scenario import load_scenario
 from canconsensus.traffic import TrafficMeter
-from canconsensus.wire import frame_bits
+from canconsensus.wire import data_frame_bits, frame_bits
 
 DATA = Path(__file__).parent / "data" / "replay"
 FORMATS = ("mcap", "log", "asc", "blf")
@@ -302,23 +300,30 @@ def test_fast_candump_parser_equals_python_can(path: Path) -> None:
         ),
     ),
 )
-def test_exact_frame_bits_equals_wire(arbitration_id: int, data: bytes) -> None:
-    assert exact_frame_bits(arbitration_id, data) == frame_bits(arbitration_id, data)
+def test_data_frame_bits_equals_wire(arbitration_id: int, data: bytes) -> None:
+    assert data_frame_bits(arbitration_id, data) == frame_bits(arbitration_id, data)
 
 
-def test_exact_frame_bits_rejects_what_wire_rejects() -> None:
+def test_data_frame_bits_rejects_what_wire_rejects() -> None:
     for args in ((0x800, b""), (0x100, bytes(9)), (-1, b"")):
-        with pytest.raises(ValueError, match="standard data frames only"):
-            exact_frame_bits(*args)
+        with pytest.raises(ValueError):
+            data_frame_bits(*args)
 
 
-def _meter_pair() -> tuple[TrafficMeter, _ReplayMeter]:
+class _GenericMeter(TrafficMeter):
+    """The meter with every frame through its generic (slow) path."""
+
+    def add(self, msg: can.Message, channel: str | int | None = None) -> None:
+        self.add_generic(msg, channel if channel is not None else msg.channel)
+
+
+def _meter_pair() -> tuple[TrafficMeter, TrafficMeter]:
     scenario = load_scenario("paper").with_overrides(duration_s=2.0)
     codec = FrameCodec(build_database(scenario), scenario)
-    return TrafficMeter(scenario, codec), _ReplayMeter(scenario, codec)
+    return _GenericMeter(scenario, codec), TrafficMeter(scenario, codec)
 
 
-def _assert_meters_agree(base: TrafficMeter, fast: _ReplayMeter) -> None:
+def _assert_meters_agree(base: TrafficMeter, fast: TrafficMeter) -> None:
     assert same(fast.summary(), base.summary())
     assert fast.closed == base.closed
     assert fast._sensor == base._sensor
@@ -330,7 +335,7 @@ def test_replay_meter_equals_traffic_meter_on_a_run(run: dict[str, Any]) -> None
     mixed = [m for m in frames_of(DATA / "mixed.log") if m.timestamp < 100]
     for m in frames_of(run["paths"]["mcap"]) + mixed:
         base.add(m)
-        fast.add_message(m)
+        fast.add(m)
     _assert_meters_agree(base, fast)
 
 
@@ -370,7 +375,7 @@ def test_replay_meter_equals_traffic_meter_on_any_frames(msgs: list[can.Message]
     sync = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"\x05\x00\x00")
     for m in [sync, *msgs]:
         base.add(m)
-        fast.add_message(m)
+        fast.add(m)
     _assert_meters_agree(base, fast)
 
 

@@ -339,6 +339,7 @@ class FrameCodec:
             if "CRC" in short.values():
                 self._protected.add(m.frame_id)
         self._float_states = scenario.state_coding == "float32"
+        self._recent: dict[tuple[int, bytes], Decoded] = {}
 
     def _message(self, frame_id: int) -> Message:
         return self._by_id[frame_id][0]
@@ -408,22 +409,41 @@ class FrameCodec:
         )
 
     def decode(self, msg: can.Message) -> Decoded | None:
-        """Raw values of a known frame by short signal name; None for unknown or malformed."""
+        """Raw values of a known frame by short signal name; None for unknown or malformed.
+
+        Every receiver of a frame decodes the same bytes, so results are kept
+        for the most recent frames (the values are shared: read them, do not
+        change them).
+        """
         entry = self._by_id.get(msg.arbitration_id)
         if entry is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             return None
-        m, kind, agent, short = entry
-        if len(msg.data) < m.length:
-            return None
         data = bytes(msg.data)
+        key = (msg.arbitration_id, data)
+        cached = self._recent.get(key)
+        if cached is not None:
+            return cached
+        decoded = self._decode(entry, msg.arbitration_id, data)
+        if decoded is not None:
+            if len(self._recent) >= 1024:
+                self._recent.clear()
+            self._recent[key] = decoded
+        return decoded
+
+    def _decode(
+        self, entry: tuple[Message, str, int, dict[str, str]], arbitration_id: int, data: bytes
+    ) -> Decoded | None:
+        m, kind, agent, short = entry
+        if len(data) < m.length:
+            return None
         try:
             raw = m.decode(data, decode_choices=False, scaling=False)
         except Exception:  # a frame off the bus that the DBC cannot read
             return None
         values = {short[name]: value for name, value in raw.items()}
         crc_ok = None
-        if msg.arbitration_id in self._protected:
-            crc_ok = e2e_crc(msg.arbitration_id, data[1:], int(values["CNT"])) == values["CRC"]
+        if arbitration_id in self._protected:
+            crc_ok = e2e_crc(arbitration_id, data[1:], int(values["CNT"])) == values["CRC"]
         return Decoded(kind, agent, values, crc_ok)
 
     def known_ids(self) -> Iterable[int]:

@@ -44,14 +44,11 @@ A candump ``.log`` is parsed by a fast path here (``str.split`` and
 ``bytes.fromhex``) for the usual line shape ``(ts) chan III#HEX [R|T]``;
 every other line (extended, remote, FD, error frames, anything odd) goes to
 python-can's ``CanutilsLogReader``, which stays the reader of record, so both
-give identical messages (tested). The measure runs through
-:class:`_ReplayMeter`, a :class:`TrafficMeter` with a fast path for
-standard data frames: the exact wire length from table-driven CRC-15 and
-bit-stuffing automata (tested equal to :func:`canconsensus.wire.frame_bits`,
-about ten times faster), no decoding of STATE/CMD frames whose length
-already proves them known, and counters summed per class and channel;
-every figure is then :class:`TrafficMeter`'s own code, and tests hold the
-two meters equal on random frames. On a 1,000,000-frame candump log this
+give identical messages (tested). The measure runs through the same
+:class:`TrafficMeter` as the live logger, whose fast path for standard
+data frames (:meth:`TrafficMeter.add_standard`: memoised table-driven wire
+lengths, no decoding of STATE/CMD frames whose length already proves them
+known) the tests hold equal to its generic path. On a 1,000,000-frame candump log this
 decodes and measures about 2.3 to 2.8 times faster (CPU time) than
 ``cantools decode``.
 """
@@ -76,13 +73,12 @@ import numpy as np
 from can.io import blf as _blf
 from cantools.database.can import Database
 
-from .dbc import FrameCodec, build_database, check_database, load_database, message_class
+from .dbc import FrameCodec, build_database, check_database, load_database
 from .errors import CanConsensusError, DbcError, LogFormatError, ParameterError, ScenarioError
 from .mcap_log import McapReader, read_attachments
 from .outputs import write_json
 from .scenario import Scenario, load_scenario
 from .traffic import PEAK_WINDOW_S, TrafficMeter
-from .wire import TAIL_BITS
 
 LOG = logging.getLogger(__name__)
 
@@ -90,7 +86,6 @@ __all__ = [
     "LOG_SUFFIXES",
     "Damage",
     "LogStream",
-    "exact_frame_bits",
     "play",
     "plot_replay",
     "read_log",
@@ -596,264 +591,6 @@ def _read_mcap(path: Path, stream: LogStream) -> Iterator[can.Message]:
 
 
 # --------------------------------------------------------------------------------------
-# exact wire length, table driven
-# --------------------------------------------------------------------------------------
-
-
-def _crc15_table() -> list[int]:
-    table = []
-    for byte in range(256):
-        crc = 0
-        for i in range(7, -1, -1):
-            nxt = ((byte >> i) & 1) ^ ((crc >> 14) & 1)
-            crc = (crc << 1) & 0x7FFF
-            if nxt:
-                crc ^= 0x4599
-        table.append(crc)
-    return table
-
-
-def _stuff_tables() -> tuple[list[int], list[int]]:
-    """Bit-stuffing as an automaton: state = 5 * last bit + run length (1..4).
-
-    ``count[s * 256 + byte]`` stuff bits are inserted while the 8 bits of
-    ``byte`` (MSB first) pass in state ``s``, which then becomes
-    ``nxt[s * 256 + byte]``. A stuff bit is the complement of the run it
-    ends and starts the next run, as in :mod:`canconsensus.wire`.
-    """
-    count = [0] * (10 * 256)
-    nxt = [0] * (10 * 256)
-    for state in range(10):
-        for byte in range(256):
-            prev, run = divmod(state, 5)
-            stuffed = 0
-            for i in range(7, -1, -1):
-                bit = (byte >> i) & 1
-                if bit == prev:
-                    run += 1
-                else:
-                    prev, run = bit, 1
-                if run == 5:
-                    stuffed += 1
-                    prev, run = 1 - bit, 1
-            count[state * 256 + byte] = stuffed
-            nxt[state * 256 + byte] = 5 * prev + run
-    return count, nxt
-
-
-_CRC_TABLE = _crc15_table()
-_STUFF_COUNT, _STUFF_NEXT = _stuff_tables()
-
-
-def exact_frame_bits(arbitration_id: int, data: bytes) -> int:
-    """Exact wire length of a standard (11-bit) classic data frame, IFS included.
-
-    The same number as ``canconsensus.wire.frame_bits(arbitration_id, data)``
-    (tests hold them equal), from a byte-wise CRC-15 table and a byte-wise
-    stuffing automaton instead of bit by bit: about ten times faster.
-    """
-    n = len(data)
-    if not 0 <= arbitration_id <= 0x7FF or n > 8:
-        raise ValueError("standard data frames only: 11-bit identifier, at most 8 bytes")
-    nbits = 8 * n
-    # SOF(0) ID(11) RTR(0) IDE(0) r0(0) DLC(4) DATA: 19 + 8n bits; leading zeros leave a
-    # CRC with a zero initial register unchanged, so pad to 3 + n whole bytes.
-    value = (((arbitration_id << 7) | n) << nbits) | int.from_bytes(data, "big")
-    crc = 0
-    table = _CRC_TABLE
-    for byte in value.to_bytes(3 + n, "big"):
-        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ byte) & 0xFF]
-    # Stuffed region after SOF: 33 + 8n bits = the ID's top bit, then 4 + n bytes.
-    region = (value << 15) | crc
-    rest_bits = 32 + nbits
-    # SOF (0) then the ID's top bit: run (0, 2) or a new run (1, 1).
-    state = 6 if (region >> rest_bits) & 1 else 2
-    stuffed = 0
-    count, step = _STUFF_COUNT, _STUFF_NEXT
-    for byte in (region & ((1 << rest_bits) - 1)).to_bytes(4 + n, "big"):
-        index = state * 256 + byte
-        stuffed += count[index]
-        state = step[index]
-    return 34 + nbits + stuffed + TAIL_BITS
-
-
-@dataclass(frozen=True)
-class _Known:
-    """What :class:`FrameCodec` knows of one DBC message, for the fast path."""
-
-    message: Any  # cantools Message
-    cls: str  # traffic class by ID range (message_class), as TrafficMeter counts it
-    kind: str  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
-    agent: int
-    length: int
-    info_bits: int
-    decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
-    counter: str | None  # DBC names of the signals the meter reads (short names
-    cnt: str | None  # COUNTER, CNT, POS, VEL in FrameCodec's Decoded.values)
-    pos: str | None
-    vel: str | None
-
-
-class _ReplayMeter(TrafficMeter):
-    """:class:`TrafficMeter` plus :meth:`add_standard`, a fast path for standard data frames.
-
-    ``add_standard(ts, channel, id, data)`` changes the meter exactly as
-    ``add(can.Message(timestamp=ts, arbitration_id=id, data=data, channel=...))``
-    would (tests hold the two equal on every figure), but
-
-    * the wire length comes from :func:`exact_frame_bits` (memoised) instead
-      of :func:`canconsensus.wire.frame_bits_for_message`, bit by bit;
-    * it needs no ``can.Message``;
-    * a STATE or CMD frame is not decoded: only its length decides whether
-      it is known, since a plain (not multiplexed, not container) cantools
-      message of enough bytes always decodes. SYNC and SENSOR frames, and
-      any message that is not plain, are decoded by cantools as in
-      :meth:`FrameCodec.decode`;
-    * the counters (frames, bits, by class, by channel) are summed per
-      (class, channel) and folded into :class:`TrafficMeter`'s fields by
-      :meth:`flush`, which :meth:`summary`, :meth:`windowed` and
-      :meth:`duration_s` call first.
-
-    Frames of any other kind go through :meth:`TrafficMeter.add` unchanged.
-    """
-
-    _bits_cache: dict[tuple[int, bytes], int]
-    _known: dict[int, _Known]
-    _acc: dict[tuple[str, Any], list[int]]
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        self._bits_cache = {}
-        self._acc = {}
-        self._known = {}
-        messages = {m.frame_id: m for m in self.codec.db.messages}
-        for frame_id, kind, agent in self.codec.catalogue():
-            m = messages[frame_id]
-            plain = not m.is_multiplexed() and not m.is_container
-            prefix = f"{m.name}_"
-            full = {sig.name[len(prefix):]: sig.name for sig in m.signals}
-            self._known[frame_id] = _Known(
-                message=m,
-                cls=message_class(frame_id),
-                kind=kind,
-                agent=agent,
-                length=m.length,
-                info_bits=self._info_bits_by_id.get(frame_id, 0),
-                decode_always=kind in ("SYNC", "SENSOR") or not plain,
-                counter=full.get("COUNTER"),
-                cnt=full.get("CNT"),
-                pos=full.get("POS"),
-                vel=full.get("VEL"),
-            )
-
-    def add_message(self, msg: can.Message) -> None:
-        """:meth:`TrafficMeter.add`, through :meth:`add_standard` when the frame allows."""
-        if (
-            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
-            or msg.dlc != len(msg.data)
-        ):
-            self.add(msg, None)
-        else:
-            channel = msg.channel
-            self.add_standard(float(msg.timestamp),
-                              channel if isinstance(channel, str | int) else str(channel or ""),
-                              msg.arbitration_id, bytes(msg.data))
-
-    def add_standard(
-        self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes
-    ) -> None:
-        """Account for a standard data frame given by its fields (``dlc == len(data)``)."""
-        bits = self._bits_cache.get((arbitration_id, data))
-        if bits is None:
-            try:
-                bits = exact_frame_bits(arbitration_id, data)
-            except ValueError:
-                self.frames += 1
-                self.malformed_frames += 1
-                return
-            if len(self._bits_cache) >= 1 << 16:
-                self._bits_cache.clear()
-            self._bits_cache[(arbitration_id, data)] = bits
-        known = self._known.get(arbitration_id)
-        raw: dict[str, Any] | None = None
-        if known is not None:
-            if len(data) < known.length:
-                known = None
-            elif known.decode_always:
-                try:
-                    raw = known.message.decode(data, decode_choices=False, scaling=False)
-                except Exception:  # as FrameCodec.decode: a frame the DBC cannot read
-                    known = None
-        if known is None:
-            self.unknown_frames += 1
-            cls = "OTHER"
-        else:
-            cls = known.cls
-        acc = self._acc.get((cls, channel))
-        if acc is None:
-            acc = self._acc[(cls, channel)] = [0, 0, 0, 0]
-        acc[0] += 1
-        acc[1] += bits
-        acc[2] += len(data)
-        if known is not None:
-            acc[3] += known.info_bits
-        self._times.append(timestamp)
-        self._bits.append(bits)
-        self._classes.append(cls)
-        if raw is None or known is None:
-            return
-        kind = known.kind
-        if kind == "SYNC":
-            counter = int(raw[known.counter])  # type: ignore[index]
-            if self._sync_step is None:
-                self._sync_step = counter
-            else:
-                self._sync_step += (counter - self._sync_step) % 65536
-            if self._sync_step > self.scenario.n_steps:
-                self.closed = True
-        elif kind == "SENSOR" and self._sync_step is not None:
-            s = self.scenario
-            step = self._sync_step
-            cnt = raw.get(known.cnt) if known.cnt is not None else None
-            if cnt is not None and int(cnt) != step % 16:
-                step += (int(cnt) - step) % 16
-            self._sensor.setdefault(step, {})[known.agent] = (
-                int(raw[known.pos]) * s.sensor_position_resolution,  # type: ignore[index]
-                int(raw[known.vel]) * s.sensor_velocity_resolution,  # type: ignore[index]
-            )
-
-    def flush(self) -> None:
-        """Fold the per-(class, channel) sums of :meth:`add_standard` into the meter."""
-        for (cls, channel), (n, bits, nbytes, info) in self._acc.items():
-            self.frames += n
-            self.wire_bits += bits
-            self.payload_bits += 8 * nbytes
-            self.information_bits += info
-            c = self.by_class[cls]
-            c["frames"] += n
-            c["wire_bits"] += bits
-            ch = self.by_channel[str(channel or "")]
-            ch["frames"] += n
-            ch["wire_bits"] += bits
-        self._acc.clear()
-        if self._times:
-            self._first_ts = self._times[0]
-            self._last_ts = self._times[-1]
-
-    def summary(self, bitrate: int | None = None) -> dict[str, Any]:
-        self.flush()
-        return super().summary(bitrate)
-
-    def windowed(self, window_s: float = PEAK_WINDOW_S) -> dict[str, list[int]]:
-        self.flush()
-        return super().windowed(window_s)
-
-    def duration_s(self) -> float:
-        self.flush()
-        return super().duration_s()
-
-
-# --------------------------------------------------------------------------------------
 # replay
 # --------------------------------------------------------------------------------------
 
@@ -945,8 +682,8 @@ def replay(
             LOG.warning("%s: attachments unreadable: %s", p, _exc_line(exc))
     sc, scenario_source = _scenario_for(p, attachments, scenario)
     db, dbc_source = _database_for(p, attachments, dbc, sc)
-    meter = _ReplayMeter(sc, FrameCodec(db, sc))
-    add_message = meter.add_message
+    meter = TrafficMeter(sc, FrameCodec(db, sc))
+    add_message = meter.add
     started = time.perf_counter()
     if stream.format == "log":
         add_standard = meter.add_standard

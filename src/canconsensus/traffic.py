@@ -19,12 +19,29 @@ import numpy as np
 from .dbc import FrameCodec, message_class
 from .metrics import consensus_metrics
 from .scenario import Scenario
-from .wire import frame_bits_for_message, windowed_bits
+from .wire import data_frame_bits, frame_bits_for_message, windowed_bits
 
 __all__ = ["BACKBONE_CLASSES", "TrafficMeter"]
 
 BACKBONE_CLASSES = ("SYNC", "STATE")
 PEAK_WINDOW_S = 0.1
+
+
+@dataclass(frozen=True)
+class _Known:
+    """What the codec knows of one DBC message, for the fast path."""
+
+    message: Any  # cantools Message
+    cls: str  # traffic class by ID range (message_class)
+    kind: str  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
+    agent: int
+    length: int
+    info_bits: int
+    decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
+    counter: str | None  # DBC names of the signals the meter reads
+    cnt: str | None
+    pos: str | None
+    vel: str | None
 
 
 @dataclass
@@ -52,9 +69,97 @@ class TrafficMeter:
     def __post_init__(self) -> None:
         for m in self.codec.db.messages:
             self._info_bits_by_id[m.frame_id] = sum(sig.length for sig in m.signals)
+        self._bits_cache: dict[tuple[int, bytes], int] = {}
+        self._acc: dict[tuple[str, Any], list[int]] = {}
+        self._known: dict[int, _Known] = {}
+        messages = {m.frame_id: m for m in self.codec.db.messages}
+        for frame_id, kind, agent in self.codec.catalogue():
+            m = messages[frame_id]
+            plain = not m.is_multiplexed() and not m.is_container
+            prefix = f"{m.name}_"
+            full = {sig.name[len(prefix):]: sig.name for sig in m.signals}
+            self._known[frame_id] = _Known(
+                message=m, cls=message_class(frame_id), kind=kind, agent=agent,
+                length=m.length, info_bits=self._info_bits_by_id.get(frame_id, 0),
+                decode_always=kind in ("SYNC", "SENSOR") or not plain,
+                counter=full.get("COUNTER"), cnt=full.get("CNT"),
+                pos=full.get("POS"), vel=full.get("VEL"),
+            )
 
-    def add(self, msg: can.Message, channel: str | None = None) -> None:
+    def add(self, msg: can.Message, channel: str | int | None = None) -> None:
         """Account for one frame; never raises on a frame it cannot read."""
+        ch = channel if channel is not None else msg.channel
+        if (
+            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
+            or msg.dlc != len(msg.data)
+        ):
+            self.add_generic(msg, ch)
+            return
+        self.add_standard(
+            float(msg.timestamp), ch if isinstance(ch, str | int) else str(ch or ""),
+            msg.arbitration_id, bytes(msg.data),
+        )
+
+    def add_standard(
+        self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes
+    ) -> None:
+        """A standard data frame given by its fields (``dlc == len(data)``): the fast path.
+
+        It changes the meter exactly as :meth:`add_generic` would (tests hold the
+        two equal), but needs no :class:`can.Message`, memoises wire lengths, and
+        decodes only the SYNC and SENSOR frames whose values it uses: a plain
+        cantools message of enough bytes always decodes, so its length alone
+        proves a STATE or CMD frame known. Counters are summed per (class,
+        channel) and folded in by :meth:`flush`.
+        """
+        bits = self._bits_cache.get((arbitration_id, data))
+        if bits is None:
+            try:
+                bits = data_frame_bits(arbitration_id, data)
+            except ValueError:
+                self.frames += 1
+                self.malformed_frames += 1
+                return
+            if len(self._bits_cache) >= 1 << 16:
+                self._bits_cache.clear()
+            self._bits_cache[(arbitration_id, data)] = bits
+        known = self._known.get(arbitration_id)
+        raw: dict[str, Any] | None = None
+        if known is not None:
+            if len(data) < known.length:
+                known = None
+            elif known.decode_always:
+                try:
+                    raw = known.message.decode(data, decode_choices=False, scaling=False)
+                except Exception:  # as FrameCodec.decode: a frame the DBC cannot read
+                    known = None
+        if known is None:
+            self.unknown_frames += 1
+            cls = "OTHER"
+        else:
+            cls = known.cls
+        acc = self._acc.get((cls, channel))
+        if acc is None:
+            acc = self._acc[(cls, channel)] = [0, 0, 0, 0]
+        acc[0] += 1
+        acc[1] += bits
+        acc[2] += len(data)
+        if known is not None:
+            acc[3] += known.info_bits
+        self._times.append(timestamp)
+        self._bits.append(bits)
+        self._classes.append(cls)
+        if raw is not None and known is not None:
+            self._note(known.kind, known.agent, {
+                "COUNTER": raw.get(known.counter) if known.counter else None,
+                "CNT": raw.get(known.cnt) if known.cnt else None,
+                "POS": raw.get(known.pos) if known.pos else None,
+                "VEL": raw.get(known.vel) if known.vel else None,
+            })
+
+    def add_generic(self, msg: can.Message, channel: str | int | None = None) -> None:
+        """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""
+        self.flush()
         self.frames += 1
         try:
             bits = frame_bits_for_message(msg)
@@ -67,10 +172,8 @@ class TrafficMeter:
             self.unknown_frames += 1
             kind = "OTHER"
         self.wire_bits += bits
-        payload = 8 * len(msg.data)
-        self.payload_bits += payload
-        info = self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
-        self.information_bits += info
+        self.payload_bits += 8 * len(msg.data)
+        self.information_bits += self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
         c = self.by_class[kind]
         c["frames"] += 1
         c["wire_bits"] += bits
@@ -84,31 +187,53 @@ class TrafficMeter:
         self._times.append(ts)
         self._bits.append(bits)
         self._classes.append(kind)
-        if decoded is None:
-            return
-        if decoded.kind == "SYNC":
-            counter = int(decoded.values["COUNTER"])
+        if decoded is not None:
+            self._note(decoded.kind, decoded.agent, decoded.values)
+
+    def _note(self, kind: str, agent: int, values: dict[str, Any]) -> None:
+        """SYNC frames set the step; SENSOR frames give the accuracy figures."""
+        if kind == "SYNC":
+            counter = int(values["COUNTER"])
             if self._sync_step is None:
                 self._sync_step = counter
             else:
                 self._sync_step += (counter - self._sync_step) % 65536
             if self._sync_step > self.scenario.n_steps:
                 self.closed = True
-        elif decoded.kind == "SENSOR" and self._sync_step is not None:
+        elif kind == "SENSOR" and self._sync_step is not None:
             s = self.scenario
             step = self._sync_step
-            cnt = decoded.values.get("CNT")
+            cnt = values.get("CNT")
             if cnt is not None and int(cnt) != step % 16:
                 # A SENSOR frame delivered ahead of its SYNC: file it by its counter.
                 step += (int(cnt) - step) % 16
-            self._sensor.setdefault(step, {})[decoded.agent] = (
-                int(decoded.values["POS"]) * s.sensor_position_resolution,
-                int(decoded.values["VEL"]) * s.sensor_velocity_resolution,
+            self._sensor.setdefault(step, {})[agent] = (
+                int(values["POS"]) * s.sensor_position_resolution,
+                int(values["VEL"]) * s.sensor_velocity_resolution,
             )
+
+    def flush(self) -> None:
+        """Fold the per-(class, channel) sums of :meth:`add_standard` into the totals."""
+        for (cls, channel), (n, bits, nbytes, info) in self._acc.items():
+            self.frames += n
+            self.wire_bits += bits
+            self.payload_bits += 8 * nbytes
+            self.information_bits += info
+            c = self.by_class[cls]
+            c["frames"] += n
+            c["wire_bits"] += bits
+            ch = self.by_channel["" if channel is None else str(channel)]
+            ch["frames"] += n
+            ch["wire_bits"] += bits
+        self._acc.clear()
+        if self._times:
+            self._first_ts = self._times[0]
+            self._last_ts = self._times[-1]
 
     # -- figures --------------------------------------------------------------
     def duration_s(self) -> float:
         """The run's length in simulated time: n_steps control periods."""
+        self.flush()
         if self._sensor:
             steps = sorted(self._sensor)
             return (steps[-1] - steps[0]) * self.scenario.control_period_s
@@ -126,6 +251,7 @@ class TrafficMeter:
         return t, x1.reshape(len(steps), n_agents), x2.reshape(len(steps), n_agents)
 
     def windowed(self, window_s: float = PEAK_WINDOW_S) -> dict[str, list[int]]:
+        self.flush()
         start = self._first_ts or 0.0
         out: dict[str, list[int]] = {}
         times = np.asarray(self._times)
@@ -137,11 +263,12 @@ class TrafficMeter:
             series = windowed_bits(times[mask], bits[mask], window_s, start)
             n_windows = max(n_windows, len(series))
             out[kind] = series
-        for kind, series in out.items():
+        for series in out.values():
             series.extend([0] * (n_windows - len(series)))
         return out
 
     def summary(self, bitrate: int | None = None) -> dict[str, Any]:
+        self.flush()
         s = self.scenario
         bitrate = bitrate or s.bitrate
         duration = self.duration_s()

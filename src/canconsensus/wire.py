@@ -44,9 +44,10 @@ object with the attributes of a :class:`can.Message` is accepted by
 from __future__ import annotations
 
 import re
+from array import array
 from collections.abc import Iterable, Sequence
 from functools import lru_cache
-from typing import Protocol
+from typing import Final, Protocol
 
 import numpy as np
 
@@ -58,6 +59,7 @@ __all__ = [
     "MessageLike",
     "bus_load",
     "crc15",
+    "data_frame_bits",
     "frame_bit_sequence",
     "frame_bits",
     "frame_bits_for_message",
@@ -326,6 +328,191 @@ def frame_bits(
     return _lengths(int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc)[1]
 
 
+# --------------------------------------------------------------------------
+# Fast exact frame length.  frame_bits is the reference (bit by bit,
+# cached); a payload that changes every period misses any cache, and
+# rebuilding the bit list there costs more than the whole delivery.  This
+# computes the same number on whole integers, 16 bits at a time, with the
+# header's share precomputed once per (ID, IDE, RTR, DLC):
+# - CRC-15 is linear with a zero start, so CRC(header, data) =
+#   CRC(header followed by zeros) ^ CRC(data), and CRC(data) is the XOR of one
+#   table look-up per 16-bit word of the data (a table per word position);
+# - bit stuffing is an automaton whose state is (last bit, run length 1..4),
+#   run over 16-bit chunks; the stuffed region is padded in front with
+#   alternating bits (which never stuff) to a whole number of chunks, and the
+#   state after the chunks that hold only pad and header bits is cached.
+# The tests check it against frame_bits on random and edge-case frames; any
+# frame outside the plain valid cases returns -1 and goes the bit-wise way.
+
+_FAST_CACHE_LIMIT: Final = 16384
+_WORD: Final = 0xFFFF
+
+
+def _crc15_word_tables() -> tuple[array[int], ...]:
+    """``tables[j][w]``: CRC-15 contribution of the 16-bit word ``w`` followed by ``16 j`` zeros."""
+    byte_table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
+        byte_table.append(crc & 0x7FFF)
+    # CRC of (hi, 0x00) and, by linearity, of (hi, lo) = that ^ CRC of (lo)
+    high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
+    word = array("H", [h ^ low for h in high for low in byte_table])
+    tables = [word]
+    for _ in range(3):  # feeding 16 zero bits into register r = looking up (r << 1)
+        tables.append(array("H", [word[c << 1] for c in tables[-1]]))
+    return tuple(tables)
+
+
+def _stuff_table() -> bytes:
+    """``table[state << 16 | chunk]`` = ``new_state << 4 | stuff_bits`` for a 16-bit chunk.
+
+    A state is ``last_bit * 4 + run_length - 1`` (run length 1..4).
+    """
+    byte_table = bytearray()
+    for state in range(8):
+        for value in range(256):
+            last, run, count = state >> 2, (state & 3) + 1, 0
+            for i in range(7, -1, -1):
+                bit = (value >> i) & 1
+                if bit == last:
+                    run += 1
+                    if run == 5:  # stuff bit: the complement starts the next run
+                        count += 1
+                        last, run = 1 - bit, 1
+                else:
+                    last, run = bit, 1
+            byte_table.append(((last * 4 + run - 1) << 4) | count)
+    # second byte of a chunk, from the state (and count) the first byte left
+    rows = {
+        entry: bytes(
+            (byte_table[(entry >> 4) * 256 + low] & 0xF0)
+            | ((byte_table[(entry >> 4) * 256 + low] & 15) + (entry & 15))
+            for low in range(256)
+        )
+        for entry in set(byte_table)
+    }
+    return b"".join(rows[entry] for entry in byte_table)
+
+
+_CRC_WORDS: Final = _crc15_word_tables()
+_CRC_W0: Final = _CRC_WORDS[0]
+_CRC_W1: Final = _CRC_WORDS[1]
+_CRC_W2: Final = _CRC_WORDS[2]
+_CRC_W3: Final = _CRC_WORDS[3]
+_STUFF16: Final = _stuff_table()
+_ALTERNATING: Final = 0x5555  # pad bits, ending in 1
+
+# (arbitration_id, is_extended, is_remote, dlc, n) ->
+#   (header CRC share, stuffing state << 16, stuff bits so far, header bits left,
+#    their value, fixed bits of the frame)
+_headers: Final[dict[tuple[int, bool, bool, int, int], tuple[int, int, int, int, int, int]]] = {}
+
+
+def _header(
+    arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, n: int
+) -> tuple[int, int, int, int, int, int] | None:
+    """Precompute the header's share of a frame's length (``None`` if the frame is invalid)."""
+    if (
+        type(arbitration_id) is not int
+        or arbitration_id < 0
+        or arbitration_id > (0x1FFFFFFF if is_extended else 0x7FF)
+        or type(dlc) is not int
+        or not (
+            (n == 0 and 0 <= dlc <= 15)
+            if is_remote
+            else (dlc == n <= 8 or (n == 8 and 8 <= dlc <= 15))
+        )
+    ):
+        return None
+    rtr = 64 if is_remote else 0
+    if is_extended:
+        # SOF base(11) SRR IDE ext(18) RTR r1 r0 DLC(4): 39 bits
+        head = (
+            ((arbitration_id >> 18) << 27)
+            | (3 << 25)
+            | ((arbitration_id & 0x3FFFF) << 7)
+            | rtr
+            | dlc
+        )
+        width = 39
+    else:
+        # SOF ID(11) RTR IDE r0 DLC(4): 19 bits
+        head = (arbitration_id << 7) | rtr | dlc
+        width = 19
+    # CRC share: the header followed by 8n zero bits, fed 16 bits at a time
+    crc = 0
+    shifted = head << (8 * n)
+    shift = ((width + 8 * n + 15) & ~15) - 16
+    while shift >= 0:
+        crc = _CRC_W0[((crc << 1) ^ (shifted >> shift)) & _WORD]
+        shift -= 16
+    # stuffing over the whole chunks that hold only pad and header bits
+    region = width + 8 * n + 15  # SOF .. last CRC bit
+    pad = -region & 15
+    lead = ((_ALTERNATING & ((1 << pad) - 1)) << width) | head
+    lead_width = pad + width
+    left = lead_width & 15
+    state = 4 << 16  # last bit 1, run 1: after the alternating pad
+    stuffed = 0
+    shift = lead_width - 16
+    while shift >= left:
+        entry = _STUFF16[state | ((lead >> shift) & _WORD)]
+        state = (entry >> 4) << 16
+        stuffed += entry & 15
+        shift -= 16
+    return crc, state, stuffed, left, lead & ((1 << left) - 1), region + TAIL_BITS
+
+
+def _fast_frame_bits(
+    arbitration_id: int, is_extended: bool, is_remote: bool, dlc: int, data: bytes
+) -> int:
+    """Exact wire length (bit times, interframe space included), as wire.frame_bits.
+
+    Returns -1 for anything but a valid classic data or remote frame.
+    """
+    n = len(data)
+    key = (arbitration_id, is_extended, is_remote, dlc, n)
+    header = _headers.get(key)
+    if header is None:
+        header = _header(arbitration_id, is_extended, is_remote, dlc, n)
+        if header is None:
+            return -1
+        if len(_headers) >= _FAST_CACHE_LIMIT:
+            _headers.clear()
+        _headers[key] = header
+    crc, state, stuffed, left, value, fixed = header
+    if n:
+        d = int.from_bytes(data, "big")
+        crc ^= _CRC_W0[d & _WORD]
+        if n > 2:
+            crc ^= _CRC_W1[(d >> 16) & _WORD]
+            if n > 4:
+                crc ^= _CRC_W2[(d >> 32) & _WORD]
+                if n > 6:
+                    crc ^= _CRC_W3[d >> 48]
+        tail = (((value << (8 * n)) | d) << 15) | crc
+    else:
+        tail = (value << 15) | crc
+    table = _STUFF16
+    shift = left + 8 * n - 1  # + 15 - 16
+    while shift >= 0:
+        entry = table[state | ((tail >> shift) & _WORD)]
+        state = (entry >> 4) << 16
+        stuffed += entry & 15
+        shift -= 16
+    return fixed + stuffed
+
+
+def data_frame_bits(arbitration_id: int, data: bytes, is_extended: bool = False) -> int:
+    """:func:`frame_bits` of a classic data frame with ``dlc == len(data)``, fast path first."""
+    fast = _fast_frame_bits(arbitration_id, is_extended, False, len(data), data)
+    if fast >= 0:
+        return fast
+    return frame_bits(arbitration_id, data, is_extended)
+
+
 def frame_bits_for_message(msg: MessageLike) -> int:
     """:func:`frame_bits` for a :class:`can.Message` (or any duck-typed equivalent).
 
@@ -340,6 +527,9 @@ def frame_bits_for_message(msg: MessageLike) -> int:
     if msg.is_remote_frame:
         return frame_bits(msg.arbitration_id, b"", msg.is_extended_id, True, dlc=msg.dlc)
     data = bytes(msg.data)
+    fast = _fast_frame_bits(msg.arbitration_id, msg.is_extended_id, False, msg.dlc, data)
+    if fast >= 0:
+        return fast
     return frame_bits(msg.arbitration_id, data, msg.is_extended_id, False, dlc=msg.dlc)
 
 

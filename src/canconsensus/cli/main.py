@@ -11,11 +11,11 @@ import can
 
 from .. import __version__
 from ..errors import CanConsensusError
-from . import dbc_cmd, design_cmd, node_cmd, run_cmd
+from . import dbc_cmd, design_cmd, node_cmd, replay_cmd, run_cmd, sweep_cmd
 
 LOG = logging.getLogger("canconsensus")
 
-SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, node_cmd)
+SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, node_cmd, replay_cmd, sweep_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
