@@ -102,7 +102,7 @@ def test_pareto_front_matches_definition(pts: list[tuple[float, float]]) -> None
 def row(q: str, h: float, bps: float, err: float, bits: int | None = 8, **kw: Any) -> dict:
     return {"point_id": f"{q}-{bits}-{h}-{bps}", "quantizer": q, "state_bits": bits,
             "control_period_s": h, "bits_per_second": bps,
-            "backbone_bits_per_second": bps / 2, "final_position_error": err, **kw}
+            "backbone_bits_per_second": bps / 2, sweep.ERROR_KEY: err, **kw}
 
 
 def test_headline_ratio_on_synthetic_rows() -> None:
@@ -153,8 +153,9 @@ def test_headline_picks_the_cheapest_period_and_reports_misses() -> None:
 def test_default_grid(paper) -> None:
     grid = default_grid(paper)
     points = grid.points()
-    assert len(points) == 16  # at most ~16 points
-    assert {p.omega for p in points} == {None, 0.42}
+    assert len(points) == 14  # at most ~16 points
+    assert {p.omega for p in points} == {None}
+    assert {p.event_triggered for p in points if p.quantizer == "adaptive"} == {False, True}
     kinds = {p.quantizer for p in points}
     assert {"adaptive", FLOAT32} <= kinds
     assert len({p.state_bits for p in points if p.quantizer == "adaptive"}) >= 3
@@ -167,7 +168,7 @@ def test_default_grid(paper) -> None:
 def test_axes_given_sweep_and_the_rest_keep_the_scenario(paper) -> None:
     assert build_grid(paper, {}) == default_grid(paper)
     timed = build_grid(paper, {"duration_s": 2.0})
-    assert len(timed.points()) == 16
+    assert len(timed.points()) == 14
     assert timed.duration_s == 2.0
     bits = build_grid(paper, {"state_bits": (4, 8)}).points()
     assert [(p.quantizer, p.state_bits, p.control_period_s, p.omega) for p in bits] == [
@@ -191,7 +192,7 @@ def test_point_scenarios_and_stable_ids(paper) -> None:
     assert du.quantizer_params["omega"] == 0.42
     # Same scenario, same id (whatever the path to it); the id names the point.
     same = point_scenario(paper, SweepPoint("adaptive", 12, 0.01, followers=3))
-    assert point_id(same) == point_id(paper.with_overrides())
+    assert point_id(same) == point_id(paper.with_overrides(extra={"protection": {"e2e": False}}))
     again = point_scenario(load_scenario("paper"), SweepPoint("adaptive", 8, 0.02))
     assert point_id(s8) == point_id(again)
     assert point_id(s8).startswith("adaptive-8b-h0.02-")
@@ -417,7 +418,7 @@ def test_cli_end_to_end(tmp_path: Path, capsys) -> None:
     assert code == 0
     printed = capsys.readouterr()
     assert "Pareto front" in printed.out
-    assert "headline: final position error <= 10 m" in printed.out
+    assert "headline: tail position error <= 10 m" in printed.out
     assert "2/2 points" in printed.err
     results = json.loads((out / "results.json").read_text("utf-8"))
     assert results["headline"]["reached"] is True

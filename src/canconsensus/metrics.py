@@ -34,6 +34,9 @@ def consensus_metrics(
     * ``max_position_error``: max over every step and follower;
     * ``settling_time_s``: the first time after which every position error
       stays below ``tolerance`` (None if it never settles);
+    * ``tail_position_error``: max over followers and over the last 10% of
+      the run of ``|x1_i - x1_0|``: the final error without the luck of one
+      sample (what sweeps rank points by);
     * ``max_quantization_error``: max over time and followers of ``|q(u) - u|``.
     """
     t = np.asarray(t, dtype=float)
@@ -52,6 +55,7 @@ def consensus_metrics(
         "final_velocity_error": float(e2[-1].max()),
         "rms_position_error": float(np.sqrt(np.mean(e1**2))),
         "max_position_error": float(e1.max()),
+        "tail_position_error": float(worst[-max(1, len(worst) // 10):].max()),
         "settling_time_s": settling,
         "settling_tolerance": tolerance,
     }

@@ -93,12 +93,13 @@ SWEEP_KINDS = (
     "adaptive", "dynamic-uniform", "logarithmic", "uniform", "hysteresis", FLOAT32,
 )
 assert set(SWEEP_KINDS) - {FLOAT32} == set(QUANTIZER_NAMES)
-DEFAULT_TARGET_ERROR = 1e-3
+DEFAULT_TARGET_ERROR = 2.5e-3
 DASK_CONNECT_TIMEOUT = "10s"
 POINT_FORMAT = 1  # bump when a point file's row changes meaning
 COST_KEY = "bits_per_second"
 BACKBONE_KEY = "backbone_bits_per_second"
-ERROR_KEY = "final_position_error"
+# The final error without the luck of one sample: max over the last 10% of the run.
+ERROR_KEY = "tail_position_error"
 
 PARAM_COLUMNS = (
     "point_id", "quantizer", "input_quantizer", "state_coding", "state_bits",
@@ -196,28 +197,21 @@ class SweepPoint:
 
 
 def default_grid(scenario: Scenario) -> SweepGrid:
-    """The grid of ``canconsensus sweep SCENARIO`` without axis flags (16 points).
+    """The grid of ``canconsensus sweep SCENARIO`` without axis flags (14 points).
 
     The adaptive quantizer at 4, 8 and 12-bit state codewords (3, 4 and
-    5-byte STATE frames) and the float32 baseline (with the scenario's
-    input quantizer), each at the scenario's control period h and at 2h,
-    and with the scenario's omega and omega / 2: 3 x 2 x 2 + 2 x 2 = 16
-    points. (omega / 2 is left out when the zoom design cannot take it.)
+    5-byte STATE frames), periodic and event-triggered, and the float32
+    baseline (with the scenario's input quantizer), each at the scenario's
+    control period h and at 2h: 3 x 2 x 2 + 2 = 14 points.
     Other quantizers: ``--quantizers adaptive,dynamic-uniform,float32``.
     """
     h = scenario.control_period_s
-    omega = scenario.make_quantizer_omega()
-    omegas: tuple[float | None, ...] = (None, omega / 2)
-    try:
-        point_scenario(scenario, SweepPoint("adaptive", 8, h, omega=omega / 2))
-    except CanConsensusError:
-        omegas = (None,)
     return SweepGrid(
         quantizers=("adaptive", FLOAT32),
         state_bits=(4, 8, 12),
         periods=(h, 2 * h),
         seeds=(scenario.seed,),
-        omegas=omegas,
+        event_triggered=(False, True),
     )
 
 
@@ -227,7 +221,10 @@ def _scaled_step(step: float, own_bits: int, bits: int) -> float:
 
 def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
     """The scenario a point runs: the base with the point's overrides (validated)."""
-    extra: dict[str, Any] = {"control_period_s": point.control_period_s, "seed": point.seed}
+    # Like for like: no E2E header on any point, since float32 STATE frames have no
+    # room for one (the finite-bit points keep their REFRESH recovery).
+    extra: dict[str, Any] = {"control_period_s": point.control_period_s, "seed": point.seed,
+                             "protection": {"e2e": False}}
     coding: str | None = None
     kind: str | None = point.quantizer
     if kind == FLOAT32:
@@ -828,7 +825,7 @@ def _front_indices(rows: Sequence[Mapping[str, Any]], cost: str = COST_KEY) -> l
 
 
 def front_rows(rows: Sequence[Mapping[str, Any]], cost: str = COST_KEY) -> list[Mapping[str, Any]]:
-    """The rows on the (cost, final position error) Pareto front, cheapest first."""
+    """The rows on the (cost, tail position error) Pareto front, cheapest first."""
     return [rows[i] for i in _front_indices(rows, cost)]
 
 
@@ -901,7 +898,7 @@ def headline(
 ) -> dict[str, Any]:
     """Cheapest adaptive point against the cheapest float32 point reaching ``target_error``.
 
-    For each control period, among the rows whose final position error is
+    For each control period, among the rows whose tail position error is
     at most ``target_error``, take the adaptive row (finite-bit
     differential states, adaptive input quantizer) and the float32 row with
     the fewest bits per second on the wire (ties: smaller error, then grid
@@ -977,7 +974,7 @@ def headline_text(head: Mapping[str, Any]) -> str:
     if head.get("reached"):
         a, f = head["adaptive"], head[FLOAT32]
         text = (
-            f"headline: final position error <= {target:g} m "
+            f"headline: tail position error <= {target:g} m "
             f"at h = {head['control_period_s']:g} s: "
             f"adaptive ({a['state_bits']}-bit states"
             f"{', event-triggered' if a.get('event_triggered') else ''}{_omega(a)}) "
@@ -995,7 +992,7 @@ def headline_text(head: Mapping[str, Any]) -> str:
                      f"best float32 {_sci(f_err)}")
     detail = "; ".join(bests) if bests else "no finished points"
     text = (f"headline: no control period at which both an adaptive and a float32 point reach "
-            f"final position error <= {target:g} m ({detail})")
+            f"tail position error <= {target:g} m ({detail})")
     tight = head.get("tightest_common")
     if tight and tight.get("reached"):
         text += "\n  tightest error both reach: " + headline_text(tight).removeprefix("headline: ")
@@ -1027,7 +1024,7 @@ _MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 def plot_pareto(
     rows: Sequence[Mapping[str, Any]], path: Path, *, target_error: float | None = None
 ) -> Path:
-    """Bits/s on the wire against final position error, log axes, the front joined.
+    """Bits/s on the wire against tail position error, log axes, the front joined.
 
     Left: every bit on the wire; right: the backbone (SYNC + STATE) alone.
     One colour per quantizer (float32 in black), one marker per control
@@ -1074,7 +1071,7 @@ def plot_pareto(
             ax.set_yscale("log")
         ax.set(xlabel=f"{cost.replace('_', ' ')} (bit/s)", title=title)
         ax.grid(alpha=0.3, which="both")
-    axes[0].set_ylabel("final position error (m)")
+    axes[0].set_ylabel("tail position error, last 10% (m)")
     handles = [Line2D([], [], ls="none", marker="o", color=_COLOURS.get(k, "grey"), label=k)
                for k in kinds]
     handles += [Line2D([], [], ls="none", marker=marker_of[h], color="grey", label=f"h = {h:g} s")

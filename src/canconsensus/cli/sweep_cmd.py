@@ -96,7 +96,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="run the points on an existing Dask cluster, e.g. tcp://127.0.0.1:8786 "
                    "(needs pip install 'canconsensus[dask]')")
     p.add_argument("--target-error", type=positive_float, metavar="E",
-                   help="final position error (m) for the headline "
+                   help="tail position error (m, max over the last 10%% of a run) for the headline "
                    f"(default {DEFAULT_TARGET_ERROR:g})")
     p.add_argument("--no-plots", action="store_true", help="skip pareto.png")
     g = p.add_argument_group("axes")
