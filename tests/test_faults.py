@@ -136,3 +136,18 @@ def test_timed_bus_cli_with_loss(tmp_path: Path) -> None:
     assert summary["bitrate"] == 250_000
     assert summary["overruns"] == 0
     assert "delay_s" in summary["timing"]
+
+
+def test_injected_faults_are_logged_in_mcap(paper: Scenario, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    log = tmp_path / "run.mcap"
+    s = faulty(paper.with_overrides(duration_s=2.0), loss_state=0.1, corrupt=0.05)
+    result, _ = run_cosim(s, log_paths=[log])
+    with log.open("rb") as fh:
+        kinds = [
+            __import__("json").loads(m.data)["kind"]
+            for _, _, m in make_reader(fh).iter_messages(topics=["/can/faults"])
+        ]
+    assert kinds.count("lost") == result.counters["frames_dropped"]
+    assert kinds.count("corrupted") == result.counters["frames_corrupted"]

@@ -124,15 +124,16 @@ def bench_scaling(repeats: int) -> dict[str, Any]:
 
 
 def bench_sweep(repeats: int) -> dict[str, Any]:
-    from canconsensus.sweep import SweepPoint, run_points  # type: ignore[attr-defined]
+    from canconsensus.sweep import SweepGrid, run_sweep
 
     base = load_scenario("paper").with_overrides(duration_s=3.0)
-    points = [SweepPoint(quantizer=q, state_bits=b)  # type: ignore[call-arg]
-              for q in ("adaptive", "float32") for b in (6, 8, 10, 12, 14, 16, 18, 20)][:16]
+    # 16 points: the adaptive quantizer at 8 state widths, periodic and event-triggered.
+    grid = SweepGrid(quantizers=("adaptive",), state_bits=(5, 6, 7, 8, 9, 10, 11, 12),
+                     periods=(base.control_period_s,), event_triggered=(False, True))
 
     def sweep(jobs: int) -> None:
         with tempfile.TemporaryDirectory() as tmp:
-            run_points(base, points, Path(tmp), jobs=jobs)
+            run_sweep(base, grid, Path(tmp), jobs=jobs, progress=None, plots=False)
 
     t1 = median_time(lambda: sweep(1), repeats)
     t2 = median_time(lambda: sweep(2), repeats)

@@ -147,6 +147,10 @@ def run_cosim(
             segments = []
             _drive(nodes, max_idle_rounds)
         results = {_key(n): n.result() for n in nodes}
+        events = [e for r in results.values() for e in r.get("fault_events", [])]
+        for node in nodes:
+            if isinstance(node, LoggerNode) and events:
+                node.record_faults(events)
         if segments:
             results["plant"]["timing"] = timing_summary(segments, scenario)
     finally:

@@ -30,7 +30,7 @@ import math
 import struct
 import threading
 import time
-from collections.abc import Generator, Iterator, Mapping
+from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, BinaryIO, cast
@@ -429,6 +429,38 @@ class McapWriter(BinaryIOMessageWriter):
                 },
             )
             self._decoded[int(message.frame_id)] = _DecodedChannel(message, channel_id)
+
+    def write_events(
+        self, topic: str, events: Sequence[Mapping[str, Any]], *, time_key: str = "t"
+    ) -> int:
+        """Append JSON events (e.g. injected faults) on their own channel; returns the count.
+
+        Each event's ``time_key`` (seconds, the frames' time base) becomes its
+        log time. The channel's schema lists the keys of the first event.
+        """
+        if not events:
+            return 0
+        properties = {key: {} for key in events[0]}
+        schema = {
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": topic,
+            "type": "object",
+            "properties": properties,
+        }
+        with self._lock:
+            if self._closed:
+                return 0
+            schema_id = self._writer.register_schema(
+                f"canconsensus{topic}", _JSONSCHEMA, _dumps(schema)
+            )
+            channel_id = self._writer.register_channel(f"{self._prefix}{topic}", _JSON, schema_id)
+            for event in events:
+                log_time = _to_ns(float(event.get(time_key, 0.0)))
+                self._writer.add_message(
+                    channel_id, log_time=log_time, data=_dumps(dict(event)),
+                    publish_time=log_time,
+                )
+        return len(events)
 
     # -- Listener API ------------------------------------------------------------------
 

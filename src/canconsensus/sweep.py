@@ -838,7 +838,7 @@ def _fmt_bits(row: Mapping[str, Any]) -> str:
 def front_table(rows: Sequence[Mapping[str, Any]], head: Mapping[str, Any] | None = None) -> str:
     """The Pareto front as a text table (plus the headline), as printed and saved."""
     header = ("quantizer", "bits", "h (s)", "omega", "seed", "wire bit/s", "backbone",
-              "plant I/O", "final err (m)", "rms err (m)", "point")
+              "plant I/O", "tail err (m)", "rms err (m)", "point")
     lines = [f"Pareto front: {COST_KEY} (total, on the wire) vs {ERROR_KEY}, "
              f"{len(front_rows(rows))} of {len(rows)} points"]
     table = [header]

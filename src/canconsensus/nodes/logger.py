@@ -15,6 +15,7 @@ from typing import Any
 import can
 
 from ..dbc import Decoded
+from ..mcap_log import McapWriter
 from ..traffic import TrafficMeter
 from .base import BACKBONE, PLANT_BUS, Node
 
@@ -68,6 +69,13 @@ class LoggerNode(Node):
 
     def waiting(self) -> bool:
         return False
+
+    def record_faults(self, events: list[dict[str, Any]]) -> None:
+        """Injected faults (known to the transmitters) into the MCAP log, channel /can/faults."""
+        ordered = sorted(events, key=lambda e: (e["t"], e["id"], e["node"]))
+        for writer in self.writers:
+            if isinstance(writer, McapWriter):
+                writer.write_events("/faults", ordered)
 
     def stop_writers(self) -> None:
         for writer in self.writers:
