@@ -80,13 +80,16 @@ def test_separate_plant_bus_keeps_backbone_apart(paper_short: Scenario) -> None:
     channels = nodes["logger"]["traffic"]["by_channel"]
     assert set(channels) == {"backbone", "plant"}
     by_class = nodes["logger"]["traffic"]["by_class"]
-    assert channels["backbone"]["frames"] == by_class["SYNC"]["frames"] + by_class["STATE"]["frames"]
+    assert (
+        channels["backbone"]["frames"]
+        == by_class["SYNC"]["frames"] + by_class["STATE"]["frames"]
+    )
     assert channels["plant"]["frames"] == by_class["CMD"]["frames"] + by_class["SENSOR"]["frames"]
 
 
 def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
     """A node that never answers: its neighbours time out, count it and go on."""
-    import canconsensus.nodes.controller as controller
+    from canconsensus.nodes import controller
 
     class Mute(controller.FollowerNode):
         def send(self, msg: can.Message) -> None:
@@ -100,7 +103,7 @@ def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
             return Mute(agent, *args, **kwargs)  # type: ignore[arg-type]
         return original(agent, *args, **kwargs)  # type: ignore[arg-type]
 
-    import canconsensus.cosim as cosim
+    from canconsensus import cosim
 
     cosim.make_agent_node = make  # type: ignore[assignment]
     try:

@@ -84,7 +84,8 @@ def test_codec_round_trip(paper: Scenario) -> None:
     assert d.crc_ok is True
     assert msg.data[0] == crc  # E2E Profile 1: the CRC in byte 0, the counter in byte 1
     assert msg.data[1] & 0x0F == 17 % 16
-    bad = can.Message(arbitration_id=msg.arbitration_id, data=bytes([msg.data[0] ^ 1]) + bytes(msg.data[1:]),
+    bad = can.Message(arbitration_id=msg.arbitration_id,
+                      data=bytes([msg.data[0] ^ 1]) + bytes(msg.data[1:]),
                       is_extended_id=False)
     assert codec.decode(bad).crc_ok is False  # type: ignore[union-attr]
     s = codec.decode(codec.sensor(0, 5, 123456789, -654321, 0.05))
@@ -92,7 +93,8 @@ def test_codec_round_trip(paper: Scenario) -> None:
     assert s.values == {"CNT": 5, "POS": 123456789, "VEL": -654321}
     assert codec.decode(can.Message(arbitration_id=0x7FF, data=b"\0", is_extended_id=False)) is None
     # A frame too short for its message is not read.
-    assert codec.decode(can.Message(arbitration_id=SYNC_ID, data=b"\1", is_extended_id=False)) is None
+    short = can.Message(arbitration_id=SYNC_ID, data=b"\1", is_extended_id=False)
+    assert codec.decode(short) is None
 
 
 def test_mismatched_dbc_is_one_clear_error(tmp_path: Path, paper: Scenario) -> None:

@@ -46,7 +46,7 @@ def test_same_seed_same_faults(paper: Scenario) -> None:
 def test_single_bit_corruption_is_always_detected(paper: Scenario, tmp_path: Path) -> None:
     log = tmp_path / "run.log"
     s = faulty(paper.with_overrides(duration_s=10.0), corrupt=0.05, corrupt_bits=1)
-    result, nodes = run_cosim(s, log_paths=[log])
+    result, _nodes = run_cosim(s, log_paths=[log])
     summary = summarize(result)
     assert summary["frames_corrupted"] > 50
     assert summary["corruptions_detected"] == summary["frames_corrupted"]

@@ -46,7 +46,9 @@ def test_cantools_decode_reads_our_log_with_our_dbc(run_log: tuple[Path, int]) -
             stdin=stdin, capture_output=True, timeout=120, check=True,
         )
     text = proc.stdout.decode()
-    decoded = re.findall(r"^(SYNC|STATE_\d|REFRESH_\d|CMD_\d|SENSOR_\d)\($", text, flags=re.MULTILINE)
+    decoded = re.findall(
+        r"^(SYNC|STATE_\d|REFRESH_\d|CMD_\d|SENSOR_\d)\($", text, flags=re.MULTILINE
+    )
     assert len(decoded) == frames
     assert "Unknown frame" not in text
     assert "SENSOR_0_VEL: 1.0 m/s" in text

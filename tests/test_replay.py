@@ -305,8 +305,12 @@ def test_data_frame_bits_equals_wire(arbitration_id: int, data: bytes) -> None:
 
 
 def test_data_frame_bits_rejects_what_wire_rejects() -> None:
-    for args in ((0x800, b""), (0x100, bytes(9)), (-1, b"")):
-        with pytest.raises(ValueError):
+    for args, message in (
+        ((0x800, b""), "standard identifier out of range: 0x800"),
+        ((0x100, bytes(9)), "a classic CAN data frame carries at most 8 bytes, got 9"),
+        ((-1, b""), "standard identifier out of range: -0x1"),
+    ):
+        with pytest.raises(ValueError, match=message):
             data_frame_bits(*args)
 
 

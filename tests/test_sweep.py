@@ -442,7 +442,7 @@ def test_missing_dask_gives_one_clear_line(paper, tmp_path: Path, monkeypatch) -
 @pytest.mark.skipif(not HAVE_DASK, reason="dask.distributed not installed "
                     "(pip install 'canconsensus[dask]')")
 def test_dask_local_cluster_matches_serial(paper, tmp_path: Path) -> None:
-    from distributed import LocalCluster  # noqa: PLC0415 - optional
+    from distributed import LocalCluster  # optional
 
     serial = run_sweep(paper, small_grid(paper), tmp_path / "serial", jobs=1, plots=False)
     with LocalCluster(host="127.0.0.1", n_workers=2, threads_per_worker=1,

@@ -48,7 +48,7 @@ def _sender_index(arbitration_id: int, n_agents: int) -> int:
     kind = message_class(arbitration_id)
     if kind in ("SYNC", "SENSOR"):
         return 0
-    return 1 + (arbitration_id & 0xFF)
+    return 1 + (arbitration_id & 0x7F)  # STATE 0x100+i, REFRESH 0x180+i, CMD 0x200+i
 
 
 def record_schedule(scenario: Scenario) -> list[tuple[int, can.Message]]:
@@ -202,10 +202,7 @@ def main() -> int:
     for name in args.only or SECTIONS:
         fn = SECTIONS[name]
         print(f"bench: {name} ...", file=sys.stderr, flush=True)
-        if fn is bench_replay:
-            result = fn(100_000 if args.quick else 1_000_000, 1)
-        else:
-            result = fn(repeats)
+        result = fn(100_000 if args.quick else 1_000_000, 1) if fn is bench_replay else fn(repeats)
         seconds = result.pop("seconds", None)
         out.update(result)
         if seconds is not None:

@@ -219,7 +219,7 @@ class AgentController:
                 self.desync_steps.append(step - since)
                 self.desync_since[j] = None
         elif word.kind is None:
-            codec.apply(0, 0, 1.0)  # type: ignore[arg-type]
+            codec.apply(0, 0, 1.0)
         else:
             codec.apply(word.c1, word.c2, k)  # type: ignore[arg-type]
 

@@ -136,10 +136,15 @@ def run_cosim(
         if timed and realtime:
             raise CanConsensusError("the timed bus runs in virtual time; drop --realtime")
         for role, agent in _node_roles(scenario):
-            nodes.append(
-                make_node(role, agent, scenario, codec, config.open_for(scenario),
-                          realtime=realtime, log_paths=log_paths, dbc_text=text, clocked=timed)
-            )
+            buses = config.open_for(scenario)
+            try:
+                node = make_node(role, agent, scenario, codec, buses, realtime=realtime,
+                                 log_paths=log_paths, dbc_text=text, clocked=timed)
+            except BaseException:
+                for opened in {id(b): b for b in buses.values()}.values():
+                    opened.shutdown()
+                raise
+            nodes.append(node)
         if timed:
             segments = _segments(config)
             _drive_timed(nodes, segments)
@@ -196,7 +201,9 @@ def _drive(nodes: Sequence[Node], max_idle_rounds: int) -> None:
             idle += 1
             if idle > max_idle_rounds:
                 waiting = ", ".join(_key(n) for n in workers if not n.done)
-                raise NodeTimeoutError(f"lockstep stalled: {waiting} wait for frames that never come")
+                raise NodeTimeoutError(
+                    f"lockstep stalled: {waiting} wait for frames that never come"
+                )
 
 
 def _segments(config: BusConfig) -> list[Any]:

@@ -29,7 +29,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 import cantools
@@ -271,7 +271,11 @@ def load_database(source: str | Path, scenario: Scenario) -> Database:
     """Load a DBC file and check it against the scenario; one clear error if it does not fit."""
     path = Path(source)
     try:
-        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        # database_format="dbc" always gives a CAN database, never a diagnostics one.
+        db = cast(
+            Database,
+            cantools.database.load_file(str(path), database_format="dbc", strict=True),
+        )
     except FileNotFoundError:
         raise DbcError(f"{path}: no such DBC file") from None
     except Exception as exc:  # cantools raises many types for malformed files
@@ -437,7 +441,10 @@ class FrameCodec:
         if len(data) < m.length:
             return None
         try:
-            raw = m.decode(data, decode_choices=False, scaling=False)
+            # Not a container message and no choices or scaling: raw numbers by name.
+            raw = cast(
+                "dict[str, int | float]", m.decode(data, decode_choices=False, scaling=False)
+            )
         except Exception:  # a frame off the bus that the DBC cannot read
             return None
         values = {short[name]: value for name, value in raw.items()}

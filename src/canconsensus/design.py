@@ -36,7 +36,7 @@ class ZoomDesign:
     lambda_max_eta: float
     lambda_min_eta: float
     lambda_min_theta: float
-    norm_eta_E: float
+    norm_eta_E: float  # noqa: N815 - the JSON key the CLI prints
     phi_max: float
     a: float
     psi: float

@@ -101,18 +101,22 @@ class FaultInjector:
             self._burst[arbitration_id] = self.plan.burst_length - 1
             self.events.append(FaultEvent(t, self.node, "lost", arbitration_id))
             return None
-        if self.plan.corrupt > 0 and kind in ("STATE", "CMD") and data:
-            if self._rng.random() < self.plan.corrupt:
-                flipped = bytearray(data)
-                positions = self._rng.sample(range(8 * len(data)), min(self.plan.corrupt_bits,
-                                                                         8 * len(data)))
-                for pos in positions:
-                    flipped[pos // 8] ^= 1 << (pos % 8)
-                self.events.append(FaultEvent(
-                    t, self.node, "corrupted", arbitration_id,
-                    "bits " + ",".join(str(p) for p in sorted(positions)),
-                ))
-                return bytes(flipped)
+        if (
+            self.plan.corrupt > 0
+            and kind in ("STATE", "CMD")
+            and data
+            and self._rng.random() < self.plan.corrupt
+        ):
+            flipped = bytearray(data)
+            positions = self._rng.sample(range(8 * len(data)), min(self.plan.corrupt_bits,
+                                                                     8 * len(data)))
+            for pos in positions:
+                flipped[pos // 8] ^= 1 << (pos % 8)
+            self.events.append(FaultEvent(
+                t, self.node, "corrupted", arbitration_id,
+                "bits " + ",".join(str(p) for p in sorted(positions)),
+            ))
+            return bytes(flipped)
         return data
 
     def counts(self) -> dict[str, int]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -40,9 +41,14 @@ class CommunicationGraph:
             j, i = row[0], row[1]
             w = float(row[2]) if len(row) == 3 else 1.0
             for node in (j, i):
-                if not isinstance(node, int) or isinstance(node, bool) or not 0 <= node <= n_followers:
+                if (
+                    not isinstance(node, int)
+                    or isinstance(node, bool)
+                    or not 0 <= node <= n_followers
+                ):
                     raise GraphError(
-                        f"edge {list(row)!r}: node {node!r} does not exist (nodes are 0..{n_followers})"
+                        f"edge {list(row)!r}: node {node!r} does not exist "
+                        f"(nodes are 0..{n_followers})"
                     )
             if i == j:
                 raise GraphError(f"edge {list(row)!r}: self-loop on node {i}")
@@ -54,7 +60,7 @@ class CommunicationGraph:
                 raise GraphError(f"edge {list(row)!r}: weight must be a finite number > 0")
             if (j, i) in seen:
                 raise GraphError(f"edge {list(row)!r}: listed twice")
-            seen[(j, i)] = w
+            seen[(cast(int, j), cast(int, i))] = w  # both checked to be ints above
         ordered = tuple(sorted((j, i, w) for (j, i), w in seen.items()))
         unreachable = cls._unreachable(n_followers, ordered)
         if unreachable:

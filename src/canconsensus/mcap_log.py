@@ -440,7 +440,7 @@ class McapWriter(BinaryIOMessageWriter):
         """
         if not events:
             return 0
-        properties = {key: {} for key in events[0]}
+        properties: dict[str, dict[str, Any]] = {key: {} for key in events[0]}
         schema = {
             "$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": topic,

@@ -8,10 +8,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only, never a window
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from .trajectory import Trajectory  # noqa: E402
+from .trajectory import Trajectory
 
 __all__ = ["plot_bus_traffic", "plot_trajectory"]
 
@@ -96,7 +96,9 @@ def plot_bus_traffic(
         t = np.arange(len(arr)) * window_s
         ax.step(t, arr / window_s, where="post", lw=1, label=name)
         total = arr if total is None else total + arr
-    ax.set(xlabel="t (s)", ylabel="wire bits/s", title=f"Bits on the wire per {window_s:g} s window")
+    ax.set(
+        xlabel="t (s)", ylabel="wire bits/s", title=f"Bits on the wire per {window_s:g} s window"
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     paths.append(_save(fig, out_dir / "bits_per_second.png"))

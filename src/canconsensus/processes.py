@@ -142,7 +142,9 @@ def run_processes(
                 deadline = time.monotonic() + 60
                 while not ready.exists():
                     if proc.poll() is not None:
-                        raise CanConsensusError(f"node {name} exited early: {_tail(logs / f'{name}.txt')}")
+                        raise CanConsensusError(
+                            f"node {name} exited early: {_tail(logs / f'{name}.txt')}"
+                        )
                     if time.monotonic() > deadline:
                         raise NodeTimeoutError(f"node {name} did not open its bus within 60 s")
                     time.sleep(0.02)
@@ -157,7 +159,9 @@ def run_processes(
                 try:
                     code = proc.wait(remaining)
                 except subprocess.TimeoutExpired:
-                    raise NodeTimeoutError(f"node {name} still running after {timeout:g} s") from None
+                    raise NodeTimeoutError(
+                        f"node {name} still running after {timeout:g} s"
+                    ) from None
                 if code != 0:
                     raise CanConsensusError(f"node {name} failed: {_tail(logs / f'{name}.txt')}")
         finally:

@@ -123,7 +123,7 @@ class Quantizer(ABC):
         s = self.scale(k)
         return [s * m for m in self._magnitudes]
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - a no-op hook by design, not abstract
         """Forget any internal state (only the hysteresis quantizer has one)."""
 
 
@@ -235,8 +235,11 @@ class HysteresisQuantizer(Quantizer):
         self._rise_uppers = [self.d]
         for i in range(1, n + 1):
             u_i = table.levels[i]
-            self._rise_uppers.extend((u_i / (1.0 - self.delta), u_i * (1 + self.delta) / (1 - self.delta)))
-        # Falling |u|: 0 below d/(1+delta); u_i on [u_i/(1+delta), u_i); u_i(1+delta) on [u_i, u_i/(1-delta)).
+            self._rise_uppers.extend(
+                (u_i / (1.0 - self.delta), u_i * (1 + self.delta) / (1 - self.delta))
+            )
+        # Falling |u|: 0 below d/(1+delta); u_i on [u_i/(1+delta), u_i);
+        # u_i(1+delta) on [u_i, u_i/(1-delta)).
         self._fall_lowers = [0.0]
         for i in range(1, n + 1):
             u_i = table.levels[i]
@@ -283,7 +286,7 @@ class UniformQuantizer(Quantizer):
     def __init__(self, omega: float, M: float = 1600.0) -> None:
         self.omega = _finite_positive("omega", omega)
         self.M = _finite_positive("M", M)
-        _require(self.M >= self.omega / 2, "M", f"must be at least omega/2 = {self.omega / 2}")
+        _require(self.omega / 2 <= self.M, "M", f"must be at least omega/2 = {self.omega / 2}")
         n = math.floor(self.M / self.omega + 0.5)
         _require(n <= 1 << 30, "omega", "gives more than 2**30 levels over the range M")
         super().__init__([j * self.omega for j in range(n + 1)])
@@ -313,7 +316,8 @@ def derived_omega(d: float, delta: float, u_th: float) -> float:
 
 
 class AdaptiveQuantizer(Quantizer):
-    """Eq. 6: ``k*q_chi(u/k)``, logarithmic below ``k*u_th``, uniform step ``k*omega`` up to ``k*M``.
+    """Eq. 6: ``k*q_chi(u/k)``, logarithmic below ``k*u_th``, uniform step ``k*omega``
+    up to ``k*M``.
 
     Codebook (magnitudes): index 0 is 0, indices 1..L the logarithmic levels
     that inputs below u_th can reach, then the uniform grid
@@ -337,7 +341,11 @@ class AdaptiveQuantizer(Quantizer):
         self.u_th = _finite_positive("u_th", u_th)
         self.M = _finite_positive("M", M)
         _require(self.u_th <= self.M, "u_th", f"must not exceed M ({self.u_th} > {self.M})")
-        _require(self.u_th > self.d / (1 + self.delta), "u_th", "must lie above the dead zone d/(1+delta)")
+        _require(
+            self.u_th > self.d / (1 + self.delta),
+            "u_th",
+            "must lie above the dead zone d/(1+delta)",
+        )
         if omega == "derived":
             omega = derived_omega(self.d, self.delta, self.u_th)
         if isinstance(omega, str):
@@ -355,11 +363,10 @@ class AdaptiveQuantizer(Quantizer):
         )
         mags = list(self._table.levels[: n_log + 1])
         mags.extend(self.q_th + j * self.omega for j in range(self._j0, self._j_max + 1))
-        if mags[n_log + 1] < self.u_th:
-            # The first uniform cell starts at u_th, past its grid point: its level is
-            # u_th itself, so every level lies in its own cell (encode(decode(i)) == i)
-            # and the error there stays below omega/2.
-            mags[n_log + 1] = self.u_th
+        # If the first uniform cell starts at u_th, past its grid point, its level is
+        # u_th itself, so every level lies in its own cell (encode(decode(i)) == i)
+        # and the error there stays below omega/2.
+        mags[n_log + 1] = max(mags[n_log + 1], self.u_th)
         super().__init__(mags)
         self._range = self.M
 

@@ -731,7 +731,7 @@ def replay(
 def plot_replay(meter: TrafficMeter, out_dir: Path, window_s: float = PEAK_WINDOW_S) -> list[Path]:
     """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay."""
     # matplotlib only when plotting; canconsensus.plots selects the Agg backend.
-    from . import plots  # noqa: PLC0415
+    from . import plots
 
     plt = plots.plt
     plot_bus_traffic = plots.plot_bus_traffic

@@ -127,7 +127,11 @@ class _Checker:
                minimum: float | None = None) -> float:
         value = self.get(section, key)
         where = f"{section}.{key}" if section else key
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
             raise self.fail(where, f"must be a finite number, got {value!r}")
         if positive and value <= 0:
             raise self.fail(where, f"must be > 0, got {value!r}")
@@ -145,7 +149,9 @@ class _Checker:
     def choice(self, section: str, key: str, choices: tuple[str, ...]) -> str:
         value = self.get(section, key)
         if value not in choices:
-            raise self.fail(f"{section}.{key}", f"must be one of {', '.join(choices)}; got {value!r}")
+            raise self.fail(
+                f"{section}.{key}", f"must be one of {', '.join(choices)}; got {value!r}"
+            )
         return str(value)
 
     def numbers(self, section: str, key: str, length: int) -> tuple[float, ...]:
@@ -272,8 +278,13 @@ class Scenario:
             raise c.fail("states", str(exc)) from None
         if coding == "exact":
             differential = EXACT_CODING
-        if coding == "differential" and differential.position_bits + differential.velocity_bits > 51:
-            raise c.fail("states", "position_bits + velocity_bits must fit 51 bits (one 8-byte frame)")
+        if (
+            coding == "differential"
+            and differential.position_bits + differential.velocity_bits > 51
+        ):
+            raise c.fail(
+                "states", "position_bits + velocity_bits must fit 51 bits (one 8-byte frame)"
+            )
 
         event = c.get("states", "event_triggered")
         if not isinstance(event, bool):
@@ -387,7 +398,7 @@ class Scenario:
     @property
     def n_steps(self) -> int:
         """Control periods in the run; the run visits steps 0..n_steps inclusive."""
-        return int(round(self.duration_s / self.control_period_s))
+        return round(self.duration_s / self.control_period_s)
 
     def make_quantizer(self) -> Quantizer:
         return make_quantizer(self.quantizer_kind, **self.quantizer_params)

@@ -63,7 +63,7 @@ def clamp_signed(value: int, bits: int) -> tuple[int, bool]:
 
 def _round(x: float) -> int:
     # Half away from zero: odd-symmetric, unlike Python's round-half-even.
-    return int(math.floor(x + 0.5)) if x >= 0 else -int(math.floor(-x + 0.5))
+    return math.floor(x + 0.5) if x >= 0 else -math.floor(-x + 0.5)
 
 
 def sensor_raw(value: float, resolution: float, bits: int) -> tuple[int, bool]:

@@ -348,8 +348,8 @@ def run_point(scenario_data: Mapping[str, Any], source: str) -> dict[str, Any]:
     Takes the resolved scenario as a plain dict so that a process pool or a
     Dask worker can receive it; runs on any machine with canconsensus.
     """
-    from .cosim import run_cosim  # noqa: PLC0415 - python-can only where points run
-    from .outputs import summarize  # noqa: PLC0415
+    from .cosim import run_cosim  # python-can only where points run
+    from .outputs import summarize
 
     scenario = Scenario.from_dict(scenario_data, source)
     started = time.perf_counter()
@@ -643,7 +643,7 @@ def _run_pool(jobs: Sequence[Job], n_workers: int, on_result: OnResult) -> bool:
 def _dask_client(address: str) -> tuple[Any, Any]:
     """(client, the distributed module); one-line errors without Dask or a cluster."""
     try:
-        import distributed  # noqa: PLC0415 - optional extra
+        import distributed  # optional extra
     except ImportError:
         raise CanConsensusError(
             f"--scheduler {address}: Dask is not installed: pip install 'canconsensus[dask]'"
@@ -1030,11 +1030,11 @@ def plot_pareto(
     One colour per quantizer (float32 in black), one marker per control
     period; each point is labelled with its state codeword width.
     """
-    import matplotlib  # noqa: PLC0415 - plotting only
+    import matplotlib  # plotting only
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-    from matplotlib.lines import Line2D  # noqa: PLC0415
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     periods = sorted({float(r["control_period_s"]) for r in rows
                       if isinstance(r.get("control_period_s"), int | float)})

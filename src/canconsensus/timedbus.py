@@ -133,7 +133,6 @@ from __future__ import annotations
 
 import heapq
 import threading
-from array import array
 from collections import deque
 from collections.abc import Callable, Iterator
 from enum import Enum

@@ -15,6 +15,7 @@ from typing import Any
 
 import can
 import numpy as np
+from can.typechecking import Channel
 
 from .dbc import FrameCodec, message_class
 from .metrics import consensus_metrics
@@ -157,7 +158,7 @@ class TrafficMeter:
                 "VEL": raw.get(known.vel) if known.vel else None,
             })
 
-    def add_generic(self, msg: can.Message, channel: str | int | None = None) -> None:
+    def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
         """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""
         self.flush()
         self.frames += 1

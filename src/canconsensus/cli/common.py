@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
 
 from ..quantizers import QUANTIZER_NAMES
@@ -14,7 +15,7 @@ def positive_float(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
+    if not value > 0 or math.isnan(value) or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
     return value
 
@@ -52,14 +53,13 @@ def silent_interval(text: str) -> dict[str, Any]:
     """``NODE@START+DURATION``, e.g. ``follower_2@10+1``."""
     node, at, rest = text.partition("@")
     start, plus, duration = rest.partition("+")
+    error = f"expected NODE@START+DURATION (e.g. follower_2@10+1), got {text!r}"
+    if not (node and at and plus):
+        raise argparse.ArgumentTypeError(error)
     try:
-        if not (node and at and plus):
-            raise ValueError
         value = {"node": node, "start_s": float(start), "duration_s": float(duration)}
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected NODE@START+DURATION (e.g. follower_2@10+1), got {text!r}"
-        ) from None
+        raise argparse.ArgumentTypeError(error) from None
     return value
 
 

@@ -20,7 +20,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p = sub.add_parser(
         "node",
         help="run one node (plant, leader, follower ID, logger) on a bus",
-        description="Run one node. Followers take their ID: node follower 2 paper -i socketcan -c vcan0",
+        description=(
+            "Run one node. Followers take their ID: node follower 2 paper -i socketcan -c vcan0"
+        ),
     )
     p.add_argument("role", choices=ROLES)
     p.add_argument("target", nargs="+", metavar="[ID] SCENARIO",
@@ -44,7 +46,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             agent = int(args.target[0])
         except ValueError:
-            raise CanConsensusError(f"node follower: ID must be an integer, got {args.target[0]!r}") from None
+            raise CanConsensusError(
+                f"node follower: ID must be an integer, got {args.target[0]!r}"
+            ) from None
         spec = args.target[1]
     else:
         if len(args.target) != 1:
@@ -55,13 +59,25 @@ def run(args: argparse.Namespace) -> int:
     if config.channel is None:
         raise CanConsensusError("node: give the bus channel with -c (e.g. -c vcan0)")
     if scenario.plant_io == "separate" and config.plant_channel is None:
-        raise CanConsensusError("node: this scenario puts plant I/O on a second bus; give --plant-channel")
+        raise CanConsensusError(
+            "node: this scenario puts plant I/O on a second bus; give --plant-channel"
+        )
+    if agent is not None and not 1 <= agent <= scenario.n_followers:
+        raise CanConsensusError(
+            f"node follower: ID must be in 1..{scenario.n_followers} for this scenario, got {agent}"
+        )
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
-    node = make_node(
-        args.role, agent, scenario, codec, config.open_for(scenario), realtime=args.realtime,
-        log_paths=args.log, dbc_text=str(db.as_dbc_string()),
-    )
+    buses = config.open_for(scenario)
+    try:
+        node = make_node(
+            args.role, agent, scenario, codec, buses, realtime=args.realtime,
+            log_paths=args.log, dbc_text=str(db.as_dbc_string()),
+        )
+    except BaseException:
+        for bus in {id(b): b for b in buses.values()}.values():
+            bus.shutdown()
+        raise
     try:
         if args.ready is not None:
             args.ready.touch()

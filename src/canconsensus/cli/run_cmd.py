@@ -87,7 +87,10 @@ def headline(summary: dict[str, Any], traffic: dict[str, Any] | None, out: Path)
     parts = [f"{summary['scenario']} [{summary['mode']}]"]
     if traffic is not None:
         parts.append(f"{traffic['bits_per_second']:,.0f} bit/s on the wire")
-        parts.append(f"bus load {100 * traffic['bus_load']:.1f}% (peak {100 * traffic['peak_bus_load']:.1f}%)")
+        parts.append(
+            f"bus load {100 * traffic['bus_load']:.1f}% "
+            f"(peak {100 * traffic['peak_bus_load']:.1f}%)"
+        )
     if summary.get("frames_dropped") or summary.get("frames_corrupted") or summary.get(
         "frames_silenced"
     ):

@@ -17,9 +17,9 @@ from typing import Any
 
 import can
 
+from ..dbc import COUNTER_MOD, SYNC_COUNTER_BITS, Decoded, FrameCodec, message_class
 from ..e2e import E2EReceiver, E2EStatus
 from ..faults import FaultInjector
-from ..dbc import COUNTER_MOD, SYNC_COUNTER_BITS, Decoded, FrameCodec, message_class
 from ..scenario import Scenario
 
 LOG = logging.getLogger(__name__)

@@ -40,7 +40,7 @@ class LoggerNode(Node):
         self.writers: list[can.Listener] = []
         self._channel_names: dict[int, str] = {}
         separate = self.buses[PLANT_BUS] is not self.buses[BACKBONE]
-        self._channel_names[id(self.buses[BACKBONE])] = BACKBONE if separate else BACKBONE
+        self._channel_names[id(self.buses[BACKBONE])] = BACKBONE
         if separate:
             self._channel_names[id(self.buses[PLANT_BUS])] = PLANT_BUS
         for path in log_paths:

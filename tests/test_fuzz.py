@@ -1,0 +1,199 @@
+"""Bad input of every kind: one clear error (or a clean partial result), never a crash or a hang."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from canconsensus.cosim import BusConfig, make_node
+from canconsensus.dbc import FrameCodec, build_database, dbc_text, load_database
+from canconsensus.errors import CanConsensusError, DbcError, LogFormatError, ScenarioError
+from canconsensus.nodes.base import BACKBONE
+from canconsensus.replay import replay
+from canconsensus.scenario import Scenario, load_scenario
+
+FUZZ = settings(max_examples=60, deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+PAPER_TOML = (
+    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenarios" / "paper.toml"
+).read_text()
+
+
+@contextmanager
+def time_limit(seconds: int) -> Iterator[None]:
+    """Fail (instead of hanging) if the block takes longer than ``seconds``."""
+
+    def alarm(signum: int, frame: object) -> None:
+        raise TimeoutError(f"took longer than {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _mutations() -> st.SearchStrategy[str]:
+    """The paper scenario with one line replaced, dropped or duplicated, or random text."""
+    lines = PAPER_TOML.splitlines()
+    junk = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=40)
+    values = st.one_of(
+        st.integers(-10**12, 10**12).map(str), st.floats(allow_nan=True).map(repr),
+        st.sampled_from(['"x"', "true", "[]", "[1, [2]]", "{}", "nan", "inf", "-0.0", '""']),
+        junk,
+    )
+
+    @st.composite
+    def mutate(draw: st.DrawFn) -> str:
+        out = list(lines)
+        i = draw(st.integers(0, len(out) - 1))
+        action = draw(st.sampled_from(["value", "drop", "dup", "junk"]))
+        if action == "value" and "=" in out[i]:
+            key = out[i].split("=", 1)[0]
+            out[i] = f"{key}= {draw(values)}"
+        elif action == "drop":
+            del out[i]
+        elif action == "dup":
+            out.insert(i, out[i])
+        else:
+            out[i] = draw(junk)
+        return "\n".join(out) + "\n"
+
+    return st.one_of(mutate(), junk)
+
+
+@FUZZ
+@given(text=_mutations())
+def test_scenario_files_fail_with_one_named_error(tmp_path: Path, text: str) -> None:
+    path = tmp_path / "fuzz.toml"
+    path.write_text(text, encoding="utf-8")
+    with time_limit(20):
+        try:
+            scenario = load_scenario(path)
+        except ScenarioError as exc:
+            message = str(exc)
+            assert message.startswith(str(path)), message
+            assert "\n" not in message.strip() or "TOML" in message
+            return
+    # Accepted: it must then be a consistent scenario.
+    assert isinstance(scenario, Scenario)
+    assert scenario.n_steps >= 1
+    tomllib.loads(scenario.to_toml())
+
+
+@FUZZ
+@given(data=st.data())
+def test_dbc_files_fail_with_one_error(
+    tmp_path: Path, paper: Scenario, data: st.DataObject
+) -> None:
+    text = dbc_text(paper)
+    lines = text.splitlines()
+    i = data.draw(st.integers(0, len(lines) - 1))
+    action = data.draw(st.sampled_from(["drop", "junk", "digits"]))
+    if action == "drop":
+        del lines[i]
+    elif action == "junk":
+        lines[i] = data.draw(st.text(max_size=30))
+    else:
+        lines[i] = "".join("9" if c.isdigit() else c for c in lines[i])
+    path = tmp_path / "fuzz.dbc"
+    path.write_text("\n".join(lines), encoding="utf-8")
+    with time_limit(20):
+        try:
+            load_database(path, paper)
+        except DbcError as exc:
+            message = str(exc)
+            assert str(path) in message
+
+
+@pytest.fixture(scope="module")
+def a_node(paper: Scenario) -> Iterator[object]:
+    codec = FrameCodec(build_database(paper), paper)
+    bus = can.Bus(interface="virtual", channel="fuzz-frames", preserve_timestamps=True)
+    node = make_node("follower", 2, paper, codec, {BACKBONE: bus})
+    plant_bus = can.Bus(interface="virtual", channel="fuzz-frames-plant", preserve_timestamps=True)
+    plant = make_node("plant", None, paper, codec, {BACKBONE: plant_bus})
+    yield node, plant
+    node.shutdown()
+    plant.shutdown()
+
+
+frames = st.builds(
+    lambda ident, data, ext, remote, err: can.Message(
+        arbitration_id=ident & (0x1FFFFFFF if ext else 0x7FF), data=b"" if remote else data,
+        is_extended_id=ext, is_remote_frame=remote, is_error_frame=err,
+        dlc=len(data) if not remote else 0,
+    ),
+    st.one_of(st.sampled_from([0x080, 0x100, 0x101, 0x103, 0x181, 0x202, 0x302, 0x7FF]),
+              st.integers(0, 0x1FFFFFFF)),
+    st.binary(max_size=8), st.booleans(), st.booleans(), st.booleans(),
+)
+
+
+@FUZZ
+@given(msgs=st.lists(frames, max_size=40))
+def test_frames_off_the_bus_never_break_a_node(
+    a_node: tuple[object, object], msgs: list[can.Message]
+) -> None:
+    """Wrong DLC, unknown IDs, garbage: counted or ignored, never raised."""
+    for node in a_node:
+        for msg in msgs:
+            node.handle(msg)  # type: ignore[attr-defined]
+
+
+@FUZZ
+@given(blob=st.binary(max_size=600), suffix=st.sampled_from([".log", ".asc", ".blf", ".mcap"]))
+def test_garbage_logs_end_in_a_clear_error_or_a_partial_result(
+    tmp_path: Path, blob: bytes, suffix: str
+) -> None:
+    path = tmp_path / f"fuzz{suffix}"
+    path.write_bytes(blob)
+    with time_limit(20):
+        try:
+            summary = replay(path, scenario="paper", plots=False)
+        except (LogFormatError, CanConsensusError) as exc:
+            message = str(exc)
+            assert message
+            return
+    assert summary["frames"] >= 0
+
+
+def test_bad_inputs_through_the_cli_are_one_line(tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.blf"
+    garbage.write_bytes(b"LOGG" + bytes(200))
+    bad_dbc = tmp_path / "bad.dbc"
+    bad_dbc.write_text("BO_ 1 X: 9 Y\n")
+    cases = [
+        ["replay", str(garbage)],
+        ["replay", str(tmp_path / "missing.mcap")],
+        ["replay", str(tmp_path / "file.xyz")],
+        ["run", "--reference", str(tmp_path / "nope.toml")],
+        ["node", "follower", "9", "paper", "-i", "virtual", "-c", "x"],
+        ["run", "--processes", "--bus", "timed"],
+    ]
+    (tmp_path / "file.xyz").write_text("x")
+    for args in cases:
+        proc = subprocess.run([sys.executable, "-m", "canconsensus", *args],
+                              capture_output=True, text=True, timeout=120, check=False)
+        assert proc.returncode != 0, args
+        assert "Traceback" not in proc.stderr, (args, proc.stderr)
+        assert len(proc.stderr.strip().splitlines()) == 1, (args, proc.stderr)
+
+
+def test_timed_bus_config_is_checked(paper: Scenario) -> None:
+    from canconsensus.cosim import run_cosim
+
+    with pytest.raises(CanConsensusError, match="virtual time"):
+        run_cosim(paper.with_overrides(duration_s=0.1), bus=BusConfig("timed"), realtime=True)
