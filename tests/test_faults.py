@@ -151,3 +151,31 @@ def test_injected_faults_are_logged_in_mcap(paper: Scenario, tmp_path: Path) -> 
         ]
     assert kinds.count("lost") == result.counters["frames_dropped"]
     assert kinds.count("corrupted") == result.counters["frames_corrupted"]
+
+
+def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(
+    paper: Scenario, lossless: float
+) -> None:
+    s = faulty(paper.with_overrides(duration_s=15.0),
+               babble=[{"start_s": 10.0, "duration_s": 0.5}])
+    result, nodes = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    c = result.counters
+    assert c["babble_events"] == 1
+    assert 40 <= c["overruns"] <= 80  # the 0.5 s flood, about 50 periods
+    assert c["safe_mode_steps"] > 0
+    assert len(result.trajectory.t) == s.n_steps + 1
+    babble = [e for e in nodes["plant"]["fault_events"] if e["kind"] == "babble"]
+    assert babble and babble[0]["id"] == 0x001
+    with pytest.raises(Exception, match="timed bus"):
+        run_cosim(s)  # python-can's virtual bus has no arbitration to flood
+
+
+def test_bus_off_follower_recovers_after_128_times_11_bits(paper: Scenario) -> None:
+    s = faulty(paper.with_overrides(duration_s=12.0),
+               bus_off=[{"node": "follower_2", "start_s": 10.0}])
+    result, nodes = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    assert result.counters["bus_off_events"] == 1
+    event = next(e for e in nodes["plant"]["fault_events"] if e["kind"] == "bus_off")
+    assert event["detail"] == f"TEC > 255, recovers at {10.0 + 128 * 11 / 500_000:.6f} s"
+    assert result.counters["frames_missing"] > 0
+    assert len(result.trajectory.t) == s.n_steps + 1

@@ -126,8 +126,9 @@ def bench_scaling(repeats: int) -> dict[str, Any]:
 def bench_sweep(repeats: int) -> dict[str, Any]:
     from canconsensus.sweep import SweepGrid, run_sweep
 
-    base = load_scenario("paper").with_overrides(duration_s=3.0)
-    # 16 points: the adaptive quantizer at 8 state widths, periodic and event-triggered.
+    base = load_scenario("paper").with_overrides(duration_s=10.0)
+    # 16 points: the adaptive quantizer at 8 state widths, periodic and event-triggered
+    # (10 s each, so that each point outweighs starting a worker process).
     grid = SweepGrid(quantizers=("adaptive",), state_bits=(5, 6, 7, 8, 9, 10, 11, 12),
                      periods=(base.control_period_s,), event_triggered=(False, True))
 
@@ -135,8 +136,8 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as tmp:
             run_sweep(base, grid, Path(tmp), jobs=jobs, progress=None, plots=False)
 
-    t1 = median_time(lambda: sweep(1), repeats)
-    t2 = median_time(lambda: sweep(2), repeats)
+    t1 = median_time(lambda: sweep(1), max(1, repeats // 2))
+    t2 = median_time(lambda: sweep(2), max(1, repeats // 2))
     return {"sweep_parallel_efficiency": t1 / (2 * t2), "seconds": {"jobs1": t1, "jobs2": t2}}
 
 

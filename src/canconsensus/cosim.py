@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import math
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -145,13 +146,25 @@ def run_cosim(
                     opened.shutdown()
                 raise
             nodes.append(node)
+        bus_faults = None
+        if scenario.faults.bus and not timed:
+            raise CanConsensusError(
+                "babbling and bus-off faults need the timed bus (--bus timed): "
+                "python-can's virtual bus has no arbitration and no error counters"
+            )
         if timed:
             segments = _segments(config)
-            _drive_timed(nodes, segments)
+            bus_faults = BusFaults(scenario, nodes, str(config.channel))
+            try:
+                _drive_timed(nodes, segments, bus_faults)
+            finally:
+                bus_faults.shutdown()
         else:
             segments = []
             _drive(nodes, max_idle_rounds)
         results = {_key(n): n.result() for n in nodes}
+        if bus_faults is not None:
+            results["plant"]["fault_events"].extend(bus_faults.events)
         events = [e for r in results.values() for e in r.get("fault_events", [])]
         for node in nodes:
             if isinstance(node, LoggerNode) and events:
@@ -213,7 +226,57 @@ def _segments(config: BusConfig) -> list[Any]:
     return [get_segment(str(c)) for c in channels]
 
 
-def _drive_timed(nodes: Sequence[Node], segments: Sequence[Any]) -> None:
+class BusFaults:
+    """Faults of the bus itself on the timed bus: babbling and bus-off, at their times."""
+
+    def __init__(self, scenario: Scenario, nodes: Sequence[Node], channel: str) -> None:
+        self.pending = sorted(scenario.faults.bus, key=lambda f: f.start_s)
+        self.nodes = {_key(n): n for n in nodes}
+        self.channel = channel
+        self.events: list[dict[str, Any]] = []
+        self.babbler: can.BusABC | None = None
+        self.done = not self.pending
+        self.deadline_rank = 0
+
+    def next_wakeup(self) -> float | None:
+        return self.pending[0].start_s if self.pending else None
+
+    def wakeup(self, t: float) -> None:
+        from .faults import BABBLE_ID, BUS_OFF_ERRORS
+        from .wire import data_frame_bits
+
+        while self.pending and self.pending[0].start_s <= t:
+            fault = self.pending.pop(0)
+            if fault.kind == "babble":
+                if self.babbler is None:
+                    self.babbler = BusConfig("timed", self.channel).open(self.channel)
+                data = bytes([0x55] * 8)
+                bits = data_frame_bits(BABBLE_ID, data)
+                bitrate = self.babbler.segment.bitrate  # type: ignore[attr-defined]
+                count = math.ceil(fault.duration_s * bitrate / bits)
+                for _ in range(count):  # queued at once: they win arbitration for the interval
+                    self.babbler.send(can.Message(arbitration_id=BABBLE_ID, data=data,
+                                                  is_extended_id=False))
+                self.events.append({"t": t, "node": "babbler", "kind": "babble", "id": BABBLE_ID,
+                                    "detail": f"{count} frames over {fault.duration_s:g} s"})
+            else:
+                node = self.nodes[fault.node]
+                bus = node.buses[BACKBONE]
+                for _ in range(BUS_OFF_ERRORS):
+                    bus.segment.inject_error(bus, transmit=True)  # type: ignore[attr-defined]
+                recovery = bus.segment.recovery_time(bus)  # type: ignore[attr-defined]
+                self.events.append({"t": t, "node": fault.node, "kind": "bus_off", "id": -1,
+                                    "detail": f"TEC > 255, recovers at {recovery:.6f} s"})
+        self.done = not self.pending
+
+    def shutdown(self) -> None:
+        if self.babbler is not None:
+            self.babbler.shutdown()
+
+
+def _drive_timed(
+    nodes: Sequence[Node], segments: Sequence[Any], bus_faults: BusFaults | None = None
+) -> None:
     """Lockstep on the timed bus: frames take their wire time, nodes act at their deadlines.
 
     Between events every node drains what has been delivered; then virtual time
@@ -242,7 +305,11 @@ def _drive_timed(nodes: Sequence[Node], segments: Sequence[Any]) -> None:
             return
         deliveries = [(t, seg) for seg in segments
                       if (t := seg.next_delivery_time()) is not None]
-        wakeups = [(t, n) for n in workers if (t := n.next_wakeup()) is not None]
+        wakeups: list[tuple[float, Any]] = [
+            (t, n) for n in workers if (t := n.next_wakeup()) is not None
+        ]
+        if bus_faults is not None and (t := bus_faults.next_wakeup()) is not None:
+            wakeups.append((t, bus_faults))
         if not deliveries and not wakeups:
             waiting = ", ".join(_key(n) for n in workers if not n.done)
             raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
@@ -380,6 +447,9 @@ def fault_counters(
               for r in results.values() for d in r.get("desync_steps", [])]
     first_miss = [r["first_miss_t"] for r in results.values() if r.get("first_miss_t") is not None]
     out: dict[str, Any] = {
+        "babble_events": sum(e["kind"] == "babble" for e in events),
+        "bus_off_events": sum(e["kind"] == "bus_off" for e in events),
+        "frames_bus_off": sum(int(r.get("frames_bus_off", 0)) for r in results.values()),
         "frames_dropped": sum(e["kind"] == "lost" for e in events),
         "frames_silenced": sum(e["kind"] == "silenced" for e in events),
         "frames_corrupted": len(corrupted),

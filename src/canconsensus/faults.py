@@ -13,7 +13,14 @@ Faults (scenario section ``[faults]``, CLI ``--loss``, ``--corrupt``,
 * corruption: flips ``corrupt_bits`` random bits of the data field of a
   STATE or CMD frame (a fault past the CAN controller's CRC, e.g. in a
   gateway, which only end-to-end protection can catch);
-* silence: a node sends no STATE frame over an interval, then returns.
+* silence: a node sends no STATE frame over an interval, then returns;
+* babbling (timed bus only): from ``start_s`` for ``duration_s`` a faulty
+  node floods the backbone with 8-byte frames of ID 0x001, which win every
+  arbitration against SYNC (0x080) and everything below it;
+* bus-off (timed bus only): at ``start_s`` a node's transmitter meets 32
+  errors in a row, its transmit error counter passes 255 and it goes
+  bus-off (ISO 11898 fault confinement), sending and receiving nothing until
+  it recovers after 128 x 11 recessive bit times.
 """
 
 from __future__ import annotations
@@ -23,7 +30,8 @@ import random
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["FaultEvent", "FaultInjector", "FaultPlan", "SilentInterval"]
+__all__ = ["BABBLE_ID", "BusFault", "FaultEvent", "FaultInjector", "FaultPlan",
+           "SilentInterval"]
 
 CLASSES = ("SYNC", "STATE", "CMD", "SENSOR")
 
@@ -39,12 +47,27 @@ class SilentInterval:
 
 
 @dataclass(frozen=True)
+class BusFault:
+    """A fault of the bus itself (timed bus): ``kind`` is "babble" or "bus_off"."""
+
+    kind: str
+    node: str
+    start_s: float
+    duration_s: float = 0.0
+
+
+BABBLE_ID = 0x001
+BUS_OFF_ERRORS = 32  # 32 x 8 = 256 > 255: bus-off
+
+
+@dataclass(frozen=True)
 class FaultPlan:
     loss: dict[str, float] = field(default_factory=dict)  # by message class
     burst_length: int = 1
     corrupt: float = 0.0
     corrupt_bits: int = 1
     silent: tuple[SilentInterval, ...] = ()
+    bus: tuple[BusFault, ...] = ()
 
     @property
     def active(self) -> bool:
@@ -59,6 +82,10 @@ class FaultPlan:
             "silent": [
                 {"node": s.node, "start_s": s.start_s, "duration_s": s.duration_s}
                 for s in self.silent
+            ],
+            "bus": [
+                {"kind": b.kind, "node": b.node, "start_s": b.start_s, "duration_s": b.duration_s}
+                for b in self.bus
             ],
         }
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from .design import ZoomDesign, design_zoom
 from .errors import CanConsensusError, ScenarioError
-from .faults import FaultPlan, SilentInterval
+from .faults import BusFault, FaultPlan, SilentInterval
 from .graph import CommunicationGraph
 from .plant import HangingPoint
 from .quantizers import QUANTIZER_NAMES, Quantizer, make_quantizer
@@ -62,6 +62,7 @@ _DEFAULTS: dict[str, Any] = {
     "faults": {
         "loss": 0.0, "loss_sync": 0.0, "loss_state": 0.0, "loss_cmd": 0.0, "loss_sensor": 0.0,
         "burst_length": 1, "corrupt": 0.0, "corrupt_bits": 1, "silent": [],
+        "babble": [], "bus_off": [],
     },
 }
 
@@ -81,7 +82,7 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
     "metrics": ("settling_tolerance",),
     "protection": ("e2e", "refresh_steps", "timeout_steps"),
     "faults": ("loss", "loss_sync", "loss_state", "loss_cmd", "loss_sensor", "burst_length",
-               "corrupt", "corrupt_bits", "silent"),
+               "corrupt", "corrupt_bits", "silent", "babble", "bus_off"),
 }
 
 
@@ -462,8 +463,31 @@ def _fault_plan(c: _Checker, n_followers: int) -> FaultPlan:
                 raise c.fail(f"{where}.{key}", f"must be a number >= 0, got {value!r}")
         silent.append(SilentInterval(entry["node"], float(entry["start_s"]),
                                      float(entry["duration_s"])))
+    bus_faults = []
+    for section, keys, node_choices in (
+        ("babble", {"start_s", "duration_s"}, None),
+        ("bus_off", {"node", "start_s"}, nodes | {"plant"}),
+    ):
+        entries = c.get("faults", section)
+        if not isinstance(entries, list):
+            raise c.fail(f"faults.{section}", f"must be a list of {{{', '.join(sorted(keys))}}}"
+                         " tables")
+        for k, entry in enumerate(entries):
+            where = f"faults.{section}[{k}]"
+            if not isinstance(entry, Mapping) or set(entry) != keys:
+                raise c.fail(where, f"must be a table with {', '.join(sorted(keys))}")
+            if node_choices is not None and entry["node"] not in node_choices:
+                raise c.fail(f"{where}.node", f"must be one of {', '.join(sorted(node_choices))}")
+            for key in keys - {"node"}:
+                value = entry[key]
+                if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+                    raise c.fail(f"{where}.{key}", f"must be a number >= 0, got {value!r}")
+            bus_faults.append(BusFault(
+                section, str(entry.get("node", "babbler")), float(entry["start_s"]),
+                float(entry.get("duration_s", 0.0)),
+            ))
     return FaultPlan(loss=loss, burst_length=burst, corrupt=probability["corrupt"],
-                     corrupt_bits=bits, silent=tuple(silent))
+                     corrupt_bits=bits, silent=tuple(silent), bus=tuple(bus_faults))
 
 
 def load_scenario(spec: str | Path) -> Scenario:

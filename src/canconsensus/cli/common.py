@@ -63,6 +63,32 @@ def silent_interval(text: str) -> dict[str, Any]:
     return value
 
 
+def babble_interval(text: str) -> dict[str, Any]:
+    """``START+DURATION``, e.g. ``10+0.5``."""
+    start, plus, duration = text.partition("+")
+    try:
+        if not plus:
+            raise ValueError
+        return {"start_s": float(start), "duration_s": float(duration)}
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected START+DURATION (e.g. 10+0.5), got {text!r}"
+        ) from None
+
+
+def bus_off_event(text: str) -> dict[str, Any]:
+    """``NODE@START``, e.g. ``follower_2@10``."""
+    node, at, start = text.partition("@")
+    try:
+        if not (node and at):
+            raise ValueError
+        return {"node": node, "start_s": float(start)}
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected NODE@START (e.g. follower_2@10), got {text!r}"
+        ) from None
+
+
 def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("scenario overrides")
     group.add_argument("--quantizer", choices=QUANTIZER_NAMES, help="input quantizer kind")
@@ -87,6 +113,10 @@ def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
                         help="probability of a bit flip in a STATE or CMD data field")
     faults.add_argument("--silent", type=silent_interval, action="append", metavar="NODE@T+D",
                         help="NODE sends no STATE from T for D seconds (e.g. follower_2@10+1)")
+    faults.add_argument("--babble", type=babble_interval, action="append", metavar="T+D",
+                        help="timed bus: a node floods ID 0x001 from T for D seconds")
+    faults.add_argument("--bus-off", type=bus_off_event, action="append", metavar="NODE@T",
+                        help="timed bus: NODE's transmitter goes bus-off at T (ISO 11898)")
     faults.add_argument("--e2e", action="store_true",
                         help="E2E-protect STATE, REFRESH and CMD frames (CRC-8 and alive counter)")
     faults.add_argument("--refresh", type=positive_int, metavar="N",
@@ -118,6 +148,10 @@ def _extra(args: argparse.Namespace) -> dict[str, Any]:
         put("faults", "corrupt", args.corrupt)
     if getattr(args, "silent", None):
         put("faults", "silent", args.silent)
+    if getattr(args, "babble", None):
+        put("faults", "babble", args.babble)
+    if getattr(args, "bus_off", None):
+        put("faults", "bus_off", args.bus_off)
     if getattr(args, "e2e", False):
         put("protection", "e2e", True)
     if getattr(args, "refresh", None) is not None:

@@ -70,6 +70,7 @@ class Node:
         self.e2e_status: Counter[str] = Counter()
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
+        self.frames_bus_off = 0
         self.frames_late = 0
         self.frames_missing = 0
         self.frames_unknown = 0
@@ -90,7 +91,11 @@ class Node:
             if data is None:
                 return
             msg.data = bytearray(data)
-        self.buses[bus_for_class(kind)].send(msg)
+        try:
+            self.buses[bus_for_class(kind)].send(msg)
+        except can.CanOperationError:  # bus-off (timed bus): the frame never leaves
+            self.frames_bus_off += 1
+            return
         self.frames_sent += 1
 
     def timestamp(self, step: int) -> float:
@@ -214,6 +219,7 @@ class Node:
             "crc_rejected": self.crc_rejected,
             "e2e_status": dict(self.e2e_status),
             "frames_sent": self.frames_sent,
+            "frames_bus_off": self.frames_bus_off,
             "frames_late": self.frames_late,
             "frames_missing": self.frames_missing,
             "frames_unknown": self.frames_unknown,

@@ -34,6 +34,7 @@ class _AgentNode(Node):
         self.measurement = (0.0, 0.0)
         self.measured_step = -1
         self.late_used = 0
+        self.steps_skipped = 0
         self.beta = 0
 
     def accepts(self, decoded: Decoded) -> bool:
@@ -50,7 +51,7 @@ class _AgentNode(Node):
     def _try_step(self) -> bool:
         """Progress on the current step; True when the step closed."""
         if not self.state_sent:
-            if not self.has("SYNC", 0):
+            if not self.has("SYNC", 0) and not self._skip_to_latest_sync():
                 return False
             sync = self._pending[("SYNC", 0, self.step)]
             if self.step > self.last_step:  # the closing SYNC
@@ -64,6 +65,23 @@ class _AgentNode(Node):
             self.measured_step = self.step
             self._send_state()
         return self._after_state()
+
+    def _skip_to_latest_sync(self) -> bool:
+        """SYNC frames of later steps came while this step's never did (a flooded or
+        bus-off bus): go on from the latest of them, counting the steps skipped."""
+        later = [step for kind, _, step in self._pending if kind == "SYNC" and step > self.step]
+        if not later:
+            return False
+        target = max(later)
+        self.steps_skipped += target - self.step
+        self.frames_missing += target - self.step
+        self.on_skip(target - self.step)
+        self.drop_step(target - 1)
+        self.step = target
+        return True
+
+    def on_skip(self, steps: int) -> None:
+        """Steps passed by without this node (see :meth:`_skip_to_latest_sync`)."""
 
     def _send_state(self) -> None:
         k = self.zoom.k(self.beta)
@@ -122,6 +140,7 @@ class _AgentNode(Node):
             state_saturations=self.ctrl.state_saturations,
             states_suppressed=self.ctrl.states_suppressed,
             late_frames_used=self.late_used,
+            steps_skipped=self.steps_skipped,
         )
         return out
 
@@ -218,6 +237,12 @@ class FollowerNode(_AgentNode):
         self._command(missing_ok=True)
         self.advance()
         return True
+
+    def on_skip(self, steps: int) -> None:
+        # No input was computed for the skipped steps: the motor held its last command.
+        last = (self.u[-1], self.qu[-1]) if self.u else (0.0, 0.0)
+        self.u.extend([last[0]] * steps)
+        self.qu.extend([last[1]] * steps)
 
     def result(self) -> dict[str, Any]:
         out = super().result()

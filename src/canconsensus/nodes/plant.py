@@ -143,7 +143,9 @@ class PlantNode(Node):
         )
 
     def advance(self) -> None:
-        while not self.done and self._complete():
+        # A step closes only once it has been opened (on the timed bus the next one
+        # opens at its own time; frames filed under it before then wait).
+        while not self.done and self.open_at is None and self._complete():
             self._close_step()
 
     def on_deadline(self) -> bool:
