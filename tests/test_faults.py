@@ -165,7 +165,8 @@ def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(
     assert c["safe_mode_steps"] > 0
     assert len(result.trajectory.t) == s.n_steps + 1
     babble = [e for e in nodes["plant"]["fault_events"] if e["kind"] == "babble"]
-    assert babble and babble[0]["id"] == 0x001
+    assert babble
+    assert babble[0]["id"] == 0x001
     with pytest.raises(Exception, match="timed bus"):
         run_cosim(s)  # python-can's virtual bus has no arbitration to flood
 

@@ -66,27 +66,25 @@ def silent_interval(text: str) -> dict[str, Any]:
 def babble_interval(text: str) -> dict[str, Any]:
     """``START+DURATION``, e.g. ``10+0.5``."""
     start, plus, duration = text.partition("+")
+    error = argparse.ArgumentTypeError(f"expected START+DURATION (e.g. 10+0.5), got {text!r}")
+    if not plus:
+        raise error
     try:
-        if not plus:
-            raise ValueError
         return {"start_s": float(start), "duration_s": float(duration)}
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected START+DURATION (e.g. 10+0.5), got {text!r}"
-        ) from None
+        raise error from None
 
 
 def bus_off_event(text: str) -> dict[str, Any]:
     """``NODE@START``, e.g. ``follower_2@10``."""
     node, at, start = text.partition("@")
+    error = argparse.ArgumentTypeError(f"expected NODE@START (e.g. follower_2@10), got {text!r}")
+    if not (node and at):
+        raise error
     try:
-        if not (node and at):
-            raise ValueError
         return {"node": node, "start_s": float(start)}
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected NODE@START (e.g. follower_2@10), got {text!r}"
-        ) from None
+        raise error from None
 
 
 def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
