@@ -557,7 +557,10 @@ def windowed_bits(
     t, b = t[keep], b[keep]
     if t.size == 0:
         return []
-    index = np.floor((t - start) / window_s).astype(np.int64)
+    # A timestamp within a nanosecond below a window edge belongs to the next window:
+    # frames stamped n*h in floating point (n*0.01 is a hair under k*0.1 for some n)
+    # would otherwise alias into alternate windows of 9 and 11 periods.
+    index = np.floor((t - start + 1e-9) / window_s).astype(np.int64)
     totals = np.zeros(int(index.max()) + 1, dtype=np.int64)
     np.add.at(totals, index, b)
     return [int(x) for x in totals]
