@@ -180,3 +180,23 @@ def test_bus_off_follower_recovers_after_128_times_11_bits(paper: Scenario) -> N
     assert event["detail"] == f"TEC > 255, recovers at {10.0 + 128 * 11 / 500_000:.6f} s"
     assert result.counters["frames_missing"] > 0
     assert len(result.trajectory.t) == s.n_steps + 1
+
+
+def test_delay_and_jitter_make_frames_late_on_the_timed_bus(
+    paper: Scenario, lossless: float
+) -> None:
+    s = faulty(paper, delay_s=0.004, jitter_s=0.001)
+    result, _ = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    c = result.counters
+    # Controllers' frames leave 4-5 ms late: past the followers' half-period deadline,
+    # so they are used one step late (innovations and refreshes alike) ...
+    assert c["frames_late"] > 1000
+    assert c["late_frames_used"] == c["frames_late"]
+    # ... and consensus holds.
+    assert summarize(result)["final_position_error"] <= 2 * lossless
+    short = s.with_overrides(duration_s=2.0)
+    a = run_cosim(short, bus=BusConfig("timed", bitrate=500_000))[0]
+    b = run_cosim(short, bus=BusConfig("timed", bitrate=500_000))[0]
+    assert a.trajectory.equal(b.trajectory)  # seeded jitter: deterministic
+    with pytest.raises(Exception, match="timed bus"):
+        run_cosim(short)

@@ -147,10 +147,11 @@ def run_cosim(
                 raise
             nodes.append(node)
         bus_faults = None
-        if scenario.faults.bus and not timed:
+        f = scenario.faults
+        if (f.bus or f.delay_s or f.jitter_s) and not timed:
             raise CanConsensusError(
-                "babbling and bus-off faults need the timed bus (--bus timed): "
-                "python-can's virtual bus has no arbitration and no error counters"
+                "delay, jitter, babbling and bus-off faults need the timed bus (--bus timed): "
+                "python-can's virtual bus has no time, no arbitration and no error counters"
             )
         if timed:
             segments = _segments(config)
@@ -226,6 +227,17 @@ def _segments(config: BusConfig) -> list[Any]:
     return [get_segment(str(c)) for c in channels]
 
 
+class _Release:
+    """A node's delayed frames as a wake-up of their own."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+
+    def wakeup(self, t: float) -> None:
+        self.node._now = t
+        self.node.release(t)
+
+
 class BusFaults:
     """Faults of the bus itself on the timed bus: babbling and bus-off, at their times."""
 
@@ -290,7 +302,9 @@ def _drive_timed(
     workers = [n for n in nodes if not isinstance(n, LoggerNode)]
     nodes[0].start()
     while True:
+        now = segments[0].now
         for node, bus, is_logger in polls:
+            node._now = now
             while (msg := bus.recv(0)) is not None:
                 if is_logger:
                     node.receive(msg, bus)  # type: ignore[attr-defined]
@@ -310,6 +324,7 @@ def _drive_timed(
         ]
         if bus_faults is not None and (t := bus_faults.next_wakeup()) is not None:
             wakeups.append((t, bus_faults))
+        wakeups += [(t, _Release(n)) for n in workers if (t := n.outbox_wakeup()) is not None]
         if not deliveries and not wakeups:
             waiting = ", ".join(_key(n) for n in workers if not n.done)
             raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
@@ -326,6 +341,8 @@ def _drive_timed(
                     seg.pending() for seg in segments
                 ):
                     node.overruns += 1  # the step's frames did not fit in its period
+                if isinstance(node, Node):
+                    node._now = t
                 node.wakeup(t)
 
 

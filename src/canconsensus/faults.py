@@ -14,6 +14,9 @@ Faults (scenario section ``[faults]``, CLI ``--loss``, ``--corrupt``,
   STATE or CMD frame (a fault past the CAN controller's CRC, e.g. in a
   gateway, which only end-to-end protection can catch);
 * silence: a node sends no STATE frame over an interval, then returns;
+* delay and jitter (timed bus only): a controller's frames reach the bus
+  ``delay_s`` plus a uniform ``[0, jitter_s)`` after it sends them (its
+  computation and driver latency);
 * babbling (timed bus only): from ``start_s`` for ``duration_s`` a faulty
   node floods the backbone with 8-byte frames of ID 0x001, which win every
   arbitration against SYNC (0x080) and everything below it;
@@ -68,10 +71,13 @@ class FaultPlan:
     corrupt_bits: int = 1
     silent: tuple[SilentInterval, ...] = ()
     bus: tuple[BusFault, ...] = ()
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
 
     @property
     def active(self) -> bool:
-        return bool(any(self.loss.values()) or self.corrupt > 0 or self.silent)
+        return bool(any(self.loss.values()) or self.corrupt > 0 or self.silent
+                    or self.delay_s > 0 or self.jitter_s > 0)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -83,6 +89,8 @@ class FaultPlan:
                 {"node": s.node, "start_s": s.start_s, "duration_s": s.duration_s}
                 for s in self.silent
             ],
+            "delay_s": self.delay_s,
+            "jitter_s": self.jitter_s,
             "bus": [
                 {"kind": b.kind, "node": b.node, "start_s": b.start_s, "duration_s": b.duration_s}
                 for b in self.bus
@@ -145,6 +153,12 @@ class FaultInjector:
             ))
             return bytes(flipped)
         return data
+
+    def latency(self) -> float:
+        """Extra seconds before a controller's frame reaches the bus (delay + jitter)."""
+        if self.plan.jitter_s > 0:
+            return self.plan.delay_s + self.plan.jitter_s * self._rng.random()
+        return self.plan.delay_s
 
     def counts(self) -> dict[str, int]:
         out = {"frames_dropped": 0, "frames_corrupted": 0, "frames_silenced": 0}

@@ -62,7 +62,7 @@ _DEFAULTS: dict[str, Any] = {
     "faults": {
         "loss": 0.0, "loss_sync": 0.0, "loss_state": 0.0, "loss_cmd": 0.0, "loss_sensor": 0.0,
         "burst_length": 1, "corrupt": 0.0, "corrupt_bits": 1, "silent": [],
-        "babble": [], "bus_off": [],
+        "babble": [], "bus_off": [], "delay_s": 0.0, "jitter_s": 0.0,
     },
 }
 
@@ -82,7 +82,8 @@ _SECTIONS: dict[str, tuple[str, ...]] = {
     "metrics": ("settling_tolerance",),
     "protection": ("e2e", "refresh_steps", "timeout_steps"),
     "faults": ("loss", "loss_sync", "loss_state", "loss_cmd", "loss_sensor", "burst_length",
-               "corrupt", "corrupt_bits", "silent", "babble", "bus_off"),
+               "corrupt", "corrupt_bits", "silent", "babble", "bus_off", "delay_s",
+               "jitter_s"),
 }
 
 
@@ -486,8 +487,11 @@ def _fault_plan(c: _Checker, n_followers: int) -> FaultPlan:
                 section, str(entry.get("node", "babbler")), float(entry["start_s"]),
                 float(entry.get("duration_s", 0.0)),
             ))
+    delay = c.number("faults", "delay_s", minimum=0.0)
+    jitter = c.number("faults", "jitter_s", minimum=0.0)
     return FaultPlan(loss=loss, burst_length=burst, corrupt=probability["corrupt"],
-                     corrupt_bits=bits, silent=tuple(silent), bus=tuple(bus_faults))
+                     corrupt_bits=bits, silent=tuple(silent), bus=tuple(bus_faults),
+                     delay_s=delay, jitter_s=jitter)
 
 
 def load_scenario(spec: str | Path) -> Scenario:

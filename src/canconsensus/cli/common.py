@@ -63,6 +63,16 @@ def silent_interval(text: str) -> dict[str, Any]:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
 def babble_interval(text: str) -> dict[str, Any]:
     """``START+DURATION``, e.g. ``10+0.5``."""
     start, plus, duration = text.partition("+")
@@ -111,6 +121,10 @@ def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
                         help="probability of a bit flip in a STATE or CMD data field")
     faults.add_argument("--silent", type=silent_interval, action="append", metavar="NODE@T+D",
                         help="NODE sends no STATE from T for D seconds (e.g. follower_2@10+1)")
+    faults.add_argument("--delay", type=non_negative_float, metavar="S",
+                        help="timed bus: controllers' frames reach the bus S seconds late")
+    faults.add_argument("--jitter", type=non_negative_float, metavar="S",
+                        help="timed bus: plus a uniform random latency in [0, S)")
     faults.add_argument("--babble", type=babble_interval, action="append", metavar="T+D",
                         help="timed bus: a node floods ID 0x001 from T for D seconds")
     faults.add_argument("--bus-off", type=bus_off_event, action="append", metavar="NODE@T",
@@ -146,6 +160,10 @@ def _extra(args: argparse.Namespace) -> dict[str, Any]:
         put("faults", "corrupt", args.corrupt)
     if getattr(args, "silent", None):
         put("faults", "silent", args.silent)
+    if getattr(args, "delay", None) is not None:
+        put("faults", "delay_s", args.delay)
+    if getattr(args, "jitter", None) is not None:
+        put("faults", "jitter_s", args.jitter)
     if getattr(args, "babble", None):
         put("faults", "babble", args.babble)
     if getattr(args, "bus_off", None):

@@ -71,6 +71,8 @@ class Node:
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
+        self.outbox: list[tuple[float, can.Message]] = []
+        self._now = 0.0  # virtual time, as the timed-bus driver last told it
         self.frames_late = 0
         self.frames_missing = 0
         self.frames_unknown = 0
@@ -91,6 +93,25 @@ class Node:
             if data is None:
                 return
             msg.data = bytearray(data)
+            if self.clocked and self.role in ("leader", "follower"):
+                latency = self.faults.latency()
+                if latency > 0:  # the driver puts it on the bus when its time comes
+                    self.outbox.append((self._now + latency, msg))
+                    return
+        self._transmit(kind, msg)
+
+    def outbox_wakeup(self) -> float | None:
+        """Timed bus: when the next delayed frame reaches the bus."""
+        return min((t for t, _ in self.outbox), default=None)
+
+    def release(self, t: float) -> None:
+        """Timed bus: put every delayed frame due by ``t`` on the bus."""
+        due = [m for when, m in self.outbox if when <= t]
+        self.outbox = [(when, m) for when, m in self.outbox if when > t]
+        for msg in due:
+            self._transmit(message_class(msg.arbitration_id), msg)
+
+    def _transmit(self, kind: str, msg: can.Message) -> None:
         try:
             self.buses[bus_for_class(kind)].send(msg)
         except can.CanOperationError:  # bus-off (timed bus): the frame never leaves

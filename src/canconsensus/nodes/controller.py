@@ -213,6 +213,13 @@ class FollowerNode(_AgentNode):
                 self.measured_step = step
                 self.late_used += 1
             return
+        if (decoded.kind == "REFRESH" and step == self.step - 1
+                and decoded.agent in self.listens):
+            self.ctrl.receive(decoded.agent, StateWord("REFRESH", int(decoded.values["POS"]),
+                                                       int(decoded.values["VEL"]), False),
+                              1.0, step)
+            self.late_used += 1
+            return
         if (decoded.kind == "STATE" and step == self.step - 1 and not self._float_states
                 and decoded.agent in self.listens):
             k = self.zoom.k(int(decoded.values["BETA"]))
