@@ -126,9 +126,9 @@ def bench_scaling(repeats: int) -> dict[str, Any]:
 def bench_sweep(repeats: int) -> dict[str, Any]:
     from canconsensus.sweep import SweepGrid, run_sweep
 
-    base = load_scenario("paper").with_overrides(duration_s=10.0)
-    # 16 points: the adaptive quantizer at 8 state widths, periodic and event-triggered
-    # (10 s each, so that each point outweighs starting a worker process).
+    base = load_scenario("paper")
+    # 16 points of the paper example (30 s each): the adaptive quantizer at 8 state
+    # widths, periodic and event-triggered.
     grid = SweepGrid(quantizers=("adaptive",), state_bits=(5, 6, 7, 8, 9, 10, 11, 12),
                      periods=(base.control_period_s,), event_triggered=(False, True))
 
