@@ -33,8 +33,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="logger only: write every frame to FILE (format by suffix); repeatable")
     p.add_argument("--result", type=Path, help="write the node's result as JSON here")
     p.add_argument("--ready", type=Path, help="create this file once the bus is open")
-    p.add_argument("--step-timeout", type=positive_float, default=2.0, metavar="S",
-                   help="wait this long for a step's frames before going on without them")
+    p.add_argument("--step-timeout", type=positive_float, metavar="S",
+                   help="wait this long for a step's frames before going on without them "
+                   "(default 2 s; with --realtime half the control period)")
     p.set_defaults(func=run)
 
 
@@ -81,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.ready is not None:
             args.ready.touch()
-        result = run_node(node, step_timeout=args.step_timeout)
+        timeout = args.step_timeout
+        if timeout is None:
+            timeout = 0.5 * scenario.control_period_s if args.realtime else 2.0
+        result = run_node(node, step_timeout=timeout)
     finally:
         node.shutdown()
     if args.result is not None:
