@@ -300,6 +300,8 @@ def _drive_timed(
         (node, bus, isinstance(node, LoggerNode)) for node in nodes for bus in node.unique_buses()
     ]
     workers = [n for n in nodes if not isinstance(n, LoggerNode)]
+    delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
+                  for n in workers)
     nodes[0].start()
     while True:
         now = segments[0].now
@@ -324,7 +326,8 @@ def _drive_timed(
         ]
         if bus_faults is not None and (t := bus_faults.next_wakeup()) is not None:
             wakeups.append((t, bus_faults))
-        wakeups += [(t, _Release(n)) for n in workers if (t := n.outbox_wakeup()) is not None]
+        if delayed:
+            wakeups += [(t, _Release(n)) for n in workers if (t := n.outbox_wakeup()) is not None]
         if not deliveries and not wakeups:
             waiting = ", ".join(_key(n) for n in workers if not n.done)
             raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")

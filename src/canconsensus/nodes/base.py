@@ -154,7 +154,9 @@ class Node:
                 self.crc_rejected.append((msg.arbitration_id, round(float(msg.timestamp), 9)))
                 self.e2e_status["ERROR"] += 1
                 return
-            receiver = self._e2e.setdefault(msg.arbitration_id, E2EReceiver(15, 16))
+            receiver = self._e2e.get(msg.arbitration_id)
+            if receiver is None:
+                receiver = self._e2e[msg.arbitration_id] = E2EReceiver(15, 16)
             status = receiver.check(int(decoded.values["CNT"]), True)
             self.e2e_status[status.name] += 1
             if status is E2EStatus.REPEATED:  # never apply a repeated value
