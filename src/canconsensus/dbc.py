@@ -384,9 +384,17 @@ class FrameCodec:
     def refresh(
         self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
     ) -> can.Message:
-        p = f"REFRESH_{agent}"
+        return self._absolute("REFRESH", REFRESH_BASE, agent, step, raw_position, raw_velocity,
+                              timestamp)
+
+    def _absolute(
+        self, name: str, base: int, agent: int, step: int, raw_position: int,
+        raw_velocity: int, timestamp: float,
+    ) -> can.Message:
+        """A REFRESH or SENSOR frame: counter and absolute position and velocity (raw)."""
+        p = f"{name}_{agent}"
         return self._frame(
-            REFRESH_BASE + agent,
+            base + agent,
             {f"{p}_CNT": step % COUNTER_MOD, f"{p}_POS": raw_position, f"{p}_VEL": raw_velocity},
             timestamp,
         )
@@ -405,12 +413,8 @@ class FrameCodec:
     def sensor(
         self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
     ) -> can.Message:
-        p = f"SENSOR_{agent}"
-        return self._frame(
-            SENSOR_BASE + agent,
-            {f"{p}_CNT": step % COUNTER_MOD, f"{p}_POS": raw_position, f"{p}_VEL": raw_velocity},
-            timestamp,
-        )
+        return self._absolute("SENSOR", SENSOR_BASE, agent, step, raw_position, raw_velocity,
+                              timestamp)
 
     def decode(self, msg: can.Message) -> Decoded | None:
         """Raw values of a known frame by short signal name; None for unknown or malformed.

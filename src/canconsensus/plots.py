@@ -13,10 +13,11 @@ import numpy as np
 
 from .trajectory import Trajectory
 
-__all__ = ["plot_bus_traffic", "plot_trajectory"]
+__all__ = ["plot_bus_traffic", "plot_trajectory", "save_figure"]
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def save_figure(fig: plt.Figure, path: Path) -> Path:
+    """Lay out, write under a temporary name, rename into place, close."""
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)
@@ -35,7 +36,7 @@ def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Pa
     ax.step(t, traj.k, where="post")
     ax.set(xlabel="t (s)", ylabel="k", title=f"Zooming variable k {title}".strip())
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out_dir / "zoom_k.png"))
+    paths.append(save_figure(fig, out_dir / "zoom_k.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     for i in followers:
@@ -43,7 +44,7 @@ def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Pa
     ax.set(xlabel="t (s)", ylabel="q(u) - u", title="Quantization error")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out_dir / "quantization_error.png"))
+    paths.append(save_figure(fig, out_dir / "quantization_error.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     ax.plot(t, traj.x2[:, 0], "k--", lw=1, label="leader")
@@ -52,7 +53,7 @@ def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Pa
     ax.set(xlabel="t (s)", ylabel="x2 (m/s)", title="Speeds of the hanging points")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out_dir / "speeds.png"))
+    paths.append(save_figure(fig, out_dir / "speeds.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     for i in followers:
@@ -60,7 +61,7 @@ def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Pa
     ax.set(xlabel="t (s)", ylabel="x2_i - x2_0 (m/s)", title="Speed errors against the leader")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out_dir / "speed_errors.png"))
+    paths.append(save_figure(fig, out_dir / "speed_errors.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     for i in followers:
@@ -68,7 +69,7 @@ def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Pa
     ax.set(xlabel="t (s)", ylabel="x1_i - x1_0 (m)", title="Position errors against the leader")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out_dir / "position_errors.png"))
+    paths.append(save_figure(fig, out_dir / "position_errors.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     ax.plot(t, traj.x1[:, 0], "k--", lw=1, label="leader")
@@ -77,7 +78,7 @@ def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Pa
     ax.set(xlabel="t (s)", ylabel="x1 (m)", title="Positions of the hanging points")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out_dir / "positions.png"))
+    paths.append(save_figure(fig, out_dir / "positions.png"))
     return paths
 
 
@@ -101,12 +102,12 @@ def plot_bus_traffic(
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out_dir / "bits_per_second.png"))
+    paths.append(save_figure(fig, out_dir / "bits_per_second.png"))
     if total is not None:
         fig, ax = plt.subplots(figsize=(6, 3.2))
         t = np.arange(len(total)) * window_s
         ax.step(t, 100 * total / (window_s * bitrate), where="post", lw=1)
         ax.set(xlabel="t (s)", ylabel="bus load (%)", title=f"Bus load at {bitrate:g} bit/s")
         ax.grid(alpha=0.3)
-        paths.append(_save(fig, out_dir / "bus_load.png"))
+        paths.append(save_figure(fig, out_dir / "bus_load.png"))
     return paths

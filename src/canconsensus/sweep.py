@@ -1030,11 +1030,10 @@ def plot_pareto(
     One colour per quantizer (float32 in black), one marker per control
     period; each point is labelled with its state codeword width.
     """
-    import matplotlib  # plotting only
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # plotting only (plots sets the Agg backend)
     from matplotlib.lines import Line2D
+
+    from .plots import save_figure
 
     periods = sorted({float(r["control_period_s"]) for r in rows
                       if isinstance(r.get("control_period_s"), int | float)})
@@ -1084,12 +1083,7 @@ def plot_pareto(
         " (+et: event-triggered)" if any(r.get("event_triggered") for r in rows) else "")
     what = ", ".join([bits_label] + [_VARIED_LABELS[k] for k in varied])
     fig.suptitle(f"Bandwidth vs consensus accuracy (labels: {what})")
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_figure(fig, path)
 
 
 def load_base(spec: str | Path | None, study: Mapping[str, Any] | None = None) -> Scenario:

@@ -17,7 +17,7 @@ from ..sweep import (
     load_study,
     run_sweep,
 )
-from .common import positive_float
+from .common import positive_float, probability
 
 T = TypeVar("T")
 
@@ -60,16 +60,6 @@ def _switch(text: str) -> bool:
     if value in ("off", "false", "no", "0"):
         return False
     raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
-
-
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError(f"a probability must lie in [0, 1], got {text!r}")
-    return value
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -118,7 +108,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     g.add_argument("--event-triggered", type=_list_of(_switch, "on/off values"), metavar="LIST",
                    help="event-triggered STATE transmission: off, on or off,on "
                    "(float32 points are always periodic)")
-    g.add_argument("--loss", type=_list_of(_probability, "probabilities"), metavar="LIST",
+    g.add_argument("--loss", type=_list_of(probability, "probabilities"), metavar="LIST",
                    help="probabilities that a STATE frame is lost (as run --loss; drawn "
                    "from the seed)")
     g.add_argument("--duration", type=positive_float, metavar="S", help="run length (s)")
