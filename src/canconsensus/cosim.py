@@ -91,6 +91,7 @@ def make_node(
     log_paths: Sequence[Path] = (),
     dbc_text: str | None = None,
     clocked: bool = False,
+    writer_process: bool = False,
 ) -> Node:
     if role == "plant":
         return PlantNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
@@ -104,7 +105,8 @@ def make_node(
         return make_agent_node(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
     if role == "logger":
         return LoggerNode(
-            scenario, codec, buses, realtime=realtime, log_paths=log_paths, dbc_text=dbc_text
+            scenario, codec, buses, realtime=realtime, log_paths=log_paths, dbc_text=dbc_text,
+            writer_process=writer_process,
         )
     raise CanConsensusError(f"unknown node role {role!r}: plant, leader, follower or logger")
 
@@ -140,7 +142,8 @@ def run_cosim(
             buses = config.open_for(scenario)
             try:
                 node = make_node(role, agent, scenario, codec, buses, realtime=realtime,
-                                 log_paths=log_paths, dbc_text=text, clocked=timed)
+                                 log_paths=log_paths, dbc_text=text, clocked=timed,
+                                 writer_process=True)
             except BaseException:
                 for opened in {id(b): b for b in buses.values()}.values():
                     opened.shutdown()

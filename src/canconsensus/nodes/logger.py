@@ -7,6 +7,7 @@ python-can finds through the ``can.io.message_writer`` entry point).
 
 from __future__ import annotations
 
+import copy
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +16,7 @@ from typing import Any
 import can
 
 from ..dbc import Decoded
+from ..logwriter import LogWriterProcess, open_writers
 from ..mcap_log import McapWriter
 from ..traffic import TrafficMeter
 from .base import BACKBONE, PLANT_BUS, Node
@@ -33,31 +35,36 @@ class LoggerNode(Node):
         *args: Any,
         log_paths: Sequence[Path] = (),
         dbc_text: str | None = None,
+        writer_process: bool = False,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
         self.meter = TrafficMeter(self.scenario, self.codec)
         self.writers: list[can.Listener] = []
+        self.writer_process: LogWriterProcess | None = None
         self._channel_names: dict[int, str] = {}
         separate = self.buses[PLANT_BUS] is not self.buses[BACKBONE]
         self._channel_names[id(self.buses[BACKBONE])] = BACKBONE
         if separate:
             self._channel_names[id(self.buses[PLANT_BUS])] = PLANT_BUS
-        for path in log_paths:
-            extra: dict[str, Any] = {}
-            if path.suffix.lower() == ".mcap":
-                attachments = {"scenario.toml": self.scenario.to_toml()}
-                if dbc_text is not None:
-                    attachments["network.dbc"] = dbc_text
-                extra = {"database": self.codec.db, "attachments": attachments}
-            self.writers.append(can.Logger(str(path), **extra))
+        if log_paths and writer_process:
+            # In one process with every other node: write on the other core.
+            self.writer_process = LogWriterProcess(log_paths, self.scenario.to_toml(), dbc_text)
+        elif log_paths:
+            self.writers = open_writers(log_paths, self.scenario.to_toml(), dbc_text,
+                                        self.codec.db)
 
     def receive(self, msg: can.Message, bus: can.BusABC) -> None:
-        """Record a frame from one of the logger's buses."""
-        msg.channel = self._channel_names.get(id(bus), BACKBONE)
-        for writer in self.writers:
-            writer.on_message_received(msg)
-        self.meter.add(msg, msg.channel)
+        """Record a frame from one of the logger's buses (the frame itself is not changed)."""
+        channel = self._channel_names.get(id(bus), BACKBONE)
+        if self.writer_process is not None:
+            self.writer_process.add(msg, channel)
+        elif self.writers:
+            logged = copy.copy(msg)  # delivered frames may be shared with other receivers
+            logged.channel = channel
+            for writer in self.writers:
+                writer.on_message_received(logged)
+        self.meter.add(msg, channel)
         if self.meter.closed:
             self.done = True
 
@@ -73,14 +80,20 @@ class LoggerNode(Node):
     def record_faults(self, events: list[dict[str, Any]]) -> None:
         """Injected faults (known to the transmitters) into the MCAP log, channel /can/faults."""
         ordered = sorted(events, key=lambda e: (e["t"], e["id"], e["node"]))
+        if self.writer_process is not None:
+            self.writer_process.faults(ordered)
         for writer in self.writers:
             if isinstance(writer, McapWriter):
                 writer.write_events("/faults", ordered)
 
     def stop_writers(self) -> None:
+        """Close every log file (waiting for the writer process, if there is one)."""
         for writer in self.writers:
             writer.stop()
         self.writers = []
+        if self.writer_process is not None:
+            process, self.writer_process = self.writer_process, None
+            process.close()
 
     def shutdown(self) -> None:
         self.stop_writers()
