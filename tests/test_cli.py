@@ -114,3 +114,22 @@ def test_bad_flag_is_usage_error() -> None:
     proc = cli("run", "--duration", "-3")
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
+
+
+def test_unwritable_log_is_one_line(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    proc = cli("run", "single", "--duration", "1", "--no-plots", "--out", str(blocker / "out"))
+    assert proc.returncode == 1
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_log_writer_failure_is_reported(tmp_path: Path) -> None:
+    from canconsensus.cosim import run_cosim
+    from canconsensus.errors import CanConsensusError
+    from canconsensus.scenario import load_scenario
+
+    bad = tmp_path / "missing-folder" / "run.log"
+    with pytest.raises(CanConsensusError, match="writing the logs failed"):
+        run_cosim(load_scenario("single").with_overrides(duration_s=1.0), log_paths=[bad])

@@ -109,6 +109,7 @@ class LogWriterProcess:
         child.close()
         self._batch: list[Frame] = []
         self._closed = False
+        self._lost = False
 
     def add(self, msg: can.Message, channel: str) -> None:
         self._batch.append((
@@ -118,14 +119,22 @@ class LogWriterProcess:
         if len(self._batch) >= BATCH:
             self.flush()
 
+    def _send(self, item: Any) -> None:
+        if self._lost:
+            return
+        try:
+            self._conn.send(item)
+        except (BrokenPipeError, OSError):  # the writer failed; close() says why
+            self._lost = True
+
     def flush(self) -> None:
         if self._batch:
-            self._conn.send(("frames", self._batch))
+            self._send(("frames", self._batch))
             self._batch = []
 
     def faults(self, events: list[dict[str, Any]]) -> None:
         self.flush()
-        self._conn.send(("faults", events))
+        self._send(("faults", events))
 
     def close(self, timeout: float = 300.0) -> None:
         """Wait until every frame is written and the files are closed."""
@@ -135,7 +144,7 @@ class LogWriterProcess:
         error: str | None = None
         try:
             self.flush()
-            self._conn.send(None)
+            self._send(None)
             if not self._conn.poll(timeout):
                 raise CanConsensusError(f"log writer did not finish within {timeout:g} s")
             _, error = self._conn.recv()
