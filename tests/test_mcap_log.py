@@ -627,3 +627,49 @@ def test_typescript_reader_counts_match(
     }
     assert result["attachments"] == {"scenario.toml": "text/plain", "network.dbc": DBC_MEDIA_TYPE}
     assert result["metadata"] == metadata
+
+
+def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
+    """An in-process run writes its logs from a writer process: killing the run with
+    SIGKILL leaves that process to finish the file, which replay then reads."""
+    import json
+    import subprocess
+    import sys
+    import time
+
+    from canconsensus.replay import replay
+
+    out = tmp_path / "out"
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from canconsensus.cosim import run_cosim\n"
+        "from canconsensus.scenario import load_scenario\n"
+        "out = Path(sys.argv[1]); out.mkdir()\n"
+        "run_cosim(load_scenario('paper').with_overrides(duration_s=600.0),"
+        " log_paths=[out / 'run.mcap'])\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)])
+    try:
+        mcap = out / "run.mcap"
+        deadline = time.monotonic() + 60
+        while not (mcap.exists() and mcap.stat().st_size > 200_000):
+            assert proc.poll() is None, "the run ended early"
+            assert time.monotonic() < deadline, "no MCAP data after 60 s"
+            time.sleep(0.2)
+        proc.kill()  # SIGKILL
+        proc.wait(10)
+        deadline = time.monotonic() + 60
+        size = -1
+        while mcap.stat().st_size != size:  # the writer process drains and closes the file
+            size = mcap.stat().st_size
+            time.sleep(1.5)
+            assert time.monotonic() < deadline
+        summary = replay(mcap, plots=False)
+        assert summary["frames"] > 1000
+        assert summary["damage"] is None, summary["damage"]  # closed properly, not truncated
+        json.dumps(summary)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
