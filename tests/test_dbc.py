@@ -115,3 +115,16 @@ def test_mismatched_dbc_is_one_clear_error(tmp_path: Path, paper: Scenario) -> N
     with pytest.raises(DbcError, match="not a valid DBC"):
         load_database(broken, paper)
     assert load_database(GOLDEN, paper).get_message_by_name("SYNC").frame_id == SYNC_ID
+
+
+def test_e2e_frames_equal_a_full_cantools_encode(paper: Scenario) -> None:
+    """The CRC written into byte 0 is exactly what cantools encodes for the CRC signal."""
+    db = build_database(paper)
+    codec = FrameCodec(db, paper)
+    for msg in (codec.state(1, 9, -2, 100, -5, False, 0.0), codec.cmd(3, 4, 0, -77, True, 0.0),
+                codec.refresh(0, 50, 1_234_567, -890, 0.0)):
+        m = db.get_message_by_frame_id(msg.arbitration_id)
+        values = m.decode(bytes(msg.data), decode_choices=False, scaling=False)
+        again = m.encode(values, scaling=False, padding=False, strict=False)
+        assert bytes(msg.data) == bytes(again)
+        assert codec.decode(msg).crc_ok is True  # type: ignore[union-attr]

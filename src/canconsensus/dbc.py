@@ -332,6 +332,7 @@ class FrameCodec:
         self.scenario = scenario
         self._by_id: dict[int, tuple[Message, str, int, dict[str, str]]] = {}
         self._protected: set[int] = set()
+        self._crc_in_byte0: set[int] = set()
         for m in db.messages:
             kind, _, number = m.name.partition("_")
             if kind not in ("SYNC", "STATE", "REFRESH", "CMD", "SENSOR"):
@@ -342,6 +343,11 @@ class FrameCodec:
             self._by_id[m.frame_id] = (m, kind, agent, short)
             if "CRC" in short.values():
                 self._protected.add(m.frame_id)
+                crc = m.get_signal_by_name(f"{m.name}_CRC")
+                if (crc.start, crc.length, crc.byte_order, crc.is_signed) == (
+                    0, 8, "little_endian", False
+                ):
+                    self._crc_in_byte0.add(m.frame_id)
         self._float_states = scenario.state_coding == "float32"
         self._recent: dict[tuple[int, bytes], Decoded] = {}
 
@@ -354,8 +360,16 @@ class FrameCodec:
             crc_name = f"{m.name}_CRC"
             values[crc_name] = 0
             data = m.encode(values, scaling=False, padding=False, strict=False)
-            values[crc_name] = e2e_crc(frame_id, data[1:], values[f"{m.name}_CNT"])
-        data = m.encode(values, scaling=False, padding=False, strict=False)
+            crc = e2e_crc(frame_id, data[1:], values[f"{m.name}_CNT"])
+            if frame_id in self._crc_in_byte0:
+                # The DBC puts the CRC in byte 0 (bits 0-7, little endian): writing the
+                # byte is what a second encode would do, at half the cost.
+                data = bytes((crc,)) + bytes(data[1:])
+            else:
+                values[crc_name] = crc
+                data = m.encode(values, scaling=False, padding=False, strict=False)
+        else:
+            data = m.encode(values, scaling=False, padding=False, strict=False)
         return can.Message(
             arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
         )
