@@ -89,6 +89,8 @@ def test_silent_follower_is_detected_falls_back_and_rejoins(
     h = paper.control_period_s
     assert summary["frames_silenced"] == 100
     assert summary["silence_detected_after_s"] <= 1.5 * h
+    # Its first frames back jump the alive counter: classified WRONG_SEQUENCE.
+    assert summary["e2e_status"].get("WRONG_SEQUENCE", 0) > 0
     # Its neighbours (followers 1 and 3) fell back to holding the nominal speed ...
     assert nodes["follower_1"]["safe_steps"] > 0
     assert nodes["follower_3"]["safe_steps"] > 0

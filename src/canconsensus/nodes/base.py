@@ -156,7 +156,9 @@ class Node:
                 return
             receiver = self._e2e.get(msg.arbitration_id)
             if receiver is None:
-                receiver = self._e2e[msg.arbitration_id] = E2EReceiver(15, 16)
+                # Up to 2 lost frames in a row are OK (with the loss counted); a longer gap
+                # is WRONG_SEQUENCE. Either way the frame is current by its counter.
+                receiver = self._e2e[msg.arbitration_id] = E2EReceiver(3, 16)
             status = receiver.check(int(decoded.values["CNT"]), True)
             self.e2e_status[status.name] += 1
             if status is E2EStatus.REPEATED:  # never apply a repeated value
