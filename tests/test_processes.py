@@ -76,3 +76,18 @@ def test_vcan0_processes_equal_reference(tmp_path: Path, paper: Scenario) -> Non
     scenario = paper.with_overrides(duration_s=1.0)
     result, _ = run_processes(scenario, tmp_path, bus=BusConfig("socketcan", "vcan0"))
     assert result.trajectory.equal(run_reference(scenario).trajectory)
+
+
+def test_processes_log_injected_faults_in_mcap(tmp_path: Path, paper: Scenario) -> None:
+    from mcap.reader import make_reader
+
+    scenario = paper.with_overrides(duration_s=0.5, extra={"seed": 1,
+                                                           "faults": {"loss_state": 0.1}})
+    log = tmp_path / "run.mcap"
+    # A lost frame costs a wait of step_timeout: keep it short for the test.
+    result, _ = run_processes(scenario, tmp_path, log_paths=[log], step_timeout=0.25)
+    assert result.counters["frames_dropped"] > 0
+    with log.open("rb") as fh:
+        lost = sum(1 for _, _, m in make_reader(fh).iter_messages(topics=["/can/faults"])
+                   if json.loads(m.data)["kind"] == "lost")
+    assert lost == result.counters["frames_dropped"]

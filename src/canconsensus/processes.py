@@ -72,7 +72,7 @@ def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
 
 def _node_command(
     role: str, agent: int | None, scenario_file: Path, bus: BusConfig, out: Path,
-    realtime: bool, log_paths: Sequence[Path],
+    realtime: bool, log_paths: Sequence[Path], step_timeout: float | None = None,
 ) -> tuple[list[str], Path, Path]:
     name = f"{role}_{agent}" if agent is not None else role
     result = out / f"{name}.json"
@@ -88,8 +88,12 @@ def _node_command(
         cmd += ["-b", str(bus.bitrate)]
     if realtime:
         cmd.append("--realtime")
+    if step_timeout is not None:
+        cmd += ["--step-timeout", repr(step_timeout)]
     for p in log_paths if role == "logger" else ():
         cmd += ["--log", str(p)]
+    if role == "logger" and log_paths:
+        cmd += ["--collect-faults", str(out)]  # the other nodes' injected faults, into MCAP
     return cmd, result, ready
 
 
@@ -101,8 +105,14 @@ def run_processes(
     realtime: bool = False,
     log_paths: Sequence[Path] = (),
     timeout: float = 600.0,
+    step_timeout: float | None = None,
 ) -> tuple[RunResult, dict[str, Any]]:
-    """Run every node as its own OS process; (result, node results)."""
+    """Run every node as its own OS process; (result, node results).
+
+    In virtual time a node can only tell a lost frame from a slow one by waiting:
+    ``step_timeout`` (default 2 s; half a period with ``realtime``) is that wait, per
+    missing frame, so runs with injected losses want a short one.
+    """
     work_dir.mkdir(parents=True, exist_ok=True)
     nodes_dir = work_dir / "nodes"
     nodes_dir.mkdir(exist_ok=True)
@@ -130,7 +140,7 @@ def run_processes(
 
         def spawn(role: str, agent: int | None, wait_ready: bool) -> None:
             cmd, result, ready = _node_command(
-                role, agent, scenario_file, config, nodes_dir, realtime, log_paths
+                role, agent, scenario_file, config, nodes_dir, realtime, log_paths, step_timeout
             )
             name = result.stem
             for stale in (result, ready):

@@ -4,16 +4,43 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import time
 from pathlib import Path
+from typing import Any
 
 from ..cosim import make_node, run_node, write_node_result
 from ..dbc import FrameCodec, build_database
 from ..errors import CanConsensusError
-from ..scenario import load_scenario
+from ..nodes.logger import LoggerNode
+from ..scenario import Scenario, load_scenario
 from .bus_args import add_bus_arguments, bus_config
 from .common import positive_float
 
+LOG = logging.getLogger(__name__)
+
 ROLES = ("plant", "leader", "follower", "logger")
+
+
+def collect_fault_events(
+    folder: Path, scenario: Scenario, timeout: float = 30.0
+) -> list[dict[str, Any]]:
+    """The fault events of every other node, from the result files they write when done.
+
+    Read after the run, from files: no node reads another's objects while it runs.
+    """
+    names = ["plant", "leader", *[f"follower_{i}" for i in range(1, scenario.n_followers + 1)]]
+    deadline = time.monotonic() + timeout
+    events: list[dict[str, Any]] = []
+    for name in names:
+        path = folder / f"{name}.json"
+        while not path.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        try:
+            events += json.loads(path.read_text("utf-8")).get("fault_events", [])
+        except (OSError, ValueError):
+            LOG.warning("no fault events from %s (%s missing or unreadable)", name, path)
+    return events
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -33,6 +60,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="logger only: write every frame to FILE (format by suffix); repeatable")
     p.add_argument("--result", type=Path, help="write the node's result as JSON here")
     p.add_argument("--ready", type=Path, help="create this file once the bus is open")
+    p.add_argument("--collect-faults", type=Path, metavar="DIR",
+                   help="logger only: after the run, wait for the other nodes' result files "
+                   "in DIR and log their injected faults on the MCAP /can/faults channel")
     p.add_argument("--step-timeout", type=positive_float, metavar="S",
                    help="wait this long for a step's frames before going on without them "
                    "(default 2 s; with --realtime half the control period)")
@@ -86,6 +116,10 @@ def run(args: argparse.Namespace) -> int:
         if timeout is None:
             timeout = 0.5 * scenario.control_period_s if args.realtime else 2.0
         result = run_node(node, step_timeout=timeout)
+        if args.collect_faults is not None and isinstance(node, LoggerNode):
+            events = collect_fault_events(args.collect_faults, scenario)
+            if events:
+                node.record_faults(events)
     finally:
         node.shutdown()
     if args.result is not None:

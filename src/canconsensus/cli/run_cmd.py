@@ -13,7 +13,12 @@ from ..outputs import write_run_outputs
 from ..processes import run_processes
 from ..reference import run_reference
 from .bus_args import add_bus_arguments, bus_config
-from .common import add_scenario_argument, add_scenario_overrides, scenario_from_args
+from .common import (
+    add_scenario_argument,
+    add_scenario_overrides,
+    positive_float,
+    scenario_from_args,
+)
 
 LOG_FORMATS = ("log", "mcap", "asc", "blf", "csv")
 
@@ -36,6 +41,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--log-format", action="append", choices=LOG_FORMATS, dest="log_formats",
                    help="log formats to write as run.<format> (default: log and mcap)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--step-timeout", type=positive_float, metavar="S",
+                   help="with --processes: how long a node waits for a step's frames before "
+                   "it counts them lost (default 2 s; half a period with --realtime)")
     add_bus_arguments(p)
     p.set_defaults(func=run)
 
@@ -59,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
             raise CanConsensusError("the timed bus lives in one process; drop --processes")
         if args.processes:
             result, nodes = run_processes(
-                scenario, out, bus=config, realtime=args.realtime, log_paths=log_paths
+                scenario, out, bus=config, realtime=args.realtime, log_paths=log_paths,
+                step_timeout=args.step_timeout,
             )
         else:
             result, nodes = run_cosim(
