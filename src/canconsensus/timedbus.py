@@ -473,20 +473,8 @@ class Segment:
         seq = self._seq
         self._seq = seq + 1
         now = self._now
-        # one private copy per frame, shared by all receivers (see _copy_message)
-        copy = _new_message(Message)
-        copy.timestamp = msg.timestamp
-        copy.arbitration_id = msg.arbitration_id
-        copy.is_extended_id = msg.is_extended_id
-        copy.is_remote_frame = msg.is_remote_frame
-        copy.is_error_frame = False
-        copy.channel = self.channel
-        copy.dlc = msg.dlc
-        copy.data = bytearray(data)
-        copy.is_fd = False
-        copy.is_rx = True
-        copy.bitrate_switch = False
-        copy.error_state_indicator = False
+        # one private copy per frame, shared by all receivers
+        copy = _copy_message(msg, data, self.channel)
         entry = (info[1], now, seq, info[0], bus, copy)
         arb = self._arb
         if arb:
