@@ -26,7 +26,6 @@ every frame through the cantools message objects built (or loaded) here.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -351,9 +350,6 @@ class FrameCodec:
         self._float_states = scenario.state_coding == "float32"
         self._recent: dict[tuple[int, bytes], Decoded] = {}
 
-    def _message(self, frame_id: int) -> Message:
-        return self._by_id[frame_id][0]
-
     def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float) -> can.Message:
         m, _, _, _ = self._by_id[frame_id]
         if frame_id in self._protected:
@@ -470,9 +466,6 @@ class FrameCodec:
         if arbitration_id in self._protected:
             crc_ok = e2e_crc(arbitration_id, data[1:], int(values["CNT"])) == values["CRC"]
         return Decoded(kind, agent, values, crc_ok)
-
-    def known_ids(self) -> Iterable[int]:
-        return self._by_id.keys()
 
     def knows(self, arbitration_id: int) -> bool:
         return arbitration_id in self._by_id

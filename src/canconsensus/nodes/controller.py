@@ -169,10 +169,10 @@ class FollowerNode(_AgentNode):
     def _after_state(self) -> bool:
         if not all(self.has("STATE", j) or self.has("REFRESH", j) for j in self.listens):
             return False
-        self._command(missing_ok=False)
+        self._command()
         return True
 
-    def _command(self, missing_ok: bool) -> None:
+    def _command(self) -> None:
         for j in self.listens:
             word = self._word(j)
             if word is None:
@@ -241,7 +241,7 @@ class FollowerNode(_AgentNode):
                 int(values["BETA"]))
 
     def _deadline_after_state(self) -> bool:
-        self._command(missing_ok=True)
+        self._command()
         self.advance()
         return True
 

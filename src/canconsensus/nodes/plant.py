@@ -45,7 +45,6 @@ class PlantNode(Node):
         self.overruns = 0
         self.late_used = 0
         self.open_at: float | None = None
-        steps = s.n_steps + 1
         self.t: list[float] = []
         self.k: list[float] = []
         self.betas: list[int] = []
@@ -55,7 +54,6 @@ class PlantNode(Node):
         self.m1: list[list[float]] = []
         self.m2: list[list[float]] = []
         self.qu: list[list[float]] = []
-        self._steps = steps
         self.sync_wall: list[float] = []
         self._t0: float | None = None
 
