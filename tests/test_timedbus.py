@@ -417,8 +417,26 @@ def test_filters_apply(make_bus: BusFactory) -> None:
     for arbitration_id in (0x100, 0x200, 0x10F, 0x300):
         a.send(std(arbitration_id))
     run_all(a.segment)
-    assert b.pending_rx() == 4
+    # acceptance filters act on delivery, as a controller's hardware filters do
+    assert b.pending_rx() == 2
     assert [m.arbitration_id for m in drain(b)] == [0x100, 0x10F]
+
+
+def test_filters_set_later_apply_to_later_deliveries_and_the_inbox(make_bus: BusFactory) -> None:
+    a, b, c = make_bus(), make_bus(), make_bus()
+    a.send(std(0x200))
+    run_all(a.segment)
+    b.set_filters([{"can_id": 0x100, "can_mask": 0x7FF}])
+    assert b.pending_rx() == 0  # the frame already received does not pass: dropped
+    for arbitration_id in (0x100, 0x200):
+        a.send(std(arbitration_id))
+    run_all(a.segment)
+    assert [m.arbitration_id for m in drain(b)] == [0x100]
+    assert [m.arbitration_id for m in drain(c)] == [0x200, 0x100, 0x200]
+    b.set_filters(None)
+    a.send(std(0x300))
+    run_all(a.segment)
+    assert [m.arbitration_id for m in drain(b)] == [0x300]
 
 
 def test_invalid_frames_are_rejected(make_bus: BusFactory) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from .law import consensus_input
 from .plant import HangingPoint, zoh_step
@@ -48,8 +49,7 @@ __all__ = [
 StateCodec = DifferentialCodec | Float32Codec
 
 
-@dataclass(frozen=True)
-class StateWord:
+class StateWord(NamedTuple):
     """What an agent sends of its state in one step.
 
     ``kind`` is ``"STATE"`` (innovation codewords, or float32 values),

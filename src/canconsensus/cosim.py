@@ -93,22 +93,27 @@ def make_node(
     clocked: bool = False,
     writer_process: bool = False,
 ) -> Node:
+    node: Node
     if role == "plant":
-        return PlantNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
-    if role == "leader":
-        return make_agent_node(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
-    if role == "follower":
+        node = PlantNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
+    elif role == "leader":
+        node = make_agent_node(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
+    elif role == "follower":
         if agent is None or not 1 <= agent <= scenario.n_followers:
             raise CanConsensusError(
                 f"follower: give an ID in 1..{scenario.n_followers}, got {agent!r}"
             )
-        return make_agent_node(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
-    if role == "logger":
-        return LoggerNode(
+        node = make_agent_node(agent, scenario, codec, buses, realtime=realtime,
+                               clocked=clocked)
+    elif role == "logger":
+        return LoggerNode(  # records every frame: no acceptance filters
             scenario, codec, buses, realtime=realtime, log_paths=log_paths, dbc_text=dbc_text,
             writer_process=writer_process,
         )
-    raise CanConsensusError(f"unknown node role {role!r}: plant, leader, follower or logger")
+    else:
+        raise CanConsensusError(f"unknown node role {role!r}: plant, leader, follower or logger")
+    node.install_filters()
+    return node
 
 
 def _node_roles(scenario: Scenario) -> list[tuple[str, int | None]]:
@@ -236,6 +241,9 @@ class _Release:
     def __init__(self, node: Node) -> None:
         self.node = node
 
+    def next_wakeup(self) -> float | None:
+        return self.node.outbox_wakeup()
+
     def wakeup(self, t: float) -> None:
         self.node._now = t
         self.node.release(t)
@@ -297,59 +305,108 @@ def _drive_timed(
     Between events every node drains what has been delivered; then virtual time
     moves to the earliest of the next delivery on any segment and the next node
     wake-up (the plant opens each step at t = n h and closes it at the period's
-    end; a controller stops waiting half a period after SYNC).
+    end; a controller stops waiting half a period after SYNC). A node's next
+    wake-up depends on its own state only, so it is asked again only after the
+    node took a frame or woke.
     """
-    polls: list[tuple[Node, can.BusABC, bool]] = [
-        (node, bus, isinstance(node, LoggerNode)) for node in nodes for bus in node.unique_buses()
+    polls: list[tuple[Node, Any, Any, bool]] = [
+        (node, bus, bus.inbox, isinstance(node, LoggerNode))  # type: ignore[attr-defined]
+        for node in nodes for bus in node.unique_buses()
     ]
     workers = [n for n in nodes if not isinstance(n, LoggerNode)]
     delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
                   for n in workers)
-    nodes[0].start()
+    # Everything that acts on its own at a virtual time, and the node whose state sets it.
+    sources: list[tuple[Node | None, Any]] = [(n, n) for n in workers]
+    if bus_faults is not None:
+        sources.append((None, bus_faults))
+    if delayed:
+        sources += [(n, _Release(n)) for n in workers]
+    owned: dict[int, list[int]] = {}
+    for index, (owner, _) in enumerate(sources):
+        if owner is not None:
+            owned.setdefault(id(owner), []).append(index)
+    inf = float("inf")
+
+    def next_wakeup(index: int) -> float:
+        t = sources[index][1].next_wakeup()
+        return inf if t is None else float(t)
+
+    plant = workers[0]
+    single = segments[0] if len(segments) == 1 else None
+    owner_of = {id(bus): (node, bus, is_logger) for node, bus, _, is_logger in polls}
+
+    def drain(node: Any, bus: Any, is_logger: bool, now: float) -> None:
+        node._now = now
+        inbox = bus.inbox
+        if is_logger:
+            receive = node.receive
+            while inbox:
+                receive(bus.recv(0), bus)
+            return
+        handle = node.handle
+        while inbox:
+            handle(bus.recv(0))
+        for index in owned[id(node)]:
+            wake[index] = next_wakeup(index)
+
+    plant.start()
+    wake = [next_wakeup(index) for index in range(len(sources))]
+    poll_all = True
     while True:
-        now = segments[0].now
-        for node, bus, is_logger in polls:
-            node._now = now
-            while (msg := bus.recv(0)) is not None:
-                if is_logger:
-                    node.receive(msg, bus)  # type: ignore[attr-defined]
-                else:
-                    node.handle(msg)
-        if all(n.done for n in workers):
+        if poll_all:
+            now = segments[0].now
+            for node, bus, inbox, is_logger in polls:
+                if inbox:
+                    drain(node, bus, is_logger, now)
+            poll_all = False
+        if plant.done and all(n.done for n in workers):
             if any(seg.pending() for seg in segments):  # let the closing SYNC reach the logger
                 for seg in segments:
                     while seg.advance():
                         pass
+                poll_all = True
                 continue
             return
-        deliveries = [(t, seg) for seg in segments
-                      if (t := seg.next_delivery_time()) is not None]
-        wakeups: list[tuple[float, Any]] = [
-            (t, n) for n in workers if (t := n.next_wakeup()) is not None
-        ]
-        if bus_faults is not None and (t := bus_faults.next_wakeup()) is not None:
-            wakeups.append((t, bus_faults))
-        if delayed:
-            wakeups += [(t, _Release(n)) for n in workers if (t := n.outbox_wakeup()) is not None]
-        if not deliveries and not wakeups:
+        t_wake = min(wake, default=inf)
+        if single is not None:
+            if single.advance_through(t_wake):
+                # only the buses the frame reached can have anything new
+                now = single.now
+                for receiver in single.last_receivers:
+                    polled = owner_of.get(id(receiver))  # None: a bus of no node (babbler)
+                    if polled is not None:
+                        drain(*polled, now)
+                continue
+        else:
+            t_delivery = inf
+            first = None
+            for seg in segments:
+                t = seg.next_delivery_time()
+                if t is not None and t < t_delivery:
+                    t_delivery, first = t, seg
+            if first is not None and t_delivery <= t_wake:
+                first.advance()
+                poll_all = True
+                continue
+        if t_wake == inf:
             waiting = ", ".join(_key(n) for n in workers if not n.done)
             raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
-        t_delivery = min((t for t, _ in deliveries), default=float("inf"))
-        t_wake = min((t for t, _ in wakeups), default=float("inf"))
-        if t_delivery <= t_wake:
-            next(seg for t, seg in deliveries if t == t_delivery).advance()
-            continue
         for seg in segments:
             seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock
-        for t, node in wakeups:
-            if t == t_wake:
-                if isinstance(node, PlantNode) and node.closing_due and any(
-                    seg.pending() for seg in segments
-                ):
-                    node.overruns += 1  # the step's frames did not fit in its period
-                if isinstance(node, Node):
-                    node._now = t
-                node.wakeup(t)
+        poll_all = True
+        due = [index for index, t in enumerate(wake) if t == t_wake]
+        for index in due:
+            owner, src = sources[index]
+            if isinstance(src, PlantNode) and src.closing_due and any(
+                seg.pending() for seg in segments
+            ):
+                src.overruns += 1  # the step's frames did not fit in its period
+            if isinstance(src, Node):
+                src._now = t_wake
+            src.wakeup(t_wake)
+            for i in owned[id(owner)] if owner is not None else (index,):
+                wake[i] = next_wakeup(i)
 
 
 def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any]:

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import enum
 from collections import Counter
+from collections.abc import Callable
 
 __all__ = [
     "CRC8_POLY",
@@ -122,6 +123,27 @@ def e2e_crc(data_id: int, payload_without_crc: bytes | bytearray, counter: int) 
     return crc8_sae_j1850(covered, init=0x00, xorout=0x00)
 
 
+def e2e_crc_for(data_id: int) -> Callable[[bytes | bytearray], int]:
+    """:func:`e2e_crc` of one Data ID, with the Data ID's two bytes folded in once.
+
+    ``crc_for(data_id)(payload) == e2e_crc(data_id, payload, payload[0] & 0x0F)``:
+    for frames whose counter already sits in the low nibble of byte 1 (as
+    Profile 1 puts it), the hot path of every transmitter and receiver.
+    """
+    if not 0 <= data_id <= 0xFFFF:
+        raise ValueError(f"data_id must be a 16-bit value, got {data_id}")
+    table = _CRC8_TABLE
+    start = table[table[data_id & 0xFF] ^ (data_id >> 8)]
+
+    def crc(payload_without_crc: bytes | bytearray) -> int:
+        value = start
+        for byte in payload_without_crc:
+            value = table[value ^ byte]
+        return value
+
+    return crc
+
+
 def e2e_protect(data_id: int, frame: bytes | bytearray, counter: int) -> bytes:
     """Return ``frame`` with the counter written to byte 1 bits 0..3 and the CRC to byte 0.
 
@@ -176,6 +198,13 @@ class E2EStatus(enum.Enum):
     NO_NEW_DATA = "no_new_data"
 
 
+_OK = E2EStatus.OK
+_REPEATED = E2EStatus.REPEATED
+_WRONG_SEQUENCE = E2EStatus.WRONG_SEQUENCE
+_ERROR = E2EStatus.ERROR
+_STATUS_ORDER = (_OK, _REPEATED, _WRONG_SEQUENCE, _ERROR, E2EStatus.NO_NEW_DATA)
+
+
 class E2EReceiver:
     """Receiver-side sequence check for one protected data element.
 
@@ -210,7 +239,8 @@ class E2EReceiver:
         self.last_counter: int | None = None
         self.lost = 0
         self.last_lost = 0
-        self.stats: Counter[E2EStatus] = Counter()
+        # counts by status, in the order of _STATUS_ORDER (a list: enum members hash slowly)
+        self._counts = [0] * len(_STATUS_ORDER)
         self._missed_cycles = 0
 
     def reset(self) -> None:
@@ -218,8 +248,14 @@ class E2EReceiver:
         self.last_counter = None
         self.lost = 0
         self.last_lost = 0
-        self.stats.clear()
+        self._counts = [0] * len(_STATUS_ORDER)
         self._missed_cycles = 0
+
+    @property
+    def stats(self) -> Counter[E2EStatus]:
+        """How many times each status was returned."""
+        return Counter({status: n for status, n in zip(_STATUS_ORDER, self._counts, strict=True)
+                        if n})
 
     @property
     def allowed_delta(self) -> int:
@@ -227,30 +263,39 @@ class E2EReceiver:
         return min(self.max_delta_counter + self._missed_cycles, self.counter_modulus - 1)
 
     def _record(self, status: E2EStatus) -> E2EStatus:
-        self.stats[status] += 1
+        self._counts[_STATUS_ORDER.index(status)] += 1
         return status
 
     def check(self, counter: int, crc_ok: bool) -> E2EStatus:
         """Classify one received frame from its alive counter and CRC verdict."""
-        _check_counter_value(counter)
+        # Called for every protected frame every receiver takes: inlined bookkeeping.
+        if not 0 <= counter <= 0x0F:
+            _check_counter_value(counter)
         self.last_lost = 0
+        counts = self._counts
         if not crc_ok or counter >= self.counter_modulus:
-            return self._record(E2EStatus.ERROR)
-        if self.last_counter is None:
-            self.last_counter = counter
-            self._missed_cycles = 0
-            return self._record(E2EStatus.OK)
-        delta = (counter - self.last_counter) % self.counter_modulus
-        if delta == 0:
-            return self._record(E2EStatus.REPEATED)
-        allowed = self.allowed_delta
+            counts[3] += 1
+            return _ERROR
+        last = self.last_counter
         self.last_counter = counter
+        if last is None:
+            self._missed_cycles = 0
+            counts[0] += 1
+            return _OK
+        delta = (counter - last) % self.counter_modulus
+        if delta == 0:
+            counts[1] += 1
+            return _REPEATED
+        allowed = self.allowed_delta if self._missed_cycles else self.max_delta_counter
         self._missed_cycles = 0
         if delta <= allowed:
-            self.last_lost = delta - 1
-            self.lost += delta - 1
-            return self._record(E2EStatus.OK)
-        return self._record(E2EStatus.WRONG_SEQUENCE)
+            if delta > 1:
+                self.last_lost = delta - 1
+                self.lost += delta - 1
+            counts[0] += 1
+            return _OK
+        counts[2] += 1
+        return _WRONG_SEQUENCE
 
     def check_frame(self, data_id: int, frame: bytes | bytearray) -> E2EStatus:
         """:meth:`check` applied to a whole received frame (see :func:`e2e_verify`)."""

@@ -59,10 +59,11 @@ Arbitration.
 
 Delivery.
     At ``end`` the frame is appended to the inbox of every other bus on the
-    segment (and of the sender too if it has ``receive_own_messages``) with
-    ``timestamp = end``, ``is_rx = True`` and ``channel`` = the segment's
-    channel.  The sender's own echo is a separate copy with ``is_rx = False``
-    (python-can's convention for echoes).  All receivers share *the same*
+    segment whose acceptance filters (python-can ``can_filters``) pass it, as
+    a CAN controller's hardware filters would (and of the sender too if it has
+    ``receive_own_messages``) with ``timestamp = end``, ``is_rx = True`` and
+    ``channel`` = the segment's channel.  The sender's own echo is a separate
+    copy with ``is_rx = False`` (python-can's convention for echoes).  All receivers share *the same*
     :class:`can.Message` object: **receivers must not mutate delivered
     messages** (copy first if needed).
 
@@ -144,7 +145,7 @@ from can import BusABC, BusState, CanOperationError, Message
 from can.bus import CanProtocol
 from can.typechecking import AutoDetectedConfig, Channel
 
-from canconsensus.wire import _fast_frame_bits, frame_bits_for_message
+from canconsensus.wire import _fast_frame_bits, data_frame_bits, frame_bits_for_message
 
 __all__ = [
     "BUS_OFF_RECOVERY_BITS",
@@ -245,6 +246,8 @@ class Segment:
         self._buses: list[TimedBus] = []
         self._off: set[TimedBus] = set()  # buses currently bus-off
         self._rec_nonzero: set[TimedBus] = set()
+        #: The buses the last delivered frame reached (a lockstep driver's hint).
+        self.last_receivers: tuple[TimedBus, ...] = ()
         # (arbitration_id, is_extended, is_remote, dlc, data) -> (bits, priority)
         self._frame_cache: dict[tuple[int, bool, bool, int, bytes], tuple[int, int]] = {}
         self.reset_stats()
@@ -348,13 +351,19 @@ class Segment:
         if self._off:
             self._recover_due(end)
         msg.timestamp = end / self.ticks_per_second
-        for append in bus._peer_appends:
+        aid = msg.arbitration_id
+        route = bus._routes.get(aid if not msg.is_extended_id else ~aid)
+        if route is None:
+            route = self._route(bus, msg)
+        for append in route[0]:
             append(msg)
+        self.last_receivers = route[1]
         if bus.receive_own_messages:
             echo = _copy_message(msg, msg.data, self.channel)
             echo.timestamp = msg.timestamp
             echo.is_rx = False
-            bus._inbox.append(echo)
+            bus.inbox.append(echo)
+            self.last_receivers = (*route[1], bus)
         # fault confinement: a successful transmission and receptions
         if bus._tec:
             bus._tec -= 1
@@ -362,7 +371,6 @@ class Segment:
             self._successful_receptions(bus)
         # statistics
         delay = start - queued
-        aid = msg.arbitration_id
         row = self._per_id.get(aid)
         if row is None:
             row = self._per_id[aid] = [0, 0, 0, 0]
@@ -444,6 +452,21 @@ class Segment:
         entry, start = selected
         return start + entry[3] * self.ticks_per_bit
 
+    def advance_through(self, t: float) -> bool:
+        """:meth:`advance` if the next transmission ends at or before ``t`` seconds.
+
+        Returns whether a frame was delivered (the lockstep driver's step).
+        """
+        selected = self._select()
+        if selected is None:
+            return False
+        entry, start = selected
+        if (start + entry[3] * self.ticks_per_bit) / self.ticks_per_second > t:
+            return False
+        _heappop(self._arb)
+        self._deliver(entry, start)
+        return True
+
     def next_delivery_time(self) -> float | None:
         """End time, in seconds, of the next transmission, or ``None`` if nothing is pending.
 
@@ -453,10 +476,8 @@ class Segment:
         ticks = self.next_delivery_ticks()
         return None if ticks is None else ticks / self.ticks_per_second
 
-    def _enqueue(self, bus: TimedBus, msg: Message) -> None:
-        if msg.is_fd or msg.is_error_frame:
-            raise ValueError("the timed bus carries classic CAN data and remote frames only")
-        data = bytes(msg.data)
+    def _frame_info(self, msg: Message, data: bytes) -> tuple[int, int]:
+        """(wire bits, arbitration priority) of a remote or unusual frame (memoised)."""
         key = (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, data)
         cache = self._frame_cache
         info = cache.get(key)
@@ -470,6 +491,24 @@ class Segment:
             if len(cache) >= _CACHE_LIMIT:
                 cache.clear()
             cache[key] = info
+        return info
+
+    def _enqueue(self, bus: TimedBus, msg: Message) -> None:
+        if msg.is_fd or msg.is_error_frame:
+            raise ValueError("the timed bus carries classic CAN data and remote frames only")
+        data = bytes(msg.data)
+        aid = msg.arbitration_id
+        if not msg.is_remote_frame and msg.dlc == len(data) and 0 <= aid <= (
+            0x1FFFFFFF if msg.is_extended_id else 0x7FF
+        ):
+            # a plain data frame: its length from wire's memo (where the logger finds it too)
+            ext = msg.is_extended_id
+            if ext:
+                info = (data_frame_bits(aid, data, True), _priority(aid, True, False))
+            else:  # the same arguments as the logger's meter gives (one memo entry)
+                info = (data_frame_bits(aid, data), aid << 21)  # as _priority
+        else:
+            info = self._frame_info(msg, data)
         seq = self._seq
         self._seq = seq + 1
         now = self._now
@@ -518,9 +557,24 @@ class Segment:
         self._rebuild_peers()
 
     def _rebuild_peers(self) -> None:
-        listening = [b for b in self._buses if b not in self._off]
+        """Forget the delivery routes (membership, bus-off or acceptance filters changed)."""
         for bus in self._buses:
-            bus._peer_appends = tuple(b._inbox.append for b in listening if b is not bus)
+            bus._routes = {}
+
+    def _route(
+        self, sender: TimedBus, msg: Message
+    ) -> tuple[tuple[Any, ...], tuple[TimedBus, ...]]:
+        """The buses a frame of ``msg``'s ID reaches (and their inboxes' appends): every
+        other listening bus whose acceptance filters let it in (a CAN controller
+        filters in hardware, so a rejected frame never reaches its receive queue)."""
+        aid = msg.arbitration_id
+        receivers = tuple(
+            b for b in self._buses
+            if b is not sender and b not in self._off and b._matches_filters(msg)
+        )
+        route = (tuple(b.inbox.append for b in receivers), receivers)
+        sender._routes[aid if not msg.is_extended_id else ~aid] = route
+        return route
 
     @property
     def buses(self) -> tuple[TimedBus, ...]:
@@ -703,8 +757,12 @@ class TimedBus(BusABC):
         if bitrate is not None:
             bitrate = _check_bitrate(bitrate)
         self._open = False
-        self._inbox: deque[Message] = deque()
-        self._peer_appends: tuple[Any, ...] = ()
+        #: Frames delivered to this bus and not yet received, oldest first. A lockstep
+        #: driver may look at it to see who has frames; take them with :meth:`recv`.
+        self.inbox: deque[Message] = deque()
+        # delivery routes of this bus's frames: arbitration ID (~ID if extended) ->
+        # (the receivers' inbox appends, the receivers)
+        self._routes: dict[int, tuple[tuple[Any, ...], tuple[TimedBus, ...]]] = {}
         self._tec = 0
         self._rec = 0
         self._off_until = _NOT_OFF
@@ -752,25 +810,30 @@ class TimedBus(BusABC):
         self.segment._enqueue(self, msg)
 
     def recv(self, timeout: float | None = None) -> Message | None:
-        """The next delivered frame that passes the filters, or ``None``; never waits.
+        """The next delivered frame, or ``None``; never waits.
 
-        The returned message is shared with the other receivers: do not mutate it.
+        Acceptance filters (``can_filters``, :meth:`set_filters`) act on
+        delivery, as a CAN controller's hardware filters do, so the inbox holds
+        only frames that pass them. The returned message is shared with the
+        other receivers: do not mutate it.
         """
         if not self._open:
             raise CanOperationError("Cannot operate on a closed bus")
-        inbox = self._inbox
-        if self._filters is None:
-            return inbox.popleft() if inbox else None
-        matches = self._matches_filters
-        while inbox:
-            msg = inbox.popleft()
-            if matches(msg):
-                return msg
-        return None
+        inbox = self.inbox
+        return inbox.popleft() if inbox else None
+
+    def _apply_filters(self, filters: Any) -> None:
+        """Filters in "hardware": applied when the segment delivers (and to the inbox now)."""
+        if self._filters is not None and self.inbox:
+            kept = [m for m in self.inbox if self._matches_filters(m)]
+            self.inbox.clear()
+            self.inbox.extend(kept)
+        if self._open:
+            self.segment._rebuild_peers()
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         self._check_if_open()
-        return (self._inbox.popleft() if self._inbox else None), False
+        return (self.inbox.popleft() if self.inbox else None), True  # filtered on delivery
 
     def __iter__(self) -> Iterator[Message]:
         """Drain the inbox (frames passing the filters), then stop."""
@@ -782,7 +845,7 @@ class TimedBus(BusABC):
 
     def pending_rx(self) -> int:
         """Frames waiting in this bus's inbox (before filtering)."""
-        return len(self._inbox)
+        return len(self.inbox)
 
     def flush_tx_buffer(self) -> None:
         """Discard this bus's frames that are queued but not yet on the wire.
@@ -848,7 +911,7 @@ class TimedBus(BusABC):
             segment._detach(self)
             if not segment._buses and _segments.get(self.channel_id) is segment:
                 del _segments[self.channel_id]
-        self._inbox.clear()
+        self.inbox.clear()
 
     def shutdown(self) -> None:
         """Leave the segment (dropping this bus's pending frames); the last bus removes it."""

@@ -32,17 +32,12 @@ PEAK_WINDOW_S = 0.1
 class _Known:
     """What the codec knows of one DBC message, for the fast path."""
 
-    message: Any  # cantools Message
     cls: str  # traffic class by ID range (message_class)
     kind: str  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
     agent: int
     length: int
     info_bits: int
     decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
-    counter: str | None  # DBC names of the signals the meter reads
-    cnt: str | None
-    pos: str | None
-    vel: str | None
 
 
 @dataclass
@@ -70,21 +65,16 @@ class TrafficMeter:
     def __post_init__(self) -> None:
         for m in self.codec.db.messages:
             self._info_bits_by_id[m.frame_id] = sum(sig.length for sig in m.signals)
-        self._bits_cache: dict[tuple[int, bytes], int] = {}
         self._acc: dict[tuple[str, Any], list[int]] = {}
         self._known: dict[int, _Known] = {}
         messages = {m.frame_id: m for m in self.codec.db.messages}
         for frame_id, kind, agent in self.codec.catalogue():
             m = messages[frame_id]
             plain = not m.is_multiplexed() and not m.is_container
-            prefix = f"{m.name}_"
-            full = {sig.name[len(prefix):]: sig.name for sig in m.signals}
             self._known[frame_id] = _Known(
-                message=m, cls=message_class(frame_id), kind=kind, agent=agent,
+                cls=message_class(frame_id), kind=kind, agent=agent,
                 length=m.length, info_bits=self._info_bits_by_id.get(frame_id, 0),
                 decode_always=kind in ("SYNC", "SENSOR") or not plain,
-                counter=full.get("COUNTER"), cnt=full.get("CNT"),
-                pos=full.get("POS"), vel=full.get("VEL"),
             )
 
     def add(self, msg: can.Message, channel: str | int | None = None) -> None:
@@ -113,26 +103,20 @@ class TrafficMeter:
         proves a STATE or CMD frame known. Counters are summed per (class,
         channel) and folded in by :meth:`flush`.
         """
-        bits = self._bits_cache.get((arbitration_id, data))
-        if bits is None:
-            try:
-                bits = data_frame_bits(arbitration_id, data)
-            except ValueError:
-                self.frames += 1
-                self.malformed_frames += 1
-                return
-            if len(self._bits_cache) >= 1 << 16:
-                self._bits_cache.clear()
-            self._bits_cache[(arbitration_id, data)] = bits
+        try:
+            bits = data_frame_bits(arbitration_id, data)  # memoised
+        except ValueError:
+            self.frames += 1
+            self.malformed_frames += 1
+            return
         known = self._known.get(arbitration_id)
-        raw: dict[str, Any] | None = None
+        decoded = None
         if known is not None:
             if len(data) < known.length:
                 known = None
             elif known.decode_always:
-                try:
-                    raw = known.message.decode(data, decode_choices=False, scaling=False)
-                except Exception:  # as FrameCodec.decode: a frame the DBC cannot read
+                decoded = self.codec.decode_data(arbitration_id, data)  # cached per frame
+                if decoded is None:  # a frame the DBC cannot read
                     known = None
         if known is None:
             self.unknown_frames += 1
@@ -150,13 +134,8 @@ class TrafficMeter:
         self._times.append(timestamp)
         self._bits.append(bits)
         self._classes.append(cls)
-        if raw is not None and known is not None:
-            self._note(known.kind, known.agent, {
-                "COUNTER": raw.get(known.counter) if known.counter else None,
-                "CNT": raw.get(known.cnt) if known.cnt else None,
-                "POS": raw.get(known.pos) if known.pos else None,
-                "VEL": raw.get(known.vel) if known.vel else None,
-            })
+        if decoded is not None:
+            self._note(decoded.kind, decoded.agent, decoded.values)
 
     def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
         """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""

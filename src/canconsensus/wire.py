@@ -505,8 +505,14 @@ def _fast_frame_bits(
     return fixed + stuffed
 
 
+@lru_cache(maxsize=1 << 16)
 def data_frame_bits(arbitration_id: int, data: bytes, is_extended: bool = False) -> int:
-    """:func:`frame_bits` of a classic data frame with ``dlc == len(data)``, fast path first."""
+    """:func:`frame_bits` of a classic data frame with ``dlc == len(data)``, fast path first.
+
+    Memoised: the timed bus sizes every frame it queues, and the logger's meter
+    then finds the same frame's length here instead of counting stuff bits again.
+    ``data`` must be ``bytes`` (hashable).
+    """
     fast = _fast_frame_bits(arbitration_id, is_extended, False, len(data), data)
     if fast >= 0:
         return fast

@@ -44,6 +44,8 @@ class ZoomSchedule:
     beta: int = field(default=0, init=False)
     phase: int = field(default=HOLD, init=False)
     _next_in: float = field(default=0.0, init=False, repr=False)
+    # k by beta: every frame a node reads or writes needs one (k0 and pi never change)
+    _k_of: dict[int, float] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.k0 > 0:
@@ -55,7 +57,11 @@ class ZoomSchedule:
         self._next_in = self.psi
 
     def k(self, beta: int | None = None) -> float:
-        return _k(self.k0, self.pi, self.beta if beta is None else beta)
+        b = self.beta if beta is None else beta
+        k = self._k_of.get(b)
+        if k is None:
+            k = self._k_of[b] = _k(self.k0, self.pi, b)
+        return k
 
     def advance(self, step: int, saturated: bool) -> int:
         """Decide beta for ``step`` (>= 1) given whether step - 1 saturated; returns beta."""

@@ -27,6 +27,7 @@ LOG = logging.getLogger(__name__)
 __all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
 
 BACKBONE = "backbone"
+_REPEATED = E2EStatus.REPEATED
 PLANT_BUS = "plant"
 
 
@@ -67,11 +68,13 @@ class Node:
         plan = scenario.faults
         self.faults = FaultInjector(plan, scenario.seed, self.name) if plan.active else None
         self.crc_rejected: list[tuple[int, float]] = []
-        self.e2e_status: Counter[str] = Counter()
+        self._crc_errors = 0
+        self._wanted: frozenset[int] | None = None
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
         self.outbox: list[tuple[float, can.Message]] = []
+        self._bus_of: dict[int, can.BusABC] = {}  # the bus each frame ID goes out on
         self._now = 0.0  # virtual time, as the timed-bus driver last told it
         self.frames_late = 0
         self.frames_missing = 0
@@ -86,8 +89,8 @@ class Node:
         return seen
 
     def send(self, msg: can.Message) -> None:
-        kind = message_class(msg.arbitration_id)
         if self.faults is not None:
+            kind = message_class(msg.arbitration_id)
             data = self.faults.transmit(self.step * self.period, kind, msg.arbitration_id,
                                         bytes(msg.data))
             if data is None:
@@ -98,7 +101,7 @@ class Node:
                 if latency > 0:  # the driver puts it on the bus when its time comes
                     self.outbox.append((self._now + latency, msg))
                     return
-        self._transmit(kind, msg)
+        self._transmit(msg)
 
     def outbox_wakeup(self) -> float | None:
         """Timed bus: when the next delayed frame reaches the bus."""
@@ -109,11 +112,16 @@ class Node:
         due = [m for when, m in self.outbox if when <= t]
         self.outbox = [(when, m) for when, m in self.outbox if when > t]
         for msg in due:
-            self._transmit(message_class(msg.arbitration_id), msg)
+            self._transmit(msg)
 
-    def _transmit(self, kind: str, msg: can.Message) -> None:
+    def _transmit(self, msg: can.Message) -> None:
+        bus = self._bus_of.get(msg.arbitration_id)
+        if bus is None:
+            bus = self._bus_of[msg.arbitration_id] = self.buses[
+                bus_for_class(message_class(msg.arbitration_id))
+            ]
         try:
-            self.buses[bus_for_class(kind)].send(msg)
+            bus.send(msg)
         except can.CanOperationError:  # bus-off (timed bus): the frame never leaves
             self.frames_bus_off += 1
             return
@@ -131,63 +139,86 @@ class Node:
     @property
     def wanted_ids(self) -> frozenset[int]:
         """IDs this node listens to, so other frames are dropped before decoding."""
-        wanted = self.__dict__.get("_wanted")
+        wanted = self._wanted
         if wanted is None:
-            wanted = frozenset(
+            wanted = self._wanted = frozenset(
                 i for i, kind, agent in self.codec.catalogue()
                 if self.accepts(Decoded(kind, agent, {}))
             )
-            self.__dict__["_wanted"] = wanted
         return wanted
 
+    def install_filters(self) -> None:
+        """Give the wanted IDs to every bus that filters in hardware or in the kernel.
+
+        python-can buses that do (SocketCAN, our timed bus, ...) implement the
+        ``_apply_filters`` hook; frames this node ignores then never reach it.
+        Where python-can would filter in Python (virtual), the node's own ID
+        check is cheaper, so nothing is installed.
+        """
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                   for i in sorted(self.wanted_ids)]
+        for bus in self.unique_buses():
+            if type(bus)._apply_filters is not can.BusABC._apply_filters:
+                bus.set_filters(filters)  # type: ignore[arg-type]
+
+    @property
+    def e2e_status(self) -> Counter[str]:
+        """How the E2E checks of this node's receptions came out, by status name."""
+        out: Counter[str] = Counter()
+        for receiver in self._e2e.values():
+            out.update({status.name: n for status, n in receiver.stats.items()})
+        if self._crc_errors:
+            out["ERROR"] += self._crc_errors
+        return out
+
     def handle(self, msg: can.Message) -> None:
-        if msg.arbitration_id not in self.wanted_ids:
-            if not self.codec.knows(msg.arbitration_id):
+        aid = msg.arbitration_id
+        wanted = self._wanted
+        if wanted is None:
+            wanted = self.wanted_ids
+        if aid not in wanted:
+            if not self.codec.knows(aid):
                 self.frames_unknown += 1
             return
         decoded = self.codec.decode(msg)
         if decoded is None:
             self.frames_unknown += 1
             return
-        if decoded.crc_ok is not None:
-            if not decoded.crc_ok:  # never apply a corrupted value
-                self.crc_rejected.append((msg.arbitration_id, round(float(msg.timestamp), 9)))
-                self.e2e_status["ERROR"] += 1
+        kind, agent, values, crc_ok = decoded
+        if crc_ok is not None:
+            if not crc_ok:  # never apply a corrupted value
+                self.crc_rejected.append((aid, round(float(msg.timestamp), 9)))
+                self._crc_errors += 1
                 return
-            receiver = self._e2e.get(msg.arbitration_id)
+            receiver = self._e2e.get(aid)
             if receiver is None:
                 # Up to 2 lost frames in a row are OK (with the loss counted); a longer gap
                 # is WRONG_SEQUENCE. Either way the frame is current by its counter.
-                receiver = self._e2e[msg.arbitration_id] = E2EReceiver(3, 16)
-            status = receiver.check(int(decoded.values["CNT"]), True)
-            self.e2e_status[status.name] += 1
-            if status is E2EStatus.REPEATED:  # never apply a repeated value
-                return
-        if decoded.kind == "SYNC":
-            step = self._sync_step(int(decoded.values["COUNTER"]))
-        elif "CNT" in decoded.values:
-            step = self._counter_step(int(decoded.values["CNT"]))
+                receiver = self._e2e[aid] = E2EReceiver(3, 16)
+            if receiver.check(int(values["CNT"]), True) is _REPEATED:
+                return  # never apply a repeated value
+        step: int | None
+        if kind == "SYNC":
+            mod = 1 << SYNC_COUNTER_BITS
+            delta = (int(values["COUNTER"]) - self.step) % mod
+            step = self.step + delta if delta < mod // 2 else None
+        elif "CNT" in values:
+            # Within half the counter's cycle ahead it is a current or coming step;
+            # otherwise a past one (late).
+            delta = (int(values["CNT"]) - self.step) % COUNTER_MOD
+            if delta >= COUNTER_MOD // 2:
+                delta -= COUNTER_MOD
+            step = self.step + delta
         else:  # no counter (float32 baseline): the first step this source has not filled
             step = self.step
-            while (decoded.kind, decoded.agent, step) in self._pending:
+            while (kind, agent, step) in self._pending:
                 step += 1
         if step is None or step < self.step:
             self.frames_late += 1
             self.late(decoded, None if step is None else step)
             return
-        self._pending[(decoded.kind, decoded.agent, step)] = decoded.values
+        self._pending[(kind, agent, step)] = values
         self.advance()
-
-    def _sync_step(self, counter: int) -> int | None:
-        mod = 1 << SYNC_COUNTER_BITS
-        delta = (counter - self.step) % mod
-        return self.step + delta if delta < mod // 2 else None
-
-    def _counter_step(self, counter: int) -> int | None:
-        delta = (counter - self.step) % COUNTER_MOD
-        # Within half the counter's cycle ahead it is a current or coming step;
-        # otherwise a past one (late).
-        return self.step + delta if delta < COUNTER_MOD // 2 else self.step + delta - COUNTER_MOD
 
     def take(self, kind: str, agent: int, step: int | None = None) -> dict[str, Any] | None:
         return self._pending.pop((kind, agent, self.step if step is None else step), None)

@@ -51,13 +51,16 @@ class _AgentNode(Node):
     def _try_step(self) -> bool:
         """Progress on the current step; True when the step closed."""
         if not self.state_sent:
-            if not self.has("SYNC", 0) and not self._skip_to_latest_sync():
-                return False
-            sync = self._pending[("SYNC", 0, self.step)]
+            pending = self._pending
+            sync = pending.get(("SYNC", 0, self.step))
+            if sync is None:
+                if not self._skip_to_latest_sync():
+                    return False
+                sync = pending[("SYNC", 0, self.step)]
             if self.step > self.last_step:  # the closing SYNC
                 self.done = True
                 return False
-            sensor = self.take("SENSOR", self.agent)
+            sensor = pending.pop(("SENSOR", self.agent, self.step), None)
             if sensor is None:
                 return False
             self.beta = int(sync["BETA"])
@@ -69,7 +72,7 @@ class _AgentNode(Node):
     def _skip_to_latest_sync(self) -> bool:
         """SYNC frames of later steps came while this step's never did (a flooded or
         bus-off bus): go on from the latest of them, counting the steps skipped."""
-        later = [step for kind, _, step in self._pending if kind == "SYNC" and step > self.step]
+        later = [key[2] for key in self._pending if key[0] == "SYNC" and key[2] > self.step]
         if not later:
             return False
         target = max(later)
@@ -107,7 +110,7 @@ class _AgentNode(Node):
     DEADLINE = 0.5
 
     def next_wakeup(self) -> float | None:
-        if self.done or not self.has("SYNC", 0):
+        if self.done or ("SYNC", 0, self.step) not in self._pending:
             return None
         return (self.step + self.DEADLINE) * self.period
 
@@ -167,8 +170,11 @@ class FollowerNode(_AgentNode):
         self.first_miss_t: float | None = None
 
     def _after_state(self) -> bool:
-        if not all(self.has("STATE", j) or self.has("REFRESH", j) for j in self.listens):
-            return False
+        pending = self._pending
+        step = self.step
+        for j in self.listens:
+            if ("STATE", j, step) not in pending and ("REFRESH", j, step) not in pending:
+                return False
         self._command()
         return True
 

@@ -134,11 +134,16 @@ class PlantNode(Node):
         return not self.done
 
     def _complete(self) -> bool:
-        if not all(self.has("CMD", i) for i in self.followers):
-            return False
-        return not self._wait_states or all(
-            self.has("STATE", j) or self.has("REFRESH", j) for j in range(self.n_agents)
-        )
+        pending = self._pending
+        step = self.step
+        for i in self.followers:
+            if ("CMD", i, step) not in pending:
+                return False
+        if self._wait_states:
+            for j in range(self.n_agents):
+                if ("STATE", j, step) not in pending and ("REFRESH", j, step) not in pending:
+                    return False
+        return True
 
     def advance(self) -> None:
         # A step closes only once it has been opened (on the timed bus the next one
