@@ -63,9 +63,9 @@ Delivery.
     a CAN controller's hardware filters would (and of the sender too if it has
     ``receive_own_messages``) with ``timestamp = end``, ``is_rx = True`` and
     ``channel`` = the segment's channel.  The sender's own echo is a separate
-    copy with ``is_rx = False`` (python-can's convention for echoes).  All receivers share *the same*
-    :class:`can.Message` object: **receivers must not mutate delivered
-    messages** (copy first if needed).
+    copy with ``is_rx = False`` (python-can's convention for echoes).  All
+    receivers share *the same* :class:`can.Message` object: **receivers must
+    not mutate delivered messages** (copy first if needed).
 
 Reactions.
     A frame a node sends after it has received a delivered frame is queued at
