@@ -116,3 +116,27 @@ def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
     assert nodes["follower_3"]["frames_missing"] == steps
     assert nodes["plant"]["frames_missing"] == steps
     assert len(co.trajectory.t) == steps
+
+
+def test_nodes_listen_to_what_the_dbc_names_them_receivers_of(paper: Scenario) -> None:
+    """A node's acceptance filters are the messages the DBC lists it as a receiver of."""
+    from canconsensus.cosim import make_node
+    from canconsensus.dbc import FrameCodec, agent_node, build_database
+
+    db = build_database(paper)
+    codec = FrameCodec(db, paper)
+    config = BusConfig("timed", bitrate=paper.bitrate).resolved(paper)
+    roles = [("plant", None, "PLANT"), ("leader", None, agent_node(0))] + [
+        ("follower", i, agent_node(i)) for i in range(1, paper.n_followers + 1)
+    ]
+    for role, agent, dbc_name in roles:
+        buses = config.open_for(paper)
+        try:
+            node = make_node(role, agent, paper, codec, buses, clocked=True)
+            listed = {m.frame_id for m in db.messages if dbc_name in m.receivers}
+            assert node.wanted_ids == listed, role
+            filters = buses["backbone"].filters
+            assert {f["can_id"] for f in filters} == listed
+        finally:
+            for bus in buses.values():
+                bus.shutdown()

@@ -6,8 +6,8 @@
     python tools/bench.py --only cosim_vs_raw_virtual scaling
 
 Every figure is a ratio of medians over repeats measured in this run (ours
-against a baseline on the same machine at the same time), because these
-machines are shared and absolute timings drift.
+against a baseline on the same machine at the same time, the two run in
+turn), because these machines are shared and absolute timings drift.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,12 +35,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def median_time(fn: Callable[[], Any], repeats: int) -> float:
-    times = []
+    return median_times([fn], repeats)[0]
+
+
+def median_times(fns: Sequence[Callable[[], Any]], repeats: int) -> list[float]:
+    """Median wall time of each function, run in turn (a, b, a, b, ...) so that a noisy
+    neighbour on a shared machine slows both sides of a ratio alike."""
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for fn, out in zip(fns, times, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
 
 
 def _sender_index(arbitration_id: int, n_agents: int) -> int:
@@ -89,9 +96,9 @@ def bench_cosim(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     schedule = record_schedule(paper)
     n_buses = paper.graph.n_agents + 2  # plant, every controller, logger
-    t_cosim = median_time(lambda: run_cosim(paper), repeats)
-    t_raw = median_time(lambda: raw_virtual(schedule, n_buses), repeats)
-    t_ref = median_time(lambda: run_reference(paper), repeats)
+    t_cosim, t_raw, t_ref = median_times(
+        [lambda: run_cosim(paper), lambda: raw_virtual(schedule, n_buses),
+         lambda: run_reference(paper)], repeats)
     return {
         "cosim_vs_raw_virtual": t_cosim / t_raw,
         "cosim_vs_reference": t_cosim / t_ref,
@@ -105,8 +112,8 @@ def bench_logging(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     with tempfile.TemporaryDirectory() as tmp:
         logs = [Path(tmp) / "run.log", Path(tmp) / "run.mcap"]
-        t_logged = median_time(lambda: run_cosim(paper, log_paths=logs), repeats)
-    t_bare = median_time(lambda: run_cosim(paper), repeats)
+        t_logged, t_bare = median_times(
+            [lambda: run_cosim(paper, log_paths=logs), lambda: run_cosim(paper)], repeats)
     return {"logging_overhead": t_logged / t_bare,
             "seconds": {"with_log_and_mcap": t_logged, "without_logs": t_bare}}
 
@@ -136,8 +143,7 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as tmp:
             run_sweep(base, grid, Path(tmp), jobs=jobs, progress=None, plots=False)
 
-    t1 = median_time(lambda: sweep(1), max(1, repeats // 2))
-    t2 = median_time(lambda: sweep(2), max(1, repeats // 2))
+    t1, t2 = median_times([lambda: sweep(1), lambda: sweep(2)], max(1, repeats // 2))
     return {"sweep_parallel_efficiency": t1 / (2 * t2), "seconds": {"jobs1": t1, "jobs2": t2}}
 
 
@@ -166,18 +172,16 @@ def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
                 subprocess.run([sys.executable, "-m", "cantools", "decode", str(dbc)],
                                stdin=stdin, stdout=subprocess.DEVNULL, check=True)
 
-        t_ours = median_time(ours, repeats)
-        t_theirs = median_time(theirs, repeats)
+        t_ours, t_theirs = median_times([ours, theirs], repeats)
     return {"replay_vs_cantools_decode": t_theirs / t_ours, "replay_frames": frames,
             "seconds": {"replay": t_ours, "cantools_decode": t_theirs}}
 
 
 def bench_timed(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
-    t_virtual = median_time(lambda: run_cosim(paper), repeats)
-    t_timed = median_time(
-        lambda: run_cosim(paper, bus=BusConfig("timed", bitrate=paper.bitrate)), repeats
-    )
+    t_virtual, t_timed = median_times(
+        [lambda: run_cosim(paper),
+         lambda: run_cosim(paper, bus=BusConfig("timed", bitrate=paper.bitrate))], repeats)
     return {"timed_vs_virtual": t_timed / t_virtual,
             "timed_realtime_factor": paper.duration_s / t_timed,
             "seconds": {"timed": t_timed, "virtual": t_virtual}}
@@ -197,8 +201,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller log")
     parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="run these only")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="runs of each side of a ratio (default 3; 1 with --quick)")
     args = parser.parse_args()
-    repeats = 1 if args.quick else 3
+    repeats = args.repeats or (1 if args.quick else 3)
+    if repeats < 1:
+        parser.error("--repeats: give at least 1")
     out: dict[str, Any] = {}
     for name in args.only or SECTIONS:
         fn = SECTIONS[name]

@@ -334,21 +334,27 @@ def _drive_timed(
 
     plant = workers[0]
     single = segments[0] if len(segments) == 1 else None
-    owner_of = {id(bus): (node, bus, is_logger) for node, bus, _, is_logger in polls}
+    # per bus: (node, bus, its handler, the wake-up slots that the node's state sets;
+    # None for the logger, which never wakes on its own)
+    owner_of: dict[int, tuple[Any, Any, Any, tuple[tuple[int, Any], ...] | None]] = {}
+    for node, bus, _, is_logger in polls:
+        slots = None if is_logger else tuple(
+            (i, sources[i][1].next_wakeup) for i in owned[id(node)])
+        take = node.receive if isinstance(node, LoggerNode) else node.handle
+        owner_of[id(bus)] = (node, bus, take, slots)
 
-    def drain(node: Any, bus: Any, is_logger: bool, now: float) -> None:
+    def drain(node: Any, bus: Any, take: Any, slots: Any, now: float) -> None:
         node._now = now
         inbox = bus.inbox
-        if is_logger:
-            receive = node.receive
+        if slots is None:  # the logger: receive(msg, bus)
             while inbox:
-                receive(bus.recv(0), bus)
+                take(bus.recv(0), bus)
             return
-        handle = node.handle
         while inbox:
-            handle(bus.recv(0))
-        for index in owned[id(node)]:
-            wake[index] = next_wakeup(index)
+            take(bus.recv(0))
+        for index, wakeup_of in slots:
+            t = wakeup_of()
+            wake[index] = inf if t is None else t
 
     plant.start()
     wake = [next_wakeup(index) for index in range(len(sources))]
@@ -356,9 +362,9 @@ def _drive_timed(
     while True:
         if poll_all:
             now = segments[0].now
-            for node, bus, inbox, is_logger in polls:
+            for _, bus, inbox, _ in polls:
                 if inbox:
-                    drain(node, bus, is_logger, now)
+                    drain(*owner_of[id(bus)], now)
             poll_all = False
         if plant.done and all(n.done for n in workers):
             if any(seg.pending() for seg in segments):  # let the closing SYNC reach the logger
@@ -374,9 +380,9 @@ def _drive_timed(
                 # only the buses the frame reached can have anything new
                 now = single.now
                 for receiver in single.last_receivers:
-                    polled = owner_of.get(id(receiver))  # None: a bus of no node (babbler)
-                    if polled is not None:
-                        drain(*polled, now)
+                    entry = owner_of.get(id(receiver))  # None: a bus of no node (babbler)
+                    if entry is not None:
+                        drain(*entry, now)
                 continue
         else:
             t_delivery = inf
