@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import queue
+import threading
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -94,7 +96,13 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
 
 
 class LogWriterProcess:
-    """The parent's end: :meth:`add` frames, :meth:`faults`, then :meth:`close`."""
+    """The parent's end: :meth:`add` frames, :meth:`faults`, then :meth:`close`.
+
+    Batches go to the pipe from a thread of their own: a pipe holds some 64 KiB,
+    and while the writer process starts (a fresh interpreter importing cantools
+    and mcap, most of a second) or catches up, a blocking send would stall the
+    co-simulation. The thread waits instead (a blocked write releases the GIL).
+    """
 
     def __init__(
         self, paths: Sequence[Path], scenario_toml: str, dbc_text: str | None
@@ -110,6 +118,10 @@ class LogWriterProcess:
         self._batch: list[Frame] = []
         self._closed = False
         self._lost = False
+        self._outbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._pump = threading.Thread(target=self._send_all, name="canconsensus-log-pipe",
+                                      daemon=True)
+        self._pump.start()
 
     def add(self, msg: can.Message, channel: str) -> None:
         self._batch.append((
@@ -119,13 +131,20 @@ class LogWriterProcess:
         if len(self._batch) >= BATCH:
             self.flush()
 
+    def _send_all(self) -> None:
+        """The pump thread: everything queued, in order, to the pipe; None ends it."""
+        while True:
+            item = self._outbox.get()
+            if not self._lost:
+                try:
+                    self._conn.send(item)
+                except (BrokenPipeError, OSError):  # the writer failed; close() says why
+                    self._lost = True
+            if item is None:
+                return
+
     def _send(self, item: Any) -> None:
-        if self._lost:
-            return
-        try:
-            self._conn.send(item)
-        except (BrokenPipeError, OSError):  # the writer failed; close() says why
-            self._lost = True
+        self._outbox.put(item)
 
     def flush(self) -> None:
         if self._batch:
@@ -145,6 +164,9 @@ class LogWriterProcess:
         try:
             self.flush()
             self._send(None)
+            self._pump.join(timeout)
+            if self._pump.is_alive():
+                raise CanConsensusError(f"log writer did not take the frames within {timeout:g} s")
             if not self._conn.poll(timeout):
                 raise CanConsensusError(f"log writer did not finish within {timeout:g} s")
             _, error = self._conn.recv()

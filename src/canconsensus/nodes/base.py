@@ -70,6 +70,7 @@ class Node:
         self.crc_rejected: list[tuple[int, float]] = []
         self._crc_errors = 0
         self._wanted: frozenset[int] | None = None
+        self._known_ids = frozenset(i for i, _, _ in codec.catalogue())
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
@@ -176,8 +177,8 @@ class Node:
         wanted = self._wanted
         if wanted is None:
             wanted = self.wanted_ids
-        if aid not in wanted:
-            if not self.codec.knows(aid):
+        if aid not in wanted:  # on a bus without acceptance filters: most frames
+            if aid not in self._known_ids:
                 self.frames_unknown += 1
             return
         decoded = self.codec.decode(msg)
