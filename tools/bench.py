@@ -144,7 +144,34 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
             run_sweep(base, grid, Path(tmp), jobs=jobs, progress=None, plots=False)
 
     t1, t2 = median_times([lambda: sweep(1), lambda: sweep(2)], max(1, repeats // 2))
-    return {"sweep_parallel_efficiency": t1 / (2 * t2), "seconds": {"jobs1": t1, "jobs2": t2}}
+    spins = [[], []]
+    for _ in range(repeats):
+        for processes, out in ((1, spins[0]), (2, spins[1])):
+            out.append(_spin_in_processes(processes))
+    c1, c2 = statistics.median(spins[0]), statistics.median(spins[1])
+    return {"sweep_parallel_efficiency": t1 / (2 * t2),
+            # What the machine itself gives: the same pure-Python loop in 1 and in 2
+            # processes at once (shared machines often give less than 2 cores' worth).
+            "machine_parallel_efficiency": c1 / c2,
+            "seconds": {"jobs1": t1, "jobs2": t2, "spin1": c1, "spin2": c2}}
+
+
+def _spin(n: int) -> int:
+    x = 0
+    for i in range(n):
+        x += i
+    return x
+
+
+def _spin_in_processes(processes: int) -> float:
+    """Wall time of one fixed pure-Python loop in each of ``processes`` started processes."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(processes) as pool:
+        pool.map(_spin, [1] * processes)  # started and warm
+        t0 = time.perf_counter()
+        pool.map(_spin, [10_000_000] * processes, chunksize=1)
+        return time.perf_counter() - t0
 
 
 def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
