@@ -139,9 +139,12 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
     grid = SweepGrid(quantizers=("adaptive",), state_bits=(5, 6, 7, 8, 9, 10, 11, 12),
                      periods=(base.control_period_s,), event_triggered=(False, True))
 
+    busy: dict[int, list[float]] = {1: [], 2: []}  # the points' own wall times, summed
+
     def sweep(jobs: int) -> None:
         with tempfile.TemporaryDirectory() as tmp:
-            run_sweep(base, grid, Path(tmp), jobs=jobs, progress=None, plots=False)
+            outcome = run_sweep(base, grid, Path(tmp), jobs=jobs, progress=None, plots=False)
+            busy[jobs].append(sum(float(row["wall_time_s"]) for row in outcome.rows))
 
     t1, t2 = median_times([lambda: sweep(1), lambda: sweep(2)], max(1, repeats // 2))
     spins = [[], []]
@@ -150,8 +153,11 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
             out.append(_spin_in_processes(processes))
     c1, c2 = statistics.median(spins[0]), statistics.median(spins[1])
     return {"sweep_parallel_efficiency": t1 / (2 * t2),
-            # What the machine itself gives: the same pure-Python loop in 1 and in 2
-            # processes at once (shared machines often give less than 2 cores' worth).
+            # How well the pool kept both workers busy: the points' own times over
+            # 2 x the wall time (1.0: no scheduling or start-up loss at all) ...
+            "sweep_pool_utilisation": statistics.median(busy[2]) / (2 * t2),
+            # ... and what the machine itself gives: the same pure-Python loop in 1 and
+            # in 2 processes at once (shared machines often give less than 2 cores' worth).
             "machine_parallel_efficiency": c1 / c2,
             "seconds": {"jobs1": t1, "jobs2": t2, "spin1": c1, "spin2": c2}}
 

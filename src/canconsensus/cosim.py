@@ -377,11 +377,13 @@ def _drive_timed(
         t_wake = min(wake, default=inf)
         if single is not None:
             if single.advance_through(t_wake):
-                # only the buses the frame reached can have anything new
+                # Only the buses the frame reached can have anything new. The logger
+                # never sends and nobody waits on it: its frames wait in its inbox (in
+                # order, with their delivery times) until the next full poll.
                 now = single.now
                 for receiver in single.last_receivers:
                     entry = owner_of.get(id(receiver))  # None: a bus of no node (babbler)
-                    if entry is not None:
+                    if entry is not None and entry[3] is not None:
                         drain(*entry, now)
                 continue
         else:
