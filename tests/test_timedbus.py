@@ -841,3 +841,23 @@ def test_fast_frame_length_hands_odd_frames_to_wire() -> None:
     assert fast(0x100, False, True, 0, b"\x00") == -1  # data on a remote frame
     assert fast(0x100, False, False, 9, bytes(7)) == -1
     assert fast(0x100, False, False, 9, bytes(8)) == frame_bits(0x100, bytes(8), dlc=9)
+
+
+def test_advance_through_delivers_only_what_ends_by_then(make_bus: BusFactory) -> None:
+    a = make_bus(bitrate=500_000)
+    b = make_bus()
+    c = make_bus(can_filters=[{"can_id": 0x200, "can_mask": 0x7FF}])
+    seg = a.segment
+    frame = std(0x100)
+    a.send(frame)
+    end = frame_bits_for_message(frame) / 500_000
+    assert not seg.advance_through(end * 0.999)
+    assert seg.pending() == 1 and not b.inbox
+    assert seg.advance_through(end)
+    assert seg.now == pytest.approx(end)
+    assert seg.last_receivers == (b,)  # c's acceptance filter keeps 0x100 out
+    assert [m.arbitration_id for m in b.inbox] == [0x100] and not c.inbox
+    assert not seg.advance_through(float("inf"))  # nothing left
+    a.send(std(0x200))
+    assert seg.advance_through(float("inf"))
+    assert set(seg.last_receivers) == {b, c}
