@@ -852,11 +852,13 @@ def test_advance_through_delivers_only_what_ends_by_then(make_bus: BusFactory) -
     a.send(frame)
     end = frame_bits_for_message(frame) / 500_000
     assert not seg.advance_through(end * 0.999)
-    assert seg.pending() == 1 and not b.inbox
+    assert seg.pending() == 1
+    assert not b.inbox
     assert seg.advance_through(end)
     assert seg.now == pytest.approx(end)
     assert seg.last_receivers == (b,)  # c's acceptance filter keeps 0x100 out
-    assert [m.arbitration_id for m in b.inbox] == [0x100] and not c.inbox
+    assert [m.arbitration_id for m in b.inbox] == [0x100]
+    assert not c.inbox
     assert not seg.advance_through(float("inf"))  # nothing left
     a.send(std(0x200))
     assert seg.advance_through(float("inf"))

@@ -204,12 +204,12 @@ def _drive(nodes: Sequence[Node], max_idle_rounds: int) -> None:
     while True:
         progressed = False
         for node, bus, is_logger in polls:
+            if is_logger:
+                node.receive_all(bus)  # type: ignore[attr-defined]
+                continue  # the logger never sends: what it takes is no progress
             while (msg := bus.recv(0)) is not None:
                 progressed = True
-                if is_logger:
-                    node.receive(msg, bus)  # type: ignore[attr-defined]
-                else:
-                    node.handle(msg)
+                node.handle(msg)
         if progressed:
             idle = 0
             continue
@@ -340,15 +340,14 @@ def _drive_timed(
     for node, bus, _, is_logger in polls:
         slots = None if is_logger else tuple(
             (i, sources[i][1].next_wakeup) for i in owned[id(node)])
-        take = node.receive if isinstance(node, LoggerNode) else node.handle
+        take = node.receive_all if isinstance(node, LoggerNode) else node.handle
         owner_of[id(bus)] = (node, bus, take, slots)
 
     def drain(node: Any, bus: Any, take: Any, slots: Any, now: float) -> None:
         node._now = now
         inbox = bus.inbox
-        if slots is None:  # the logger: receive(msg, bus)
-            while inbox:
-                take(bus.recv(0), bus)
+        if slots is None:  # the logger
+            take(bus)
             return
         while inbox:
             take(bus.recv(0))
