@@ -541,7 +541,7 @@ class Segment:
 
     def _attach(self, bus: TimedBus) -> None:
         self._buses.append(bus)
-        self._rebuild_peers()
+        self._forget_routes()
 
     def _detach(self, bus: TimedBus) -> None:
         self._buses.remove(bus)
@@ -554,9 +554,9 @@ class Segment:
         heapq.heapify(self._arrivals)
         self._arb = [e for e in self._arb if not condition(e)]
         heapq.heapify(self._arb)
-        self._rebuild_peers()
+        self._forget_routes()
 
-    def _rebuild_peers(self) -> None:
+    def _forget_routes(self) -> None:
         """Forget the delivery routes (membership, bus-off or acceptance filters changed)."""
         for bus in self._buses:
             bus._routes = {}
@@ -596,7 +596,7 @@ class Segment:
                 bus._tec = 0
                 bus._rec = 0
                 self._rec_nonzero.discard(bus)
-            self._rebuild_peers()
+            self._forget_routes()
 
     def _successful_receptions(self, sender: TimedBus) -> None:
         for bus in list(self._rec_nonzero):
@@ -635,7 +635,7 @@ class Segment:
             if bus._tec > _BUS_OFF_LIMIT:
                 bus._off_until = self._now + BUS_OFF_RECOVERY_BITS * self.ticks_per_bit
                 self._off.add(bus)
-                self._rebuild_peers()
+                self._forget_routes()
         else:
             bus._rec += 1
             self._rec_nonzero.add(bus)
@@ -829,7 +829,7 @@ class TimedBus(BusABC):
             self.inbox.clear()
             self.inbox.extend(kept)
         if self._open:
-            self.segment._rebuild_peers()
+            self.segment._forget_routes()
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         self._check_if_open()
