@@ -140,3 +140,13 @@ def test_nodes_listen_to_what_the_dbc_names_them_receivers_of(paper: Scenario) -
         finally:
             for bus in buses.values():
                 bus.shutdown()
+
+
+def test_separate_plant_bus_on_the_timed_bus_equals_the_reference(paper_short: Scenario) -> None:
+    """Two timed segments (backbone and plant I/O): the driver's general path."""
+    s = paper_short.with_overrides(extra={"can": {"plant_io": "separate"}})
+    ref = run_reference(s)
+    co, nodes = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    assert co.trajectory.equal(ref.trajectory)
+    assert co.counters["overruns"] == 0
+    assert set(nodes["logger"]["traffic"]["by_channel"]) == {"backbone", "plant"}
