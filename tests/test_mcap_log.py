@@ -673,3 +673,27 @@ def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_decoded_json_equals_cantools_decode_for_every_gwcf_message(tmp_path: Path) -> None:
+    """The writer's packed decoding gives what cantools' own decode gives, value for value."""
+    from canconsensus.dbc import build_database
+    from canconsensus.scenario import load_scenario
+
+    db = build_database(load_scenario("paper"))
+    rnd = random.Random(3)
+    writer = McapWriter(tmp_path / "x.mcap", database=db)
+    try:
+        for m in db.messages:
+            assert writer._decoded[m.frame_id].packing is not None
+            for _ in range(100):
+                data = bytes(rnd.getrandbits(8) for _ in range(m.length))
+                msg = can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False)
+                got = writer._decode(msg)
+                assert got is not None
+                want = m.decode(data, decode_choices=False)
+                assert json.loads(got[1]) == json.loads(json.dumps(want)), m.name
+            short = can.Message(arbitration_id=m.frame_id, data=b"", is_extended_id=False)
+            assert writer._decode(short) is None
+    finally:
+        writer.stop()

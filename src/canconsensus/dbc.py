@@ -26,6 +26,7 @@ every frame through the cantools message objects built (or loaded) here.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple, cast
 
@@ -51,6 +52,7 @@ __all__ = [
     "STATE_BASE",
     "SYNC_ID",
     "FrameCodec",
+    "SignalPacking",
     "build_database",
     "dbc_text",
     "load_database",
@@ -317,7 +319,7 @@ class Decoded(NamedTuple):
     crc_ok: bool | None = None  # E2E check of a protected frame (None: unprotected)
 
 
-class _Packing:
+class SignalPacking:
     """Where one message's integer signals sit in its bytes, read off the cantools Message.
 
     Written by hand because cantools' encode and decode are general (scaling,
@@ -330,7 +332,10 @@ class _Packing:
 
     __slots__ = ("fields", "length")
 
-    def __init__(self, message: Message, short: dict[str, str]) -> None:
+    def __init__(self, message: Message, short: Mapping[str, str] | None = None) -> None:
+        """``short`` maps signal names to the keys of :meth:`pack` and :meth:`unpack`
+        (default: the signal names themselves)."""
+        short = short if short is not None else {sig.name: sig.name for sig in message.signals}
         self.length: int = message.length
         #: (short name, shift, mask, sign bit or 0, 2 ** length) per signal
         self.fields: tuple[tuple[str, int, int, int, int], ...] = tuple(
@@ -372,7 +377,7 @@ class FrameCodec:
     the reference loop. Every value is range-checked before it gets here
     (codebooks and clamps), so encoding does not check again (cantools'
     ``strict=False``). Messages of plain little-endian integer signals go
-    through :class:`_Packing`; anything else (float32 signals, a loaded DBC
+    through :class:`SignalPacking`; anything else (float32 signals, a loaded DBC
     laid out otherwise) through cantools itself.
     """
 
@@ -381,7 +386,7 @@ class FrameCodec:
         self.scenario = scenario
         self._by_id: dict[int, tuple[Message, str, int, dict[str, str]]] = {}
         self._full: dict[int, dict[str, str]] = {}
-        self._packing: dict[int, _Packing] = {}
+        self._packing: dict[int, SignalPacking] = {}
         self._protected: set[int] = set()
         self._crc: dict[int, Any] = {}  # frame ID -> CRC of bytes 1.. (counter in byte 1)
         self._crc_in_byte0: set[int] = set()
@@ -394,8 +399,8 @@ class FrameCodec:
             short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
             self._by_id[m.frame_id] = (m, kind, agent, short)
             self._full[m.frame_id] = {v: k for k, v in short.items()}
-            if _Packing.fits(m):
-                self._packing[m.frame_id] = _Packing(m, short)
+            if SignalPacking.fits(m):
+                self._packing[m.frame_id] = SignalPacking(m, short)
             if "CRC" in short.values():
                 self._protected.add(m.frame_id)
                 crc = m.get_signal_by_name(f"{m.name}_CRC")

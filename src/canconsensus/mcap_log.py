@@ -44,6 +44,8 @@ from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from .dbc import SignalPacking
+
 try:  # optional: chunk compression
     import zstandard
 except ImportError:  # pragma: no cover - zstandard is a declared dependency
@@ -210,8 +212,12 @@ def _finite_or_none(value: Any) -> Any:
     return number if math.isfinite(number) else None
 
 
+# json.dumps builds a new encoder on every call when given options: one, made once.
+_JSON_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    return _JSON_ENCODER.encode(obj).encode()
 
 
 # --------------------------------------------------------------------------------------
@@ -221,10 +227,17 @@ def _dumps(obj: Any) -> bytes:
 
 @dataclass(frozen=True)
 class _DecodedChannel:
-    """A DBC message and the MCAP channel its decoded signals go to."""
+    """A DBC message and the MCAP channel its decoded signals go to.
+
+    ``packing`` (plain little-endian integer signals) reads the raw values
+    without cantools' general decoder; cantools' own per-signal conversions
+    then scale them, exactly as ``Message.decode(decode_choices=False)`` does.
+    """
 
     message: Any  # cantools.database.can.Message
     channel_id: int
+    packing: SignalPacking | None = None
+    conversions: tuple[tuple[str, Any], ...] = ()
 
 
 def _load_database(
@@ -428,7 +441,12 @@ class McapWriter(BinaryIOMessageWriter):
                     "is_extended": str(bool(message.is_extended_frame)).lower(),
                 },
             )
-            self._decoded[int(message.frame_id)] = _DecodedChannel(message, channel_id)
+            packed = SignalPacking.fits(message)
+            self._decoded[int(message.frame_id)] = _DecodedChannel(
+                message, channel_id,
+                SignalPacking(message) if packed else None,
+                tuple((sig.name, sig.conversion) for sig in message.signals) if packed else (),
+            )
 
     def write_events(
         self, topic: str, events: Sequence[Mapping[str, Any]], *, time_key: str = "t"
@@ -501,8 +519,16 @@ class McapWriter(BinaryIOMessageWriter):
         entry = self._decoded.get(msg.arbitration_id)
         if entry is None or bool(entry.message.is_extended_frame) != bool(msg.is_extended_id):
             return None
+        data = bytes(msg.data)
+        if entry.packing is not None:
+            if len(data) < entry.packing.length:
+                return None  # as cantools: a frame too short for its message
+            raw = entry.packing.unpack(data)
+            values = {name: conversion.raw_to_scaled(raw[name], False)
+                      for name, conversion in entry.conversions}
+            return entry.channel_id, _dumps({k: _finite_or_none(v) for k, v in values.items()})
         try:
-            values = entry.message.decode(bytes(msg.data), decode_choices=False)
+            values = entry.message.decode(data, decode_choices=False)
         except Exception:  # cantools raises DecodeError, ValueError, KeyError, ...
             return None
         if not isinstance(values, dict):  # container messages decode to lists
