@@ -13,6 +13,7 @@ from canconsensus.e2e import (
     E2EStatus,
     crc8_sae_j1850,
     e2e_crc,
+    e2e_crc_for,
     e2e_protect,
     e2e_verify,
     next_counter,
@@ -239,3 +240,9 @@ def test_receiver_rejects_bad_configuration(max_delta: int, modulus: int) -> Non
 def test_receiver_rejects_non_nibble_counter() -> None:
     with pytest.raises(ValueError, match="4-bit"):
         E2EReceiver().check(16, True)
+
+
+@FAST
+@given(st.integers(0, 0xFFFF), st.binary(min_size=1, max_size=7))
+def test_crc_for_a_data_id_equals_e2e_crc(data_id: int, payload: bytes) -> None:
+    assert e2e_crc_for(data_id)(payload) == e2e_crc(data_id, payload, payload[0] & 0x0F)
