@@ -467,10 +467,15 @@ class FrameCodec:
     def refresh(
         self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
     ) -> can.Message:
-        """A REFRESH frame: counter and absolute position and velocity (raw)."""
+        return self._absolute(REFRESH_BASE + agent, step, raw_position, raw_velocity, timestamp)
+
+    def _absolute(
+        self, frame_id: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
+    ) -> can.Message:
+        """A REFRESH or SENSOR frame: counter and absolute position and velocity (raw)."""
         return self._frame(
-            REFRESH_BASE + agent,
-            {"CNT": step % COUNTER_MOD, "POS": raw_position, "VEL": raw_velocity}, timestamp,
+            frame_id, {"CNT": step % COUNTER_MOD, "POS": raw_position, "VEL": raw_velocity},
+            timestamp,
         )
 
     def cmd(
@@ -485,11 +490,7 @@ class FrameCodec:
     def sensor(
         self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
     ) -> can.Message:
-        """A SENSOR frame: counter and measured position and velocity (raw)."""
-        return self._frame(
-            SENSOR_BASE + agent,
-            {"CNT": step % COUNTER_MOD, "POS": raw_position, "VEL": raw_velocity}, timestamp,
-        )
+        return self._absolute(SENSOR_BASE + agent, step, raw_position, raw_velocity, timestamp)
 
     def decode(self, msg: can.Message) -> Decoded | None:
         """Raw values of a known frame by short signal name; None for unknown or malformed.
@@ -500,11 +501,7 @@ class FrameCodec:
         """
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             return None
-        key = (msg.arbitration_id, bytes(msg.data))
-        cached = self._recent.get(key)
-        if cached is not None:
-            return cached
-        return self.decode_data(*key)
+        return self.decode_data(msg.arbitration_id, bytes(msg.data))
 
     def decode_data(self, arbitration_id: int, data: bytes) -> Decoded | None:
         """:meth:`decode` of a standard data frame given by its ID and bytes."""

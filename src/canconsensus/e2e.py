@@ -203,6 +203,7 @@ _REPEATED = E2EStatus.REPEATED
 _WRONG_SEQUENCE = E2EStatus.WRONG_SEQUENCE
 _ERROR = E2EStatus.ERROR
 _STATUS_ORDER = (_OK, _REPEATED, _WRONG_SEQUENCE, _ERROR, E2EStatus.NO_NEW_DATA)
+_AT_OK, _AT_REPEATED, _AT_WRONG_SEQUENCE, _AT_ERROR = range(4)  # their places in it
 
 
 class E2EReceiver:
@@ -274,27 +275,26 @@ class E2EReceiver:
         self.last_lost = 0
         counts = self._counts
         if not crc_ok or counter >= self.counter_modulus:
-            counts[3] += 1
+            counts[_AT_ERROR] += 1
             return _ERROR
         last = self.last_counter
         self.last_counter = counter
         if last is None:
             self._missed_cycles = 0
-            counts[0] += 1
+            counts[_AT_OK] += 1
             return _OK
         delta = (counter - last) % self.counter_modulus
         if delta == 0:
-            counts[1] += 1
+            counts[_AT_REPEATED] += 1
             return _REPEATED
-        allowed = self.allowed_delta if self._missed_cycles else self.max_delta_counter
+        allowed = self.allowed_delta
         self._missed_cycles = 0
         if delta <= allowed:
-            if delta > 1:
-                self.last_lost = delta - 1
-                self.lost += delta - 1
-            counts[0] += 1
+            self.last_lost = delta - 1
+            self.lost += delta - 1
+            counts[_AT_OK] += 1
             return _OK
-        counts[2] += 1
+        counts[_AT_WRONG_SEQUENCE] += 1
         return _WRONG_SEQUENCE
 
     def check_frame(self, data_id: int, frame: bytes | bytearray) -> E2EStatus:

@@ -497,16 +497,11 @@ class Segment:
         if msg.is_fd or msg.is_error_frame:
             raise ValueError("the timed bus carries classic CAN data and remote frames only")
         data = bytes(msg.data)
-        aid = msg.arbitration_id
-        if not msg.is_remote_frame and msg.dlc == len(data) and 0 <= aid <= (
-            0x1FFFFFFF if msg.is_extended_id else 0x7FF
-        ):
-            # a plain data frame: its length from wire's memo (where the logger finds it too)
-            ext = msg.is_extended_id
-            if ext:
-                info = (data_frame_bits(aid, data, True), _priority(aid, True, False))
-            else:  # the same arguments as the logger's meter gives (one memo entry)
-                info = (data_frame_bits(aid, data), aid << 21)  # as _priority
+        if not msg.is_remote_frame and msg.dlc == len(data):
+            # A plain data frame: its length from wire's memo, where the logger's meter
+            # finds it too (wire checks the identifier and the length).
+            aid, ext = msg.arbitration_id, msg.is_extended_id
+            info = (data_frame_bits(aid, data, ext), _priority(aid, ext, False))
         else:
             info = self._frame_info(msg, data)
         seq = self._seq
@@ -844,7 +839,7 @@ class TimedBus(BusABC):
             yield msg
 
     def pending_rx(self) -> int:
-        """Frames waiting in this bus's inbox (before filtering)."""
+        """Frames waiting in this bus's inbox (they passed the acceptance filters)."""
         return len(self.inbox)
 
     def flush_tx_buffer(self) -> None:

@@ -104,7 +104,7 @@ class TrafficMeter:
         channel) and folded in by :meth:`flush`.
         """
         try:
-            bits = data_frame_bits(arbitration_id, data)  # memoised
+            bits = data_frame_bits(arbitration_id, data, False)  # memoised, as the timed bus
         except ValueError:
             self.frames += 1
             self.malformed_frames += 1

@@ -350,12 +350,7 @@ _WORD: Final = 0xFFFF
 
 def _crc15_word_tables() -> tuple[array[int], ...]:
     """``tables[j][w]``: CRC-15 contribution of the 16-bit word ``w`` followed by ``16 j`` zeros."""
-    byte_table = []
-    for byte in range(256):
-        crc = byte << 7
-        for _ in range(8):
-            crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
-        byte_table.append(crc & 0x7FFF)
+    byte_table = _CRC15_TABLE
     # CRC of (hi, 0x00) and, by linearity, of (hi, lo) = that ^ CRC of (lo)
     high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
     word = array("H", [h ^ low for h in high for low in byte_table])
@@ -511,7 +506,8 @@ def data_frame_bits(arbitration_id: int, data: bytes, is_extended: bool = False)
 
     Memoised: the timed bus sizes every frame it queues, and the logger's meter
     then finds the same frame's length here instead of counting stuff bits again.
-    ``data`` must be ``bytes`` (hashable).
+    ``data`` must be ``bytes`` (hashable); pass all three arguments, as both do, since
+    the memo keys on the arguments as given.
     """
     fast = _fast_frame_bits(arbitration_id, is_extended, False, len(data), data)
     if fast >= 0:

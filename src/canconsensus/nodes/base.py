@@ -27,8 +27,8 @@ LOG = logging.getLogger(__name__)
 __all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
 
 BACKBONE = "backbone"
-_REPEATED = E2EStatus.REPEATED
 PLANT_BUS = "plant"
+_REPEATED = E2EStatus.REPEATED
 
 
 def bus_for_class(kind: str) -> str:
@@ -70,7 +70,6 @@ class Node:
         self.crc_rejected: list[tuple[int, float]] = []
         self._crc_errors = 0
         self._wanted: frozenset[int] | None = None
-        self._known_ids = frozenset(i for i, _, _ in codec.catalogue())
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
@@ -178,7 +177,7 @@ class Node:
         if wanted is None:
             wanted = self.wanted_ids
         if aid not in wanted:  # on a bus without acceptance filters: most frames
-            if aid not in self._known_ids:
+            if not self.codec.knows(aid):
                 self.frames_unknown += 1
             return
         decoded = self.codec.decode(msg)

@@ -70,18 +70,8 @@ class LoggerNode(Node):
 
     def receive_all(self, bus: can.BusABC) -> None:
         """:meth:`receive` every frame waiting on ``bus`` (what a lockstep driver calls)."""
-        channel = self._channel_names.get(id(bus), BACKBONE)
-        meter = self.meter
-        recv = bus.recv
-        if self.writer_process is not None or self.writers:
-            while (msg := recv(0)) is not None:
-                self.receive(msg, bus)
-            return
-        add = meter.add
-        while (msg := recv(0)) is not None:
-            add(msg, channel)
-        if meter.closed:
-            self.done = True
+        while (msg := bus.recv(0)) is not None:
+            self.receive(msg, bus)
 
     def handle(self, msg: can.Message) -> None:  # pragma: no cover - receive() is used
         self.receive(msg, self.buses[BACKBONE])
