@@ -309,10 +309,6 @@ def _drive_timed(
     wake-up depends on its own state only, so it is asked again only after the
     node took a frame or woke.
     """
-    polls: list[tuple[Node, Any, Any, bool]] = [
-        (node, bus, bus.inbox, isinstance(node, LoggerNode))  # type: ignore[attr-defined]
-        for node in nodes for bus in node.unique_buses()
-    ]
     workers = [n for n in nodes if not isinstance(n, LoggerNode)]
     delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
                   for n in workers)
@@ -334,26 +330,24 @@ def _drive_timed(
 
     plant = workers[0]
     single = segments[0] if len(segments) == 1 else None
-    # per bus: (node, bus, its handler, the wake-up slots that the node's state sets;
-    # None for the logger, which never wakes on its own)
-    owner_of: dict[int, tuple[Any, Any, Any, tuple[tuple[int, Any], ...] | None]] = {}
-    for node, bus, _, is_logger in polls:
-        slots = None if is_logger else tuple(
-            (i, sources[i][1].next_wakeup) for i in owned[id(node)])
-        take = node.receive_all if isinstance(node, LoggerNode) else node.handle
-        owner_of[id(bus)] = (node, bus, take, slots)
+    # Per bus: its node and the wake-up slots the node's state sets (None: the logger,
+    # which never sends or wakes on its own).
+    polls: list[tuple[Node, Any, list[int] | None]] = [
+        (node, bus, None if isinstance(node, LoggerNode) else owned[id(node)])
+        for node in nodes for bus in node.unique_buses()
+    ]
+    polled = {id(bus): (node, bus, slots) for node, bus, slots in polls}
 
-    def drain(node: Any, bus: Any, take: Any, slots: Any, now: float) -> None:
+    def drain(node: Any, bus: Any, slots: list[int] | None, now: float) -> None:
         node._now = now
-        inbox = bus.inbox
-        if slots is None:  # the logger
-            take(bus)
+        if slots is None:
+            node.receive_all(bus)
             return
+        inbox = bus.inbox
         while inbox:
-            take(bus.recv(0))
-        for index, wakeup_of in slots:
-            t = wakeup_of()
-            wake[index] = inf if t is None else t
+            node.handle(bus.recv(0))
+        for index in slots:
+            wake[index] = next_wakeup(index)
 
     plant.start()
     wake = [next_wakeup(index) for index in range(len(sources))]
@@ -361,9 +355,9 @@ def _drive_timed(
     while True:
         if poll_all:
             now = segments[0].now
-            for _, bus, inbox, _ in polls:
-                if inbox:
-                    drain(*owner_of[id(bus)], now)
+            for node, bus, slots in polls:
+                if bus.inbox:
+                    drain(node, bus, slots, now)
             poll_all = False
         if plant.done and all(n.done for n in workers):
             if any(seg.pending() for seg in segments):  # let the closing SYNC reach the logger
@@ -381,8 +375,8 @@ def _drive_timed(
                 # order, with their delivery times) until the next full poll.
                 now = single.now
                 for receiver in single.last_receivers:
-                    entry = owner_of.get(id(receiver))  # None: a bus of no node (babbler)
-                    if entry is not None and entry[3] is not None:
+                    entry = polled.get(id(receiver))  # None: a bus of no node (babbler)
+                    if entry is not None and entry[2] is not None:
                         drain(*entry, now)
                 continue
         else:
