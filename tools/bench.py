@@ -237,7 +237,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=None,
                         help="runs of each side of a ratio (default 3; 1 with --quick)")
     args = parser.parse_args()
-    repeats = args.repeats or (1 if args.quick else 3)
+    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
     if repeats < 1:
         parser.error("--repeats: give at least 1")
     out: dict[str, Any] = {}
