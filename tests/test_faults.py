@@ -132,6 +132,8 @@ def test_timed_bus_cli_with_loss(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert "lost" in proc.stdout
+    assert "queue delay max" in proc.stdout
+    assert "0 overruns" in proc.stdout
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["mode"] == "timed"
     assert summary["frames_dropped"] > 0

@@ -107,7 +107,12 @@ def headline(summary: dict[str, Any], traffic: dict[str, Any] | None, out: Path)
             f"{summary['frames_dropped']} lost, {summary['frames_corrupted']} corrupted "
             f"({summary['corruptions_detected']} detected), {summary['frames_silenced']} silenced"
         )
-    if summary.get("overruns"):
+    timing = summary.get("timing")
+    if timing:  # the timed bus: how long frames queued, and steps that did not fit
+        kind, worst = max(timing["delay_s"].items(), key=lambda item: item[1]["max"])
+        parts.append(f"queue delay max {1e3 * worst['max']:.2f} ms ({kind}), "
+                     f"{summary['overruns']} overruns")
+    elif summary.get("overruns"):
         parts.append(f"{summary['overruns']} overruns")
     parts.append(f"final position error {summary['final_position_error']:.3g} m")
     settle = summary.get("settling_time_s")

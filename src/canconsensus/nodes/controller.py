@@ -10,10 +10,14 @@ holding its last estimate of that neighbour (and is counted).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
+import can
+
 from ..control import AgentController, StateWord, measured
-from ..dbc import Decoded
+from ..dbc import Decoded, FrameCodec
+from ..scenario import Scenario
 from .base import Node
 
 __all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
@@ -23,9 +27,18 @@ class _AgentNode(Node):
     role = "agent"
     deadline_rank = 0
 
-    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        agent: int,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
         self.agent = agent
-        super().__init__(*args, **kwargs)
+        super().__init__(scenario, codec, buses, realtime=realtime, clocked=clocked)
         self.ctrl = AgentController(self.scenario, agent)
         self.zoom = self.scenario.make_zoom()  # only to turn beta into k
         self.listens = tuple(self.ctrl.neighbours)
@@ -151,15 +164,32 @@ class _AgentNode(Node):
 class LeaderNode(_AgentNode):
     role = "leader"
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(0, *args, **kwargs)
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        super().__init__(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
 
 
 class FollowerNode(_AgentNode):
     role = "follower"
 
-    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
-        super().__init__(agent, *args, **kwargs)
+    def __init__(
+        self,
+        agent: int,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        super().__init__(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
         self.u: list[float] = []
         self.qu: list[float] = []
         self.event_triggered = self.scenario.event_triggered
@@ -268,7 +298,15 @@ class FollowerNode(_AgentNode):
         return out
 
 
-def make_agent_node(agent: int, *args: Any, **kwargs: Any) -> _AgentNode:
+def make_agent_node(
+    agent: int,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> _AgentNode:
     if agent == 0:
-        return LeaderNode(*args, **kwargs)
-    return FollowerNode(agent, *args, **kwargs)
+        return LeaderNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
+    return FollowerNode(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)

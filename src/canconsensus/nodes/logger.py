@@ -9,15 +9,16 @@ from __future__ import annotations
 
 import copy
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import can
 
-from ..dbc import Decoded
+from ..dbc import Decoded, FrameCodec
 from ..logwriter import LogWriterProcess, open_writers
 from ..mcap_log import McapWriter
+from ..scenario import Scenario
 from ..traffic import TrafficMeter
 from .base import BACKBONE, PLANT_BUS, Node
 
@@ -32,13 +33,16 @@ class LoggerNode(Node):
 
     def __init__(
         self,
-        *args: Any,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
         log_paths: Sequence[Path] = (),
         dbc_text: str | None = None,
         writer_process: bool = False,
-        **kwargs: Any,
     ) -> None:
-        super().__init__(*args, **kwargs)
+        super().__init__(scenario, codec, buses, realtime=realtime)
         self.meter = TrafficMeter(self.scenario, self.codec)
         self.writers: list[can.Listener] = []
         self.writer_process: LogWriterProcess | None = None

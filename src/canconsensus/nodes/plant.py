@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from typing import Any
 
+import can
+
 from ..control import PlantSimulator, measured
-from ..dbc import Decoded
+from ..dbc import Decoded, FrameCodec
+from ..scenario import Scenario
 from .base import Node
 
 LOG = logging.getLogger(__name__)
@@ -26,8 +30,16 @@ class PlantNode(Node):
     role = "plant"
     deadline_rank = 1
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        super().__init__(scenario, codec, buses, realtime=realtime, clocked=clocked)
         s = self.scenario
         self.sim = PlantSimulator(s)
         self.decoder = s.make_quantizer()
