@@ -92,6 +92,26 @@ def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
             bus.shutdown()
 
 
+def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: int) -> None:
+    """:func:`raw_virtual` on our timed bus: each frame sent, carried to every bus, taken."""
+    from canconsensus.timedbus import get_segment
+
+    channel = "bench-raw-timed"
+    buses = [can.Bus(interface="timed", channel=channel, bitrate=bitrate)
+             for _ in range(n_buses)]
+    segment = get_segment(channel)
+    try:
+        for src, msg in schedule:
+            buses[src].send(msg)
+            while segment.advance():
+                for bus in buses:
+                    while bus.recv(0) is not None:
+                        pass
+    finally:
+        for bus in buses:
+            bus.shutdown()
+
+
 def bench_cosim(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     schedule = record_schedule(paper)
@@ -212,12 +232,21 @@ def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
 
 def bench_timed(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
-    t_virtual, t_timed = median_times(
+    schedule = record_schedule(paper)
+    n_buses = paper.graph.n_agents + 2
+    t_virtual, t_timed, t_raw_virtual, t_raw_timed = median_times(
         [lambda: run_cosim(paper),
-         lambda: run_cosim(paper, bus=BusConfig("timed", bitrate=paper.bitrate))], repeats)
+         lambda: run_cosim(paper, bus=BusConfig("timed", bitrate=paper.bitrate)),
+         lambda: raw_virtual(schedule, n_buses),
+         lambda: raw_timed(schedule, n_buses, paper.bitrate)], repeats)
     return {"timed_vs_virtual": t_timed / t_virtual,
             "timed_realtime_factor": paper.duration_s / t_timed,
-            "seconds": {"timed": t_timed, "virtual": t_virtual}}
+            # the bus models alone: the paper's frames over the same buses, no nodes
+            "timed_bus_vs_virtual_bus": t_raw_timed / t_raw_virtual,
+            # what of the timed co-simulation is not the bus: nodes, codec, lockstep
+            "timed_nodes_share": (t_timed - t_raw_timed) / t_timed,
+            "seconds": {"timed": t_timed, "virtual": t_virtual,
+                        "raw_timed_bus": t_raw_timed, "raw_virtual_bus": t_raw_virtual}}
 
 
 SECTIONS = {
