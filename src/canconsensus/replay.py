@@ -220,6 +220,8 @@ def read_log(path: str | Path) -> LogStream:
             f"{p}: unknown log format {p.suffix or '(no suffix)'!r}; "
             f"use one of {', '.join(LOG_SUFFIXES)}"
         )
+    if p.is_dir():
+        raise LogFormatError(f"{p}: is a folder, not a log file")
     if not p.is_file():
         raise LogFormatError(f"{p}: no such log file")
     stream = LogStream(p, suffix[1:])
@@ -576,11 +578,24 @@ def _read_blf(path: Path, stream: LogStream) -> Iterator[can.Message]:
 # --------------------------------------------------------------------------------------
 
 
+class _BelowWarning(logging.Filter):
+    """Keeps McapReader's damage warnings off stderr: the stream reports the damage itself."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno < logging.WARNING
+
+
 def _read_mcap(path: Path, stream: LogStream) -> Iterator[can.Message]:
     reader = McapReader(path)
-    for msg in reader:
-        stream.frames += 1
-        yield msg
+    mcap_log = logging.getLogger(McapReader.__module__)
+    quiet = _BelowWarning()
+    mcap_log.addFilter(quiet)
+    try:
+        for msg in reader:
+            stream.frames += 1
+            yield msg
+    finally:
+        mcap_log.removeFilter(quiet)
     if reader.frames_skipped:
         d = stream._damage()
         d.bad_lines += reader.frames_skipped

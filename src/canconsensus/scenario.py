@@ -220,6 +220,8 @@ class Scenario:
         name = c.get("", "name")
         if not isinstance(name, str) or not name:
             raise c.fail("name", "must be a non-empty string")
+        if name in (".", "..") or any(ch in name for ch in '/\\\0') or name != name.strip():
+            raise c.fail("name", f"must be a plain name (it names the output folder), got {name!r}")
         if not isinstance(c.get("", "description"), str):
             raise c.fail("description", "must be a string")
         duration = c.number("", "duration_s", positive=True)
@@ -235,6 +237,13 @@ class Scenario:
         edges = c.get("graph", "edges")
         if not isinstance(edges, list):
             raise c.fail("graph.edges", "must be a list of [source, destination] pairs")
+        for edge in edges:
+            if (
+                not isinstance(edge, list) or len(edge) != 2
+                or any(isinstance(x, bool) or not isinstance(x, int) for x in edge)
+            ):
+                raise c.fail("graph.edges", f"each edge must be a [source, destination] pair "
+                             f"of node numbers, got {edge!r}")
         try:
             graph = CommunicationGraph.from_edges(n, edges)
         except (CanConsensusError, TypeError) as exc:
@@ -249,6 +258,9 @@ class Scenario:
         q = c.section("quantizer")
         kind = c.choice("quantizer", "kind", QUANTIZER_NAMES)
         qparams = {key: q[key] for key in q if key != "kind"}
+        for key, value in qparams.items():
+            if isinstance(value, bool):
+                raise c.fail(f"quantizer.{key}", f"must be a number, got {value!r}")
         try:
             make_quantizer(kind, **qparams)
         except CanConsensusError as exc:
@@ -269,13 +281,14 @@ class Scenario:
 
         c.section("states")
         coding = c.choice("states", "coding", STATE_CODINGS)
+        coding_args = (
+            c.integer("states", "position_bits", 2, 32),
+            c.integer("states", "velocity_bits", 2, 32),
+            c.number("states", "position_step", positive=True),
+            c.number("states", "velocity_step", positive=True),
+        )
         try:
-            differential = DifferentialCoding(
-                c.integer("states", "position_bits", 2, 32),
-                c.integer("states", "velocity_bits", 2, 32),
-                c.number("states", "position_step", positive=True),
-                c.number("states", "velocity_step", positive=True),
-            )
+            differential = DifferentialCoding(*coding_args)
         except CanConsensusError as exc:
             raise c.fail("states", str(exc)) from None
         if coding == "exact":
@@ -301,6 +314,11 @@ class Scenario:
         s_vr = c.number("sensor", "velocity_resolution", positive=True)
         s_pb = c.integer("sensor", "position_bits", 2, 32)
         s_vb = c.integer("sensor", "velocity_bits", 2, 32)
+        _check_sensor_range(c, "position", s_pr, s_pb,
+                            max(abs(x10) + abs(x20) * duration, *(abs(x) for x in x1)),
+                            "the initial positions and the leader's path")
+        _check_sensor_range(c, "velocity", s_vr, s_vb, max(abs(x20), *(abs(v) for v in x2)),
+                            "the initial velocities")
 
         p = c.section("plant")
         base = {key: p[key] for key in p if key != "points"}
@@ -339,7 +357,7 @@ class Scenario:
         if refresh and coding == "float32":
             raise c.fail("protection.refresh_steps", "float32 states are absolute already")
         timeout = c.integer("protection", "timeout_steps", 1, 65535)
-        faults = _fault_plan(c, n)
+        faults = _fault_plan(c, n, duration)
 
         scenario = cls(
             data=data, source=source, name=name, duration_s=duration, control_period_s=period,
@@ -354,10 +372,7 @@ class Scenario:
             e2e=e2e, refresh_steps=refresh, timeout_steps=timeout, faults=faults,
         )
         if enabled:
-            try:
-                scenario.zoom_design  # noqa: B018 - validate the design eagerly
-            except CanConsensusError as exc:
-                raise c.fail("zoom", str(exc)) from None
+            scenario.zoom_design  # noqa: B018 - validate the design eagerly
         return scenario
 
     def with_overrides(
@@ -407,9 +422,16 @@ class Scenario:
 
     @cached_property
     def zoom_design(self) -> ZoomDesign:
-        omega = self.make_quantizer_omega()
-        m_range = float(self.quantizer_params["M"])
-        return design_zoom(self.graph.lbar(), omega, m_range, self.eps, self.theta)
+        """The Lyapunov design; a :class:`ScenarioError` naming the file if it has none."""
+        try:
+            omega = self.make_quantizer_omega()
+            m_range = float(self.quantizer_params["M"])
+            return design_zoom(self.graph.lbar(), omega, m_range, self.eps, self.theta)
+        except (CanConsensusError, ArithmeticError) as exc:  # overflow on extreme eps/theta
+            text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            if isinstance(exc, ArithmeticError):
+                text = f"no design for eps = {self.eps!r}, theta = {self.theta!r} ({text})"
+            raise ScenarioError(f"{self.source}: zoom: {text}") from None
 
     def make_quantizer_omega(self) -> float:
         """The omega the design uses (resolves ``"derived"``), whatever the quantizer kind."""
@@ -435,7 +457,30 @@ class Scenario:
         return dump_toml(self.data)
 
 
-def _fault_plan(c: _Checker, n_followers: int) -> FaultPlan:
+def _fault_time(c: _Checker, where: str, value: Any) -> None:
+    if (
+        isinstance(value, bool) or not isinstance(value, int | float)
+        or not math.isfinite(value) or value < 0
+    ):
+        raise c.fail(where, f"must be a finite number >= 0, got {value!r}")
+
+
+def _check_sensor_range(
+    c: _Checker, what: str, resolution: float, bits: int, reach: float, of: str
+) -> None:
+    """A SENSOR field of ``bits`` signed bits at ``resolution`` must hold what it measures."""
+    full = resolution * (2 ** (bits - 1) - 1)
+    if not math.isfinite(full):
+        raise c.fail(f"sensor.{what}_resolution", f"too coarse, got {resolution!r}")
+    if full < reach:
+        raise c.fail(
+            f"sensor.{what}_resolution",
+            f"{bits} bits at {resolution:g} cover only +-{full:g}, but {of} reach {reach:g} "
+            f"(raise sensor.{what}_bits or the resolution)",
+        )
+
+
+def _fault_plan(c: _Checker, n_followers: int, run_s: float = math.inf) -> FaultPlan:
     c.section("faults")
     probability = {}
     for key in ("loss", "loss_sync", "loss_state", "loss_cmd", "loss_sensor", "corrupt"):
@@ -456,12 +501,10 @@ def _fault_plan(c: _Checker, n_followers: int) -> FaultPlan:
         where = f"faults.silent[{k}]"
         if not isinstance(entry, Mapping) or set(entry) != {"node", "start_s", "duration_s"}:
             raise c.fail(where, "must be a table with node, start_s and duration_s")
-        if entry["node"] not in nodes:
+        if not isinstance(entry["node"], str) or entry["node"] not in nodes:
             raise c.fail(f"{where}.node", f"must be one of {', '.join(sorted(nodes))}")
         for key in ("start_s", "duration_s"):
-            value = entry[key]
-            if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
-                raise c.fail(f"{where}.{key}", f"must be a number >= 0, got {value!r}")
+            _fault_time(c, f"{where}.{key}", entry[key])
         silent.append(SilentInterval(entry["node"], float(entry["start_s"]),
                                      float(entry["duration_s"])))
     bus_faults = []
@@ -477,18 +520,27 @@ def _fault_plan(c: _Checker, n_followers: int) -> FaultPlan:
             where = f"faults.{section}[{k}]"
             if not isinstance(entry, Mapping) or set(entry) != keys:
                 raise c.fail(where, f"must be a table with {', '.join(sorted(keys))}")
-            if node_choices is not None and entry["node"] not in node_choices:
+            if node_choices is not None and (
+                not isinstance(entry["node"], str) or entry["node"] not in node_choices
+            ):
                 raise c.fail(f"{where}.node", f"must be one of {', '.join(sorted(node_choices))}")
-            for key in keys - {"node"}:
-                value = entry[key]
-                if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
-                    raise c.fail(f"{where}.{key}", f"must be a number >= 0, got {value!r}")
+            for key in sorted(keys - {"node"}):
+                _fault_time(c, f"{where}.{key}", entry[key])
+            start = float(entry["start_s"])
+            length = float(entry.get("duration_s", 0.0))
+            if section == "babble":
+                # The babbler queues its frames at once; frames past the end of the run
+                # are never sent, so a babble is cut at the run's end (not queued for ever).
+                length = min(length, max(0.0, run_s - start))
             bus_faults.append(BusFault(
-                section, str(entry.get("node", "babbler")), float(entry["start_s"]),
-                float(entry.get("duration_s", 0.0)),
+                section, str(entry.get("node", "babbler")), start, length,
             ))
     delay = c.number("faults", "delay_s", minimum=0.0)
     jitter = c.number("faults", "jitter_s", minimum=0.0)
+    if delay + jitter >= run_s:  # no frame would reach the bus before the run ends
+        key = "faults.delay_s" if delay >= run_s else "faults.jitter_s"
+        raise c.fail(key, f"delay_s + jitter_s must be shorter than the run ({run_s:g} s), "
+                     f"got {delay:g} + {jitter:g}")
     return FaultPlan(loss=loss, burst_length=burst, corrupt=probability["corrupt"],
                      corrupt_bits=bits, silent=tuple(silent), bus=tuple(bus_faults),
                      delay_s=delay, jitter_s=jitter)
@@ -504,6 +556,8 @@ def load_scenario(spec: str | Path) -> Scenario:
     else:
         path = Path(spec)
         source = str(path)
+        if path.is_dir():
+            raise ScenarioError(f"{source}: is a folder, not a scenario file")
         if not path.is_file():
             names = ", ".join(BUILTIN_SCENARIOS)
             raise ScenarioError(f"{source}: no such scenario file (built-in scenarios: {names})")

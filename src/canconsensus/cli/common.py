@@ -4,10 +4,24 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 from typing import Any
 
+from ..errors import CanConsensusError
 from ..quantizers import QUANTIZER_NAMES
 from ..scenario import STATE_CODINGS, Scenario, load_scenario
+
+
+def make_out_dir(out: Path, flag: str = "--out") -> None:
+    """Create the output folder, or one line naming the flag and the path."""
+    if out.exists() and not out.is_dir():
+        raise CanConsensusError(f"{flag} {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CanConsensusError(
+            f"{flag} {out}: cannot create the output folder: {exc.strerror or exc}"
+        ) from None
 
 
 def _number(text: str, cast: type[int] | type[float], what: str) -> float:
@@ -47,6 +61,14 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def _finite(text: str) -> float:
+    """A float that is finite (``nan`` and ``inf`` parse as floats but are no times)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(text)
+    return value
+
+
 def silent_interval(text: str) -> dict[str, Any]:
     """``NODE@START+DURATION``, e.g. ``follower_2@10+1``."""
     node, at, rest = text.partition("@")
@@ -55,7 +77,7 @@ def silent_interval(text: str) -> dict[str, Any]:
     if not (node and at and plus):
         raise argparse.ArgumentTypeError(error)
     try:
-        value = {"node": node, "start_s": float(start), "duration_s": float(duration)}
+        value = {"node": node, "start_s": _finite(start), "duration_s": _finite(duration)}
     except ValueError:
         raise argparse.ArgumentTypeError(error) from None
     return value
@@ -75,7 +97,7 @@ def babble_interval(text: str) -> dict[str, Any]:
     if not plus:
         raise error
     try:
-        return {"start_s": float(start), "duration_s": float(duration)}
+        return {"start_s": _finite(start), "duration_s": _finite(duration)}
     except ValueError:
         raise error from None
 
@@ -87,7 +109,7 @@ def bus_off_event(text: str) -> dict[str, Any]:
     if not (node and at):
         raise error
     try:
-        return {"node": node, "start_s": float(start)}
+        return {"node": node, "start_s": _finite(start)}
     except ValueError:
         raise error from None
 

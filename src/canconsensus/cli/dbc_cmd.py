@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
 from ..dbc import dbc_text
+from ..errors import CanConsensusError
 from .common import add_scenario_argument, add_scenario_overrides, scenario_from_args
 
 
@@ -23,8 +25,16 @@ def run(args: argparse.Namespace) -> int:
     if args.output is None:
         sys.stdout.write(text)
         return 0
-    tmp = args.output.with_name(args.output.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(args.output)
-    print(f"wrote {args.output}")
+    out: Path = args.output
+    if out.is_dir() or not out.name:
+        raise CanConsensusError(f"-o {out}: is a folder; give the DBC file to write")
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(out)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise CanConsensusError(f"-o {out}: cannot write: {exc.strerror or exc}") from None
+    print(f"wrote {out}")
     return 0

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 import can
 
@@ -18,8 +19,19 @@ LOG = logging.getLogger("canconsensus")
 SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, node_cmd, replay_cmd, sweep_cmd)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr (exit 2), not the usage.
+
+    Subcommand parsers are of the same class (argparse makes them ``type(parent)``).
+    """
+
+    def error(self, message: str) -> NoReturn:
+        text = " ".join(message.split())
+        self.exit(2, f"{self.prog}: error: {text} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="canconsensus",
         description="Quantized leader-following consensus over CAN, co-simulated on python-can.",
     )

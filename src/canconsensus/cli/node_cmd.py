@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import can
+
 from ..cosim import make_node, run_node, write_node_result
 from ..dbc import FrameCodec, build_database
 from ..errors import CanConsensusError
@@ -20,6 +22,17 @@ from .common import positive_float
 LOG = logging.getLogger(__name__)
 
 ROLES = ("plant", "leader", "follower", "logger")
+#: Suffixes --log writes (the formats ``run --log-format`` offers and ``replay`` reads).
+LOG_SUFFIXES = (".log", ".mcap", ".asc", ".blf", ".csv")
+
+
+def check_output_file(flag: str, path: Path) -> None:
+    """A file the node writes at the end must be writable from the start: fail now, not then."""
+    if path.is_dir():
+        raise CanConsensusError(f"{flag} {path}: is a folder, not a file")
+    parent = path.parent
+    if not parent.is_dir():
+        raise CanConsensusError(f"{flag} {path}: folder {parent} does not exist")
 
 
 def collect_fault_events(
@@ -86,6 +99,18 @@ def run(args: argparse.Namespace) -> int:
             raise CanConsensusError(f"node {args.role}: give only the scenario")
         spec = args.target[0]
     scenario = load_scenario(spec)
+    if args.log and args.role != "logger":
+        raise CanConsensusError(f"node {args.role}: --log is for the logger node only")
+    for path in args.log:
+        if path.suffix.lower() not in LOG_SUFFIXES:
+            raise CanConsensusError(
+                f"--log {path}: unknown log format {path.suffix or '(no suffix)'!r}; "
+                f"use one of {', '.join(LOG_SUFFIXES)}"
+            )
+        check_output_file("--log", path)
+    for flag, target in (("--result", args.result), ("--ready", args.ready)):
+        if target is not None:
+            check_output_file(flag, target)
     config = bus_config(args)
     if config.channel is None:
         raise CanConsensusError("node: give the bus channel with -c (e.g. -c vcan0)")
@@ -99,7 +124,13 @@ def run(args: argparse.Namespace) -> int:
         )
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
-    buses = config.open_for(scenario)
+    try:
+        buses = config.open_for(scenario)
+    except (OSError, can.CanError, ValueError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CanConsensusError(
+            f"-i {config.interface} -c {config.channel}: cannot open the bus: {why}"
+        ) from None
     try:
         node = make_node(
             args.role, agent, scenario, codec, buses, realtime=args.realtime,

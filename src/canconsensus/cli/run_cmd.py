@@ -3,19 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from pathlib import Path
 from typing import Any
 
-from ..cosim import jitter_summary, run_cosim
+import can
+
+from ..cosim import BusConfig, jitter_summary, run_cosim
 from ..errors import CanConsensusError
 from ..outputs import write_run_outputs
 from ..processes import run_processes
 from ..reference import run_reference
+from ..scenario import Scenario
 from .bus_args import add_bus_arguments, bus_config
 from .common import (
     add_scenario_argument,
     add_scenario_overrides,
+    make_out_dir,
     positive_float,
     scenario_from_args,
 )
@@ -48,11 +53,50 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.set_defaults(func=run)
 
 
+def check_bus(config: BusConfig, scenario: Scenario) -> None:
+    """Open and close a hardware or OS bus once, so that a bad -i/-c fails naming them.
+
+    The in-process buses (virtual, timed) cannot fail to open and are not probed.
+    """
+    if config.interface in ("virtual", "timed"):
+        return
+    try:
+        buses = config.open_for(scenario)
+    except (OSError, can.CanError, ValueError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        channel = f" -c {config.channel}" if config.channel is not None else ""
+        raise CanConsensusError(
+            f"-i {config.interface}{channel}: cannot open the bus: {why}"
+        ) from None
+    for bus in {id(b): b for b in buses.values()}.values():
+        bus.shutdown()
+
+
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     out: Path = args.out or Path("canconsensus-out") / scenario.name
-    out.mkdir(parents=True, exist_ok=True)
+    make_out_dir(out)
     started = time.perf_counter()
+    log_paths: list[Path] = []
+    try:
+        return _run(args, scenario, out, started, log_paths)
+    finally:
+        # Logs are written under a partial name and renamed when the run is done; a run
+        # that fails leaves the previous run's logs alone and takes its partial ones away.
+        for partial in log_paths:
+            with contextlib.suppress(OSError):
+                partial.unlink(missing_ok=True)
+
+
+def partial_name(path: Path) -> Path:
+    """Where a log is written until the run is done (the suffix picks the format)."""
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def _run(
+    args: argparse.Namespace, scenario: Scenario, out: Path, started: float,
+    partials: list[Path],
+) -> int:
     extra: dict[str, Any] = {}
     if args.reference:
         if args.realtime:
@@ -62,17 +106,22 @@ def run(args: argparse.Namespace) -> int:
     else:
         formats = args.log_formats or ["log", "mcap"]
         log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
+        for path in log_paths:
+            if path.is_dir():
+                raise CanConsensusError(f"{path}: is a folder; the run writes its log there")
+        partials.extend(partial_name(path) for path in log_paths)
         config = bus_config(args)
         if args.processes and config.interface == "timed":
             raise CanConsensusError("the timed bus lives in one process; drop --processes")
+        check_bus(config, scenario)
         if args.processes:
             result, nodes = run_processes(
-                scenario, out, bus=config, realtime=args.realtime, log_paths=log_paths,
+                scenario, out, bus=config, realtime=args.realtime, log_paths=partials,
                 step_timeout=args.step_timeout,
             )
         else:
             result, nodes = run_cosim(
-                scenario, bus=config, realtime=args.realtime, log_paths=log_paths
+                scenario, bus=config, realtime=args.realtime, log_paths=partials
             )
         traffic = nodes["logger"]["traffic"]
         headline_traffic = traffic
@@ -88,6 +137,9 @@ def run(args: argparse.Namespace) -> int:
             plot_bus_traffic(0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out)
     extra["wall_time_s"] = time.perf_counter() - started
     summary = write_run_outputs(result, out, extra, plots=not args.no_plots)
+    for partial in partials:
+        if partial.exists():
+            partial.replace(out / partial.name.replace(".partial", "", 1))
     print(headline(summary, headline_traffic, out))
     return 0
 

@@ -1,0 +1,323 @@
+"""Bad input from outside: one line on stderr naming the input, a non-zero exit, no traceback,
+no wait, and nothing already written lost."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from canconsensus.cli.main import main
+from canconsensus.scenario import load_scenario
+
+PAPER = Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenarios" / "paper.toml"
+
+
+def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "canconsensus", *args],
+        capture_output=True, text=True, timeout=timeout, check=False,
+    )
+
+
+def one_line(err: str) -> str:
+    assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def call(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """main() in this process: exit code and the one stderr line."""
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse usage errors
+        code = int(exc.code or 0)
+    return code, one_line(capsys.readouterr().err)
+
+
+def scenario_with(tmp_path: Path, section: str, key: str, value: str) -> Path:
+    """paper.toml with ``section.key = value`` (raw TOML) set or added."""
+    lines = PAPER.read_text("utf-8").splitlines()
+    out: list[str] = []
+    current, done = "", False
+    for line in lines:
+        if line.startswith("["):
+            if current == section and not done:
+                out.append(f"{key} = {value}")
+                done = True
+            current = line.strip("[] ")
+        if current == section and line.split("=")[0].strip() == key:
+            if not done:
+                out.append(f"{key} = {value}")
+                done = True
+            continue
+        out.append(line)
+    if not done:
+        if current != section:
+            out.append(f"[{section}]")
+        out.append(f"{key} = {value}")
+    path = tmp_path / "bad.toml"
+    path.write_text("\n".join(out) + "\n", encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "expected"),
+    [
+        # design_zoom overflowed or divided by zero: a traceback before
+        ("zoom", "theta", "1e308", "zoom: no design"),
+        ("zoom", "eps", "1e308", "zoom: no design"),
+        # an unhashable node name: TypeError traceback before
+        ("faults", "silent", '[{node = ["leader"], start_s = 1, duration_s = 1}]',
+         "faults.silent[0].node"),
+        ("faults", "bus_off", '[{node = ["plant"], start_s = 1}]', "faults.bus_off[0].node"),
+        # non-finite fault times: silently accepted before
+        ("faults", "silent", '[{node = "leader", start_s = 1, duration_s = nan}]',
+         "faults.silent[0].duration_s: must be a finite number"),
+        ("faults", "silent", '[{node = "leader", start_s = inf, duration_s = 1}]',
+         "faults.silent[0].start_s: must be a finite number"),
+        ("faults", "babble", "[{start_s = 1, duration_s = inf}]",
+         "faults.babble[0].duration_s: must be a finite number"),
+        ("faults", "bus_off", '[{node = "plant", start_s = nan}]',
+         "faults.bus_off[0].start_s: must be a finite number"),
+        # no frame would ever reach the bus: the run exited 0 with empty figures before
+        ("faults", "delay_s", "1e308", "faults.delay_s: delay_s + jitter_s must be shorter"),
+        ("faults", "jitter_s", "30.0", "faults.jitter_s: delay_s + jitter_s must be shorter"),
+        # a boolean taken for a number before
+        ("quantizer", "d", "true", "quantizer.d: must be a number"),
+        # "object of type 'int' has no len()" and a silently cut edge before
+        ("graph", "edges", "[1, 2]", "graph.edges: each edge must be a [source, destination]"),
+        ("graph", "edges", "[[0, 1, 2]]", "graph.edges: each edge must be a [source, destination]"),
+        # the name is the default output folder: ../ would write outside canconsensus-out
+        ("", "name", '"../elsewhere"', "name: must be a plain name"),
+        # OverflowError traceback in the run before; 3000 m saturates the 32-bit SENSOR field
+        ("initial", "leader_position", "1e308", "sensor.position_resolution"),
+        ("initial", "leader_position", "3000.0", "sensor.position_resolution"),
+        ("initial", "velocities", "[10.0, 1.0, 1.0]", "sensor.velocity_resolution"),
+        # a DBC cantools cannot read back, after the whole run, before
+        ("sensor", "position_resolution", "1e308", "sensor.position_resolution: too coarse"),
+        ("sensor", "position_resolution", "1e-300", "sensor.position_resolution"),
+    ],
+)
+def test_bad_scenario_value_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    section: str, key: str, value: str, expected: str,
+) -> None:
+    path = scenario_with(tmp_path, section, key, value)
+    code, line = call(capsys, "design", str(path))
+    assert code == 1
+    assert str(path) in line
+    assert expected in line
+
+
+def test_states_error_names_the_file_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = scenario_with(tmp_path, "states", "position_bits", "1")
+    code, line = call(capsys, "design", str(path))
+    assert code == 1
+    assert line.count(str(path)) == 1, line
+    assert "states.position_bits: must be an integer in 2..32, got 1" in line
+
+
+def test_design_without_zoom_names_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = scenario_with(tmp_path, "quantizer", "omega", '"derived"')
+    path.write_text(path.read_text().replace("enabled = true", "enabled = false"))
+    assert load_scenario(path).zoom_enabled is False  # the scenario itself is fine
+    code, line = call(capsys, "design", str(path))
+    assert code == 1
+    assert f"{path}: zoom: M: range too small" in line
+
+
+def test_babble_is_cut_at_the_end_of_the_run(tmp_path: Path) -> None:
+    # Frames are queued at once: a babble of 1e300 s took for ever, or overflowed.
+    path = scenario_with(tmp_path, "faults", "babble", "[{start_s = 0.2, duration_s = 1e300}]")
+    scenario = load_scenario(path).with_overrides(duration_s=0.5)
+    (fault,) = scenario.faults.bus
+    assert fault.start_s == 0.2
+    assert fault.duration_s == pytest.approx(0.3)
+
+
+def test_scenario_folder_is_named_as_a_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, line = call(capsys, "design", str(tmp_path))
+    assert code == 1
+    assert f"{tmp_path}: is a folder, not a scenario file" in line
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["run", "single", "--silent", "leader@nan+1"], "argument --silent"),
+        (["run", "single", "--babble", "inf+1"], "argument --babble"),
+        (["run", "single", "--bus-off", "leader@nan"], "argument --bus-off"),
+        (["run", "--duration", "-3"], "argument --duration"),
+        (["replay", "x.log", "--speed", "0"], "argument --speed"),
+        (["run", "-i", "nosuch"], "argument -i/--interface"),
+        (["sweep", "--jobs", "0"], "argument --jobs"),
+        ([], "COMMAND"),
+    ],
+)
+def test_usage_error_is_one_line(
+    capsys: pytest.CaptureFixture[str], args: list[str], expected: str
+) -> None:
+    code, line = call(capsys, *args)
+    assert code == 2
+    assert expected in line
+
+
+def test_run_out_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "summary.json"
+    blocker.write_text("keep me")
+    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
+                      "--out", str(blocker))
+    assert code == 1
+    assert f"--out {blocker}: exists and is not a folder" in line
+    assert blocker.read_text() == "keep me"
+
+
+def test_failed_run_keeps_the_previous_logs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from canconsensus.cli import run_cmd
+    from canconsensus.errors import CanConsensusError
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "run.log").write_text("(0.0) vcan0 080#000000 R\n")
+    (out / "run.mcap").write_bytes(b"previous")
+    seen: list[Path] = []
+
+    def failing_run(*args: Any, log_paths: Any = (), **kwargs: Any) -> Any:
+        for path in log_paths:  # the logger has begun writing when the run fails
+            seen.append(Path(path))
+            Path(path).write_text("half a log")
+        raise CanConsensusError("the bus went away")
+
+    monkeypatch.setattr(run_cmd, "run_cosim", failing_run)
+    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
+                      "--out", str(out))
+    assert code == 1
+    assert "the bus went away" in line
+    assert seen
+    assert all(p.parent == out and p.name not in ("run.log", "run.mcap") for p in seen)
+    assert (out / "run.log").read_text() == "(0.0) vcan0 080#000000 R\n"
+    assert (out / "run.mcap").read_bytes() == b"previous"
+    assert sorted(p.name for p in out.iterdir()) == ["run.log", "run.mcap"]
+
+
+def test_run_writes_logs_under_their_names(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    proc = cli("run", "single", "--duration", "0.5", "--no-plots", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == [
+        "run.log", "run.mcap", "summary.json", "trajectory.csv"
+    ]
+    assert (out / "run.log").stat().st_size > 0
+
+
+def test_run_bad_bus_names_the_bus(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
+                      "--out", str(tmp_path), "-i", "socketcan", "-c", "nosuch0")
+    assert code == 1
+    assert "-i socketcan -c nosuch0: cannot open the bus" in line
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("target", ["folder", "missing/x.dbc"])
+def test_dbc_output_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], target: str
+) -> None:
+    (tmp_path / "folder").mkdir()
+    out = tmp_path / target
+    code, line = call(capsys, "dbc", "paper", "-o", str(out))
+    assert code == 1
+    assert f"-o {out}" in line
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        (["--log", "{tmp}/run.xyz"], "--log {tmp}/run.xyz: unknown log format '.xyz'"),
+        (["--log", "{tmp}/missing/run.log"], "--log {tmp}/missing/run.log: folder"),
+        (["--result", "{tmp}/missing/r.json"], "--result {tmp}/missing/r.json: folder"),
+        (["--result", "{tmp}"], "--result {tmp}: is a folder"),
+    ],
+)
+def test_node_output_files_checked_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], expected: str
+) -> None:
+    started = time.monotonic()
+    args = [a.format(tmp=tmp_path) for a in extra]
+    code, line = call(capsys, "node", "logger", "single", "-c", "lonely", *args)
+    assert code == 1
+    assert expected.format(tmp=tmp_path) in line
+    assert time.monotonic() - started < 10  # not after waiting for frames that never come
+
+
+def test_node_bad_bus_names_the_bus(capsys: pytest.CaptureFixture[str]) -> None:
+    code, line = call(capsys, "node", "plant", "single", "-i", "socketcan", "-c", "nosuch0")
+    assert code == 1
+    assert "-i socketcan -c nosuch0: cannot open the bus" in line
+
+
+def test_replay_damaged_mcap_is_one_line(tmp_path: Path) -> None:
+    # McapReader's own warning came on top of the error line before.
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    proc = cli("replay", str(path), "--no-plots")
+    assert proc.returncode == 1
+    line = one_line(proc.stderr)
+    assert f"{path}: no CAN frames could be read" in line
+
+
+def test_replay_folder_is_named_as_a_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "capture.log"
+    folder.mkdir()
+    code, line = call(capsys, "replay", str(folder), "--no-plots")
+    assert code == 1
+    assert f"{folder}: is a folder, not a log file" in line
+
+
+def test_sweep_out_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "results"
+    blocker.write_text("keep me")
+    code, line = call(capsys, "sweep", "single", "--state-bits", "12", "--duration", "0.5",
+                      "--no-plots", "--out", str(blocker))
+    assert code == 1  # and no "sweep: ... grid entries" line first
+    assert f"--out {blocker}: exists and is not a folder" in line
+    assert blocker.read_text() == "keep me"
+
+
+def test_sweep_bad_point_before_any_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    study = tmp_path / "study.toml"
+    # Each value is fine alone; the point (a period longer than the run) is not.
+    study.write_text("[sweep]\nscenario = \"single\"\nperiod = [1.0]\nduration = 0.5\n")
+    out = tmp_path / "out"
+    code, line = call(capsys, "sweep", "--study", str(study), "--out", str(out))
+    assert code == 1
+    assert "control_period_s: longer than duration_s" in line
+    assert not out.exists()
+
+
+def test_sweep_empty_study_axis_names_the_study(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    study = tmp_path / "study.toml"
+    study.write_text("[sweep]\nstate_bits = []\n")
+    code, line = call(capsys, "sweep", "--study", str(study), "--out", str(tmp_path / "o"))
+    assert code == 1
+    assert f"{study}: sweep.state_bits: needs at least one value" in line
