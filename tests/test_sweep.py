@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import importlib.util
 import json
 import math
@@ -173,7 +174,8 @@ def test_axes_given_sweep_and_the_rest_keep_the_scenario(paper) -> None:
     bits = build_grid(paper, {"state_bits": (4, 8)}).points()
     assert [(p.quantizer, p.state_bits, p.control_period_s, p.omega) for p in bits] == [
         ("adaptive", 4, 0.01, None), ("adaptive", 8, 0.01, None)]
-    assert sweep.scenario_grid(paper).points() == [SweepPoint("adaptive", 12, 0.01)]
+    # Unswept state bits stay None: the scenario's own codewords (see test_sweep_review).
+    assert sweep.scenario_grid(paper).points() == [SweepPoint("adaptive", None, 0.01)]
 
 
 def test_point_scenarios_and_stable_ids(paper) -> None:
@@ -248,6 +250,59 @@ def test_loss_axis(paper, tmp_path: Path) -> None:
     study.write_text("[sweep]\nloss = [1.5]\n", encoding="utf-8")
     with pytest.raises(ScenarioError, match=r"sweep.loss: must hold probabilities"):
         load_study(study)
+
+
+@pytest.mark.parametrize(("kind", "bits"), [("adaptive", 12), ("adaptive", 14),
+                                          ("adaptive", 7), ("uniform", 4), ("uniform", 9)])
+def test_omega_for_bits_is_the_finest_step_that_fits(paper, kind: str, bits: int) -> None:
+    from canconsensus.quantizers import make_quantizer, omega_for_bits
+
+    params = paper.quantizer_params
+    omega = omega_for_bits(kind, bits, **params)
+    assert make_quantizer(kind, **{**params, "omega": omega}).bits == bits
+    # rounded up to 3 significant digits (at most 1%): 2% finer needs a wider codeword
+    assert make_quantizer(kind, **{**params, "omega": 0.98 * omega}).bits > bits
+    assert float(f"{omega:.3g}") == omega
+
+
+def test_omega_for_bits_refuses_what_cannot_be(paper) -> None:
+    from canconsensus.quantizers import omega_for_bits
+
+    with pytest.raises(CanConsensusError, match="needs at least 6"):  # 17 log levels + sign
+        omega_for_bits("adaptive", 5, **paper.quantizer_params)
+    with pytest.raises(CanConsensusError, match="no uniform step omega"):
+        omega_for_bits("logarithmic", 8, **paper.quantizer_params)
+
+
+def test_input_bits_axis(paper, tmp_path: Path) -> None:
+    from canconsensus.dbc import build_database
+
+    grid = small_grid(paper, quantizers=("adaptive", FLOAT32), state_bits=(8,),
+                      input_bits=(12, 14))
+    points = grid.points()
+    assert [(p.quantizer, p.input_bits) for p in points] == [
+        ("adaptive", 12), ("adaptive", 14), (FLOAT32, 12), (FLOAT32, 14)]
+    assert "input=14b" in points[1].label()
+    for point in points:
+        s = point_scenario(paper, point)
+        assert s.make_quantizer().bits == point.input_bits
+        cmd = build_database(s).get_message_by_name("CMD_1")
+        assert cmd.get_signal_by_name("CMD_1_Q").length == point.input_bits
+    one = dataclasses.replace(grid, quantizers=("adaptive",), input_bits=(14,))
+    out = run_sweep(paper, one, tmp_path / "in", jobs=1, plots=False)
+    (row,) = out.rows
+    assert row["input_bits"] == 14
+    assert row["state_bits"] == 8
+    assert row["omega"] == point_scenario(paper, points[1]).make_quantizer_omega()
+    # the input width sets omega: the two are not swept together
+    with pytest.raises(CanConsensusError, match="sweep one of them"):
+        small_grid(paper, omegas=(0.5,), input_bits=(12,))
+    study = tmp_path / "study.toml"
+    study.write_text("[sweep]\ninput_bits = [12, 40]\n", encoding="utf-8")
+    with pytest.raises(ScenarioError, match=r"sweep.input_bits: must hold integers in 2..24"):
+        load_study(study)
+    study.write_text("[sweep]\ninput_bits = [12, 14]\n", encoding="utf-8")
+    assert load_study(study)["input_bits"] == (12, 14)
 
 
 def test_bad_points_fail_before_any_run(paper, tmp_path: Path) -> None:

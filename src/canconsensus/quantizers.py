@@ -45,6 +45,7 @@ __all__ = [
     "UniformQuantizer",
     "derived_omega",
     "make_quantizer",
+    "omega_for_bits",
     "signed_bits",
 ]
 
@@ -410,6 +411,48 @@ _PARAMETERS: dict[str, tuple[str, ...]] = {
     "dynamic-uniform": ("omega", "M"),
     "adaptive": ("d", "delta", "rho", "u_th", "omega", "M"),
 }
+
+
+def omega_for_bits(name: str, bits: int, **params: Any) -> float:
+    """The finest uniform step omega whose codebook fits a ``bits``-bit input codeword.
+
+    For the quantizers with a uniform part (uniform, dynamic-uniform,
+    adaptive), the CMD codeword's width (:attr:`Quantizer.bits`) falls as
+    omega grows; this bisects omega (on a log scale) for the smallest one
+    that fits, then rounds it up to three significant digits (a step that
+    reads well in a table and still fits). ``params`` are the other
+    parameters, as for :func:`make_quantizer` (omega among them is ignored).
+    """
+    if name not in ("uniform", "dynamic-uniform", "adaptive"):
+        raise ParameterError(
+            f"input_bits: the {name} quantizer has no uniform step omega to set its codeword "
+            "width; use uniform, dynamic-uniform or adaptive"
+        )
+    others = {key: value for key, value in params.items() if key != "omega"}
+
+    def width(omega: float) -> int:
+        return make_quantizer(name, omega=omega, **others).bits
+
+    m_range = float(others.get("M", 1600.0))
+    coarsest = 2.0 * m_range  # one level up to M: the narrowest codebook this kind has
+    narrowest = width(coarsest)
+    if narrowest > bits:
+        raise ParameterError(
+            f"input_bits: {bits} bits cannot hold the {name} codebook; it needs at least "
+            f"{narrowest} (its levels below the uniform part alone)"
+        )
+    # The finest bound: 2**(bits + 2) uniform levels over M are more than the bits hold.
+    lo, hi = math.log(m_range / 2.0 ** (bits + 2)), math.log(coarsest)
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if width(math.exp(mid)) <= bits:
+            hi = mid
+        else:
+            lo = mid
+    omega = math.exp(hi)
+    digits = 2 - math.floor(math.log10(omega))
+    rounded = math.ceil(omega * 10.0**digits) / 10.0**digits
+    return rounded if width(rounded) <= bits else omega
 
 
 def make_quantizer(name: str, **params: Any) -> Quantizer:

@@ -15,7 +15,10 @@ The axes
   the codeword *range* stays the scenario's own:
   ``step = scenario_step * 2**(scenario_bits - bits)`` (for the paper
   scenario, 12 bits at 1 mm: ``step = 0.001 * 2**(12 - bits)``). It does not
-  apply to ``float32`` points.
+  apply to ``float32`` points. ``None`` (the value when the axis is not
+  swept) keeps the scenario's own position and velocity codewords. Each row
+  reports ``state_bits`` and ``velocity_bits`` (the state codewords) apart
+  from ``input_bits``, the input codeword of the CMD frame.
 * ``periods``: the control period h (s), i.e. the message rate.
 * ``seeds``: the scenario seed. It seeds the fault injection only: without
   faults (``loss``), seeds give identical figures.
@@ -24,6 +27,11 @@ The axes
   zero is not sent, but for heartbeats). float32 points never use it.
 * ``omegas``: the input quantizer's uniform step omega (``quantizer.omega``;
   it also changes the zoom design, psi and pi).
+* ``input_bits``: the width of the input codeword (the CMD frame's ``Q``),
+  apart from the state codewords: each width runs the finest omega whose
+  codebook fits it (:func:`canconsensus.quantizers.omega_for_bits`; the
+  quantizers with a uniform part only). It sets omega, so it and ``omegas``
+  are not swept together.
 * ``followers``: the number of followers N, by
   :func:`canconsensus.scenario.with_followers`: the paper's graph,
   generalised (the leader talks to followers 1 and N, followers i and i + 1
@@ -64,7 +72,7 @@ from . import __version__
 from .errors import CanConsensusError, ScenarioError
 from .outputs import write_json
 from .pareto import pareto_front
-from .quantizers import QUANTIZER_NAMES
+from .quantizers import QUANTIZER_NAMES, omega_for_bits
 from .scenario import Scenario, load_scenario, with_followers
 
 __all__ = [
@@ -95,22 +103,23 @@ SWEEP_KINDS = (
 assert set(SWEEP_KINDS) - {FLOAT32} == set(QUANTIZER_NAMES)
 DEFAULT_TARGET_ERROR = 2.5e-3
 DASK_CONNECT_TIMEOUT = "10s"
-POINT_FORMAT = 1  # bump when a point file's row changes meaning
+POINT_FORMAT = 2  # bump when a point file's row changes meaning
 COST_KEY = "bits_per_second"
 BACKBONE_KEY = "backbone_bits_per_second"
 # The final error without the luck of one sample: max over the last 10% of the run.
 ERROR_KEY = "tail_position_error"
 
 PARAM_COLUMNS = (
-    "point_id", "quantizer", "input_quantizer", "state_coding", "state_bits",
-    "position_step", "velocity_step", "event_triggered", "control_period_s", "seed", "omega",
-    "followers", "loss", "duration_s",
+    "point_id", "quantizer", "input_quantizer", "state_coding", "state_bits", "velocity_bits",
+    "input_bits", "position_step", "velocity_step", "event_triggered", "control_period_s",
+    "seed", "omega", "followers", "loss", "duration_s",
 )
 TRAFFIC_COLUMNS = (
     "bits_per_second", "backbone_bits_per_second", "plant_io_bits_per_second",
     "sync_bits_per_second", "state_bits_per_second", "cmd_bits_per_second",
     "sensor_bits_per_second", "payload_bits_per_second", "information_bits_per_second",
-    "frames", "wire_bits", "bitrate", "bus_load", "peak_bus_load",
+    "frames", "wire_bits", "bitrate", "bus_load", "peak_bus_load", "unknown_frames",
+    "malformed_frames",
 )
 
 
@@ -122,20 +131,28 @@ class SweepGrid:
     """The axes of a sweep; the points are their Cartesian product (see module doc)."""
 
     quantizers: tuple[str, ...]
-    state_bits: tuple[int, ...]
+    state_bits: tuple[int | None, ...]  # None: the scenario's own codewords
     periods: tuple[float, ...]
     seeds: tuple[int, ...] = (0,)
     omegas: tuple[float | None, ...] = (None,)  # None: the scenario's own omega
+    input_bits: tuple[int | None, ...] = (None,)  # None: the width omega gives
     followers: tuple[int | None, ...] = (None,)  # None: the scenario's own graph
     event_triggered: tuple[bool | None, ...] = (None,)  # None: the scenario's own setting
     loss: tuple[float | None, ...] = (None,)  # None: the scenario's own faults
     duration_s: float | None = None  # None: the scenario's own duration
 
     def __post_init__(self) -> None:
-        for name in ("quantizers", "state_bits", "periods", "seeds", "omegas", "followers",
-                     "event_triggered", "loss"):
+        for name in ("quantizers", "state_bits", "periods", "seeds", "omegas", "input_bits",
+                     "followers", "event_triggered", "loss"):
             if not getattr(self, name):
                 raise CanConsensusError(f"sweep: {name}: needs at least one value")
+        if any(o is not None for o in self.omegas) and any(
+            b is not None for b in self.input_bits
+        ):
+            raise CanConsensusError(
+                "sweep: omegas and input_bits both set the input quantizer's step; "
+                "sweep one of them"
+            )
         for kind in self.quantizers:
             if kind not in SWEEP_KINDS:
                 raise CanConsensusError(
@@ -145,15 +162,16 @@ class SweepGrid:
 
     def points(self) -> list[SweepPoint]:
         out: list[SweepPoint] = []
-        for kind, bits, event, period, omega, followers, loss, seed in product(
+        for kind, bits, event, period, omega, in_bits, followers, loss, seed in product(
             self.quantizers, self.state_bits, self.event_triggered, self.periods, self.omegas,
-            self.followers, self.loss, self.seeds,
+            self.input_bits, self.followers, self.loss, self.seeds,
         ):
             f32 = kind == FLOAT32
             out.append(SweepPoint(
                 quantizer=kind, state_bits=None if f32 else bits,
                 event_triggered=None if f32 else event, control_period_s=period, seed=seed,
-                omega=omega, followers=followers, duration_s=self.duration_s, loss=loss,
+                omega=omega, input_bits=in_bits, followers=followers,
+                duration_s=self.duration_s, loss=loss,
             ))
         return list(dict.fromkeys(out))  # float32 ignores bits and events: drop its repeats
 
@@ -161,7 +179,8 @@ class SweepGrid:
         return {
             "quantizers": list(self.quantizers), "state_bits": list(self.state_bits),
             "periods": list(self.periods), "seeds": list(self.seeds),
-            "omegas": list(self.omegas), "followers": list(self.followers),
+            "omegas": list(self.omegas), "input_bits": list(self.input_bits),
+            "followers": list(self.followers),
             "event_triggered": list(self.event_triggered), "loss": list(self.loss),
             "duration_s": self.duration_s,
         }
@@ -180,14 +199,22 @@ class SweepPoint:
     duration_s: float | None = None
     event_triggered: bool | None = None
     loss: float | None = None
+    input_bits: int | None = None
 
     def label(self) -> str:
-        bits = "f32" if self.quantizer == FLOAT32 else f"{self.state_bits}b"
+        if self.quantizer == FLOAT32:
+            bits = "f32"
+        elif self.state_bits is None:
+            bits = "own-bits"  # the scenario's own state codewords
+        else:
+            bits = f"{self.state_bits}b"
         parts = [self.quantizer, bits, f"h={self.control_period_s:g}"]
         if self.event_triggered is not None:
             parts.append("event-triggered" if self.event_triggered else "periodic")
         if self.omega is not None:
             parts.append(f"omega={self.omega:g}")
+        if self.input_bits is not None:
+            parts.append(f"input={self.input_bits}b")
         if self.followers is not None:
             parts.append(f"N={self.followers}")
         if self.loss is not None:
@@ -248,6 +275,13 @@ def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
         extra.setdefault("states", {})["event_triggered"] = point.event_triggered
     if point.omega is not None:
         extra["quantizer"] = {"omega": point.omega}
+    if point.input_bits is not None:
+        input_kind = base.quantizer_kind if kind is None else kind
+        try:
+            omega = omega_for_bits(input_kind, point.input_bits, **base.quantizer_params)
+        except CanConsensusError as exc:
+            raise type(exc)(f"sweep point {point.label()}: {exc}") from None
+        extra["quantizer"] = {"omega": omega}
     if point.loss is not None:
         extra["faults"] = {"loss_state": point.loss}
     try:
@@ -289,6 +323,8 @@ def _point_params(scenario: Scenario, pid: str) -> dict[str, Any]:
         "input_quantizer": s.quantizer_kind,
         "state_coding": s.state_coding,
         "state_bits": s.differential.position_bits if finite else None,
+        "velocity_bits": s.differential.velocity_bits if finite else None,
+        "input_bits": s.make_quantizer().bits,  # the CMD codeword of k q(u/k)
         "position_step": s.differential.position_step if finite else None,
         "velocity_step": s.differential.velocity_step if finite else None,
         "event_triggered": bool(getattr(s, "event_triggered", False)),
@@ -371,7 +407,8 @@ def run_point(scenario_data: Mapping[str, Any], source: str) -> dict[str, Any]:
 _STUDY_KEYS = {
     "scenario": "scenario", "quantizers": "quantizers", "state_bits": "state_bits",
     "period": "periods", "periods": "periods", "control_period_s": "periods",
-    "seeds": "seeds", "omega": "omegas", "omegas": "omegas", "followers": "followers",
+    "seeds": "seeds", "omega": "omegas", "omegas": "omegas", "input_bits": "input_bits",
+    "followers": "followers",
     "event_triggered": "event_triggered",
     "loss": "loss", "duration": "duration_s", "duration_s": "duration_s",
     "target_error": "target_error",
@@ -382,14 +419,15 @@ def load_study(path: Path) -> dict[str, Any]:
     """Read a study file's ``[sweep]`` table: lists of axis values (see :class:`SweepGrid`).
 
     Keys: scenario (a built-in name or a path relative to the study file),
-    quantizers, state_bits, period (or periods), seeds, omega, followers, event_triggered
+    quantizers, state_bits, period (or periods), seeds, omega, input_bits, followers,
+    event_triggered
     (booleans),
     loss, duration (a number), target_error (a number). Returns a dict
     keyed like SweepGrid's fields, plus ``scenario`` and ``target_error``.
     """
     source = str(path)
     try:
-        raw = tomllib.loads(Path(path).read_text("utf-8"))
+        raw = tomllib.loads(Path(path).read_text("utf-8-sig"))  # a BOM is not TOML's
     except FileNotFoundError:
         raise ScenarioError(f"{source}: no such study file") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -403,12 +441,17 @@ def load_study(path: Path) -> dict[str, Any]:
         if key != "sweep":
             raise ScenarioError(f"{source}: {key}: unknown table (a study file has only [sweep])")
     out: dict[str, Any] = {}
+    given: dict[str, str] = {}  # field -> the key that set it
     for key, value in table.items():
         if key not in _STUDY_KEYS:
             allowed = ", ".join(sorted(set(_STUDY_KEYS)))
             raise ScenarioError(f"{source}: sweep.{key}: unknown key (expected one of: {allowed})")
         field_name = _STUDY_KEYS[key]
         where = f"{source}: sweep.{key}"
+        if field_name in given:
+            raise ScenarioError(f"{where}: the same axis as sweep.{given[field_name]}; "
+                                "give only one of them")
+        given[field_name] = key
         if field_name == "scenario":
             if not isinstance(value, str) or not value:
                 raise ScenarioError(f"{where}: must be a scenario name or path")
@@ -418,6 +461,8 @@ def load_study(path: Path) -> dict[str, Any]:
             out[field_name] = _positive_number(value, where)
         else:
             values = value if isinstance(value, list) else [value]
+            if not values:
+                raise ScenarioError(f"{where}: needs at least one value")
             out[field_name] = tuple(_axis_value(field_name, v, where) for v in values)
     return out
 
@@ -430,6 +475,12 @@ def _positive_number(value: Any, where: str) -> float:
     return float(value)
 
 
+# What a scenario accepts: states.position_bits, graph.followers, seed; an input codeword
+# of up to 24 bits (the CMD frame holds BETA, SAT and CNT besides).
+_INT_RANGES = {"state_bits": (2, 32), "input_bits": (2, 24), "followers": (1, 120),
+               "seeds": (0, 2**63 - 1)}
+
+
 def _axis_value(name: str, value: Any, where: str) -> Any:
     if name == "quantizers":
         if value not in SWEEP_KINDS:
@@ -437,9 +488,11 @@ def _axis_value(name: str, value: Any, where: str) -> Any:
                 f"{where}: unknown kind {value!r}; choose from {', '.join(SWEEP_KINDS)}"
             )
         return value
-    if name in ("state_bits", "seeds", "followers"):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise ScenarioError(f"{where}: must hold non-negative integers, got {value!r}")
+    if name in _INT_RANGES:
+        lo, hi = _INT_RANGES[name]
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            span = "non-negative integers" if name == "seeds" else f"integers in {lo}..{hi}"
+            raise ScenarioError(f"{where}: must hold {span}, got {value!r}")
         return value
     if name == "event_triggered":
         if not isinstance(value, bool):
@@ -453,11 +506,15 @@ def _axis_value(name: str, value: Any, where: str) -> Any:
 
 
 def scenario_grid(scenario: Scenario) -> SweepGrid:
-    """The one-point grid of the scenario as it is (every axis at its own value)."""
+    """The one-point grid of the scenario as it is (every axis at its own value).
+
+    The state bits stay None: the scenario's own position *and* velocity
+    codewords (which may differ in width), not both at the position width.
+    """
     kind = FLOAT32 if scenario.state_coding == FLOAT32 else scenario.quantizer_kind
     return SweepGrid(
         quantizers=(kind,),
-        state_bits=(scenario.differential.position_bits,),
+        state_bits=(None,),
         periods=(scenario.control_period_s,),
         seeds=(scenario.seed,),
     )
@@ -655,8 +712,8 @@ def _dask_client(address: str) -> tuple[Any, Any]:
         raise CanConsensusError(f"--scheduler {address}: cannot connect: {message}") from None
 
 
-def _run_dask(jobs: Sequence[Job], address: str, on_result: OnResult) -> bool:
-    client, distributed = _dask_client(address)
+def _run_dask(jobs: Sequence[Job], dask: tuple[Any, Any], on_result: OnResult) -> bool:
+    client, distributed = dask
     futures: dict[Any, str] = {}
     try:
         for pid, data, source in jobs:
@@ -683,6 +740,7 @@ def run_sweep(
     target_error: float = DEFAULT_TARGET_ERROR,
     progress: TextIO | None = None,
     plots: bool = True,
+    banner: str | None = None,
 ) -> SweepOutcome:
     """Run every point of ``grid`` not yet in ``out_dir/points`` and write the results.
 
@@ -691,17 +749,15 @@ def run_sweep(
     cluster at ``scheduler`` (``tcp://HOST:PORT``). Each finished point is
     saved at once as ``points/<id>.json``; a Ctrl-C stops the sweep, keeps
     every finished point and still writes the results of what is done
-    (``outcome.interrupted``).
+    (``outcome.interrupted``). ``banner`` goes to ``progress`` once the points
+    are valid and the cluster is reached, so a failure before is its only line.
     """
     started = time.perf_counter()
     resolved: dict[str, Scenario] = {}
     for point in grid.points():  # validate every point before running any
         scenario = point_scenario(base, point)
         resolved.setdefault(point_id(scenario), scenario)
-    out_dir.mkdir(parents=True, exist_ok=True)
     points_dir = out_dir / "points"
-    points_dir.mkdir(exist_ok=True)
-
     rows: dict[str, dict[str, Any]] = {}
     pending: list[Job] = []
     for pid, scenario in resolved.items():
@@ -710,6 +766,17 @@ def run_sweep(
             rows[pid] = row
         else:
             pending.append((pid, scenario.data, scenario.source))
+    # Connect before any file is made: no Dask or no cluster is one line, no empty folder.
+    dask = _dask_client(scheduler) if scheduler and pending else None
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        points_dir.mkdir(exist_ok=True)
+    except BaseException:
+        if dask is not None:
+            dask[0].close()
+        raise
+    if progress is not None and banner:
+        print(banner, file=progress, flush=True)
     skipped = len(rows)
     failed: list[dict[str, Any]] = []
     bar = _Progress(progress, len(resolved), skipped)
@@ -730,8 +797,8 @@ def run_sweep(
 
     interrupted = False
     if pending:
-        if scheduler:
-            interrupted = _run_dask(pending, scheduler, on_result)
+        if dask is not None:
+            interrupted = _run_dask(pending, dask, on_result)
         else:
             n_workers = min(jobs or default_jobs(), len(pending))
             if n_workers <= 1:

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from ..errors import CanConsensusError, ScenarioError
 from ..sweep import (
     DEFAULT_TARGET_ERROR,
     SWEEP_KINDS,
@@ -69,8 +70,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         description="Run a grid of co-simulations over CAN (one full run per point) and write "
         "results.csv, results.json, pareto.png and pareto.txt to --out. Lists are "
         "comma-separated. Without any axis flag (or study axis) the default grid runs: "
-        "adaptive at 4, 8 and 12-bit states and float32, at h and 2h, omega and omega/2 "
-        "(16 points); with one, every axis not given keeps the scenario's own value. "
+        "adaptive at 4, 8 and 12-bit states, periodic and event-triggered, and float32, each "
+        "at h and 2h (14 points); with one, every axis not given keeps the scenario's own "
+        "value. "
         "Finished points are kept in OUT/points/ and skipped by a rerun; Ctrl-C keeps them "
         "and writes the results so far (exit 130).",
     )
@@ -102,6 +104,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="scenario seeds")
     g.add_argument("--omega", type=_list_of(positive_float, "numbers"), metavar="LIST",
                    help="input quantizer uniform steps omega")
+    g.add_argument("--input-bits", type=_list_of(_int_at_least(2), "integers"), metavar="LIST",
+                   help="input (CMD) codeword widths: each runs the finest omega whose codebook "
+                   "fits (uniform, dynamic-uniform and adaptive quantizers; not with --omega)")
     g.add_argument("--followers", type=_list_of(_int_at_least(1), "integers"), metavar="LIST",
                    help="numbers of followers (the paper's graph, generalised: leader to 1 "
                    "and N, i <-> i+1)")
@@ -116,7 +121,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 _AXES = (("quantizers", "quantizers"), ("state_bits", "state_bits"), ("period", "periods"),
-         ("seeds", "seeds"), ("omega", "omegas"), ("followers", "followers"),
+         ("seeds", "seeds"), ("omega", "omegas"), ("input_bits", "input_bits"),
+         ("followers", "followers"),
          ("event_triggered", "event_triggered"), ("loss", "loss"),
          ("duration", "duration_s"))
 
@@ -125,6 +131,9 @@ def run(args: argparse.Namespace) -> int:
     study: dict[str, Any] = load_study(args.study) if args.study else {}
     base = load_base(args.scenario, study)
     axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error")}
+    for name, value in axes.items():
+        if isinstance(value, tuple) and not value:
+            raise ScenarioError(f"{args.study}: sweep.{name}: needs at least one value")
     for flag, name in _AXES:
         value = getattr(args, flag, None)
         if value is not None:
@@ -132,15 +141,18 @@ def run(args: argparse.Namespace) -> int:
     grid = build_grid(base, axes)
     target = args.target_error or study.get("target_error") or DEFAULT_TARGET_ERROR
     out: Path = args.out or Path("canconsensus-out") / f"sweep-{base.name}"
+    if out.exists() and not out.is_dir():
+        raise CanConsensusError(f"--out {out}: exists and is not a folder")
     if args.scheduler:
         where = f"on {args.scheduler}"
     else:
         where = f"with {args.jobs} job(s)" if args.jobs else "with the default jobs"
-    print(f"sweep: {base.name}: {len(grid.points())} grid entries {where} -> {out}",
-          file=sys.stderr)
+    # run_sweep checks every point and reaches the cluster before it makes the folder
+    # or prints this: a bad point or no cluster is the one line on stderr.
     outcome = run_sweep(
         base, grid, out, jobs=args.jobs, scheduler=args.scheduler, target_error=target,
         progress=sys.stderr, plots=not args.no_plots,
+        banner=f"sweep: {base.name}: {len(grid.points())} grid entries {where} -> {out}",
     )
     print(front_table(outcome.rows, outcome.headline), end="")
     print(f"{outcome.total} points: {outcome.ran} ran, {outcome.skipped} resumed, "
