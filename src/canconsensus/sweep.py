@@ -1145,7 +1145,9 @@ def plot_pareto(
     handles.append(Line2D([], [], color="tab:red", marker="o", mfc="none", label="Pareto front"))
     if target_error:
         handles.append(Line2D([], [], color="grey", ls=":", label=f"target {target_error:g} m"))
-    axes[1].legend(handles=handles, fontsize=8, loc="best")
+    # beside the plots, where it hides no point
+    axes[1].legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                   borderaxespad=0.0)
     bits_label = "state codeword bits" + (
         " (+et: event-triggered)" if any(r.get("event_triggered") for r in rows) else "")
     what = ", ".join([bits_label] + [_VARIED_LABELS[k] for k in varied])
