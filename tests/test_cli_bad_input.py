@@ -321,3 +321,21 @@ def test_sweep_empty_study_axis_names_the_study(
     code, line = call(capsys, "sweep", "--study", str(study), "--out", str(tmp_path / "o"))
     assert code == 1
     assert f"{study}: sweep.state_bits: needs at least one value" in line
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [
+        (["--bus", "timed", "--delay", "1e308"],
+         "--delay (sets faults.delay_s of paper.toml): delay_s + jitter_s must be shorter"),
+        (["--bus", "timed", "-b", "7"],
+         "--bitrate (sets can.bitrate of paper.toml): must be an integer in 1000..1000000"),
+        (["--silent", "nobody@1+1"], "--silent (sets faults.silent[0].node of paper.toml)"),
+    ],
+)
+def test_override_errors_name_the_flag(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str], expected: str
+) -> None:
+    code, line = call(capsys, "run", *flags, "--no-plots", "--out", str(tmp_path / "o"))
+    assert code == 1
+    assert expected in line

@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ..errors import CanConsensusError
+from ..errors import CanConsensusError, ScenarioError
 from ..quantizers import QUANTIZER_NAMES
 from ..scenario import STATE_CODINGS, Scenario, load_scenario
 
@@ -194,6 +194,36 @@ def _extra(args: argparse.Namespace) -> dict[str, Any]:
     return extra
 
 
+#: The scenario key each override flag sets (attribute of the parsed args, flag, key).
+_FLAG_KEYS = (
+    ("seed", "--seed", "seed"), ("loss", "--loss", "faults.loss_state"),
+    ("loss_all", "--loss-all", "faults.loss"), ("burst", "--burst", "faults.burst_length"),
+    ("corrupt", "--corrupt", "faults.corrupt"), ("silent", "--silent", "faults.silent"),
+    ("delay", "--delay", "faults.delay_s"), ("jitter", "--jitter", "faults.jitter_s"),
+    ("babble", "--babble", "faults.babble"), ("bus_off", "--bus-off", "faults.bus_off"),
+    ("refresh", "--refresh", "protection.refresh_steps"), ("bitrate", "--bitrate", "can.bitrate"),
+    ("duration", "--duration", "duration_s"), ("quantizer", "--quantizer", "quantizer"),
+    ("states", "--states", "states"),
+)
+
+
+def _blame_flag(args: argparse.Namespace, source: str, exc: ScenarioError) -> ScenarioError:
+    """An error in a key that a flag set names the flag (the user never wrote the key)."""
+    text = str(exc)
+    prefix = f"{source}: "
+    if not text.startswith(prefix):
+        return exc
+    key = text[len(prefix):].partition(":")[0]
+    for attr, flag, sets in _FLAG_KEYS:
+        given = getattr(args, attr, None)
+        if given not in (None, [], False) and (key == sets or key.startswith((
+            f"{sets}.", f"{sets}["
+        ))):
+            return ScenarioError(f"{flag} (sets {key} of {source}): "
+                                 f"{text[len(prefix) + len(key) + 1:].strip()}")
+    return exc
+
+
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     scenario = load_scenario(args.scenario)
     extra = _extra(args)
@@ -201,12 +231,15 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         getattr(args, name, None)
         for name in ("quantizer", "no_zoom", "duration", "states", "event_triggered")
     ):
-        scenario = scenario.with_overrides(
-            quantizer=getattr(args, "quantizer", None),
-            zoom=False if getattr(args, "no_zoom", False) else None,
-            duration_s=getattr(args, "duration", None),
-            state_coding=getattr(args, "states", None),
-            event_triggered=True if getattr(args, "event_triggered", False) else None,
-            extra=extra,
-        )
+        try:
+            scenario = scenario.with_overrides(
+                quantizer=getattr(args, "quantizer", None),
+                zoom=False if getattr(args, "no_zoom", False) else None,
+                duration_s=getattr(args, "duration", None),
+                state_coding=getattr(args, "states", None),
+                event_triggered=True if getattr(args, "event_triggered", False) else None,
+                extra=extra,
+            )
+        except ScenarioError as exc:
+            raise _blame_flag(args, scenario.source, exc) from None
     return scenario
