@@ -148,6 +148,15 @@ def test_headline_picks_the_cheapest_period_and_reports_misses() -> None:
     assert headline([row("adaptive", 0.01, math.nan, 1e-4)], 1e-3)["reached"] is False
 
 
+def test_headline_says_when_the_grid_has_no_baseline() -> None:
+    rows = [row("adaptive", 0.01, 100.0, 1e-4), row("adaptive", 0.01, 120.0, 2e-4, 12)]
+    message = headline(rows, 1e-3)["message"]
+    assert message.startswith("headline: none")
+    assert "no finished float32 point" in message
+    only_f32 = headline([row(FLOAT32, 0.01, 200.0, 1e-4, None)], 1e-3)["message"]
+    assert "no finished adaptive point" in only_f32
+
+
 # --------------------------------------------------------------------------- grids and ids
 
 

@@ -1052,8 +1052,14 @@ def headline_text(head: Mapping[str, Any]) -> str:
             text += (f" (backbone SYNC+STATE {a[BACKBONE_KEY]:,.0f} vs {f[BACKBONE_KEY]:,.0f}"
                      f" bit/s, ratio {head['backbone_ratio']:.3f})")
         return text
+    periods = head.get("by_period", [])
+    missing = [kind for kind in ("adaptive", FLOAT32)
+               if periods and all(e.get(f"{kind}_best_error") is None for e in periods)]
+    if missing:  # the grid cannot answer the question: say so rather than show blanks
+        return (f"headline: none (the grid has no finished {' and no '.join(missing)} point "
+                "to compare; add it with --quantizers)")
     bests = []
-    for e in head.get("by_period", []):
+    for e in periods:
         a_err, f_err = e.get("adaptive_best_error"), e.get(f"{FLOAT32}_best_error")
         bests.append(f"h = {e['control_period_s']:g} s: best adaptive {_sci(a_err)}, "
                      f"best float32 {_sci(f_err)}")
