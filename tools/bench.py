@@ -77,19 +77,26 @@ def record_schedule(scenario: Scenario) -> list[tuple[int, can.Message]]:
     ]
 
 
-def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
-    """The same frames over the same number of virtual buses, no codec, no control."""
-    buses = [can.Bus(interface="virtual", channel="bench-raw", preserve_timestamps=True)
-             for _ in range(n_buses)]
+def _carry(buses: list[can.BusABC], schedule: list[tuple[int, can.Message]],
+           settle: Callable[[], Any]) -> None:
+    """Send each frame from its bus, let the bus deliver it, take it off every bus."""
     try:
         for src, msg in schedule:
             buses[src].send(msg)
+            settle()
             for bus in buses:
                 while bus.recv(0) is not None:
                     pass
     finally:
         for bus in buses:
             bus.shutdown()
+
+
+def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
+    """The same frames over the same number of virtual buses, no codec, no control."""
+    buses = [can.Bus(interface="virtual", channel="bench-raw", preserve_timestamps=True)
+             for _ in range(n_buses)]
+    _carry(buses, schedule, lambda: None)  # the virtual bus delivers inside send()
 
 
 def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: int) -> None:
@@ -100,16 +107,12 @@ def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: in
     buses = [can.Bus(interface="timed", channel=channel, bitrate=bitrate)
              for _ in range(n_buses)]
     segment = get_segment(channel)
-    try:
-        for src, msg in schedule:
-            buses[src].send(msg)
-            while segment.advance():
-                for bus in buses:
-                    while bus.recv(0) is not None:
-                        pass
-    finally:
-        for bus in buses:
-            bus.shutdown()
+
+    def deliver() -> None:
+        while segment.advance():
+            pass
+
+    _carry(buses, schedule, deliver)
 
 
 def bench_cosim(repeats: int) -> dict[str, Any]:

@@ -10,14 +10,10 @@ holding its last estimate of that neighbour (and is counted).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
-import can
-
 from ..control import AgentController, StateWord, measured
-from ..dbc import Decoded, FrameCodec
-from ..scenario import Scenario
+from ..dbc import Decoded
 from .base import Node
 
 __all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
@@ -27,18 +23,9 @@ class _AgentNode(Node):
     role = "agent"
     deadline_rank = 0
 
-    def __init__(
-        self,
-        agent: int,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
-        clocked: bool = False,
-    ) -> None:
+    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
         self.agent = agent
-        super().__init__(scenario, codec, buses, realtime=realtime, clocked=clocked)
+        super().__init__(*args, **kwargs)
         self.ctrl = AgentController(self.scenario, agent)
         self.zoom = self.scenario.make_zoom()  # only to turn beta into k
         self.listens = tuple(self.ctrl.neighbours)
@@ -164,32 +151,15 @@ class _AgentNode(Node):
 class LeaderNode(_AgentNode):
     role = "leader"
 
-    def __init__(
-        self,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
-        clocked: bool = False,
-    ) -> None:
-        super().__init__(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(0, *args, **kwargs)
 
 
 class FollowerNode(_AgentNode):
     role = "follower"
 
-    def __init__(
-        self,
-        agent: int,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
-        clocked: bool = False,
-    ) -> None:
-        super().__init__(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
+    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+        super().__init__(agent, *args, **kwargs)
         self.u: list[float] = []
         self.qu: list[float] = []
         self.event_triggered = self.scenario.event_triggered
@@ -298,15 +268,7 @@ class FollowerNode(_AgentNode):
         return out
 
 
-def make_agent_node(
-    agent: int,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
-        clocked: bool = False,
-    ) -> _AgentNode:
+def make_agent_node(agent: int, *args: Any, **kwargs: Any) -> _AgentNode:
     if agent == 0:
-        return LeaderNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
-    return FollowerNode(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
+        return LeaderNode(*args, **kwargs)
+    return FollowerNode(agent, *args, **kwargs)

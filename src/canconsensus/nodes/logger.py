@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import copy
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import can
 
-from ..dbc import Decoded, FrameCodec
+from ..dbc import Decoded
 from ..logwriter import LogWriterProcess, open_writers
 from ..mcap_log import McapWriter
-from ..scenario import Scenario
 from ..traffic import TrafficMeter
 from .base import BACKBONE, PLANT_BUS, Node
 
@@ -33,16 +32,13 @@ class LoggerNode(Node):
 
     def __init__(
         self,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
+        *args: Any,
         log_paths: Sequence[Path] = (),
         dbc_text: str | None = None,
         writer_process: bool = False,
+        **kwargs: Any,
     ) -> None:
-        super().__init__(scenario, codec, buses, realtime=realtime)
+        super().__init__(*args, **kwargs)
         self.meter = TrafficMeter(self.scenario, self.codec)
         self.writers: list[can.Listener] = []
         self.writer_process: LogWriterProcess | None = None

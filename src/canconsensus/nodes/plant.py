@@ -11,14 +11,10 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping
 from typing import Any
 
-import can
-
 from ..control import PlantSimulator, measured
-from ..dbc import Decoded, FrameCodec
-from ..scenario import Scenario
+from ..dbc import Decoded
 from .base import Node
 
 LOG = logging.getLogger(__name__)
@@ -30,16 +26,8 @@ class PlantNode(Node):
     role = "plant"
     deadline_rank = 1
 
-    def __init__(
-        self,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
-        clocked: bool = False,
-    ) -> None:
-        super().__init__(scenario, codec, buses, realtime=realtime, clocked=clocked)
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
         s = self.scenario
         self.sim = PlantSimulator(s)
         self.decoder = s.make_quantizer()
