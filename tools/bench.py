@@ -144,13 +144,25 @@ def bench_logging(repeats: int) -> dict[str, Any]:
 def bench_scaling(repeats: int) -> dict[str, Any]:
     base = load_scenario("paper").with_overrides(zoom=False, duration_s=2.0)
     sizes = [3, 10, 30, 60]
-    cost = {}
+    timed = BusConfig("timed", bitrate=1_000_000)  # the fastest classic CAN segment
+    cost: dict[int, float] = {}
+    cost_timed: dict[int, float] = {}
     for n in sizes:
         s = with_followers(base, n)
-        cost[n] = median_time(lambda s=s: run_cosim(s), repeats) / s.duration_s
-    exponent = float(np.polyfit(np.log(sizes), np.log([cost[n] for n in sizes]), 1)[0])
+        t_virtual, t_timed = median_times(
+            [lambda s=s: run_cosim(s), lambda s=s: run_cosim(s, bus=timed)], repeats)
+        cost[n], cost_timed[n] = t_virtual / s.duration_s, t_timed / s.duration_s
+
+    def exponent(c: dict[int, float]) -> float:
+        return float(np.polyfit(np.log(sizes), np.log([c[n] for n in sizes]), 1)[0])
+
     return {"scaling": {"seconds_per_simulated_second": {str(n): c for n, c in cost.items()},
-                        "fitted_exponent": exponent}}
+                        "fitted_exponent": exponent(cost),
+                        # the timed bus filters on delivery: a frame reaches its receivers only
+                        "timed_seconds_per_simulated_second": {
+                            str(n): c for n, c in cost_timed.items()},
+                        "timed_fitted_exponent": exponent(cost_timed),
+                        "timed_bitrate": timed.bitrate}}
 
 
 def bench_sweep(repeats: int) -> dict[str, Any]:
