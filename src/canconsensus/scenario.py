@@ -127,8 +127,13 @@ class _Checker:
 
     def number(self, section: str, key: str, *, positive: bool = False,
                minimum: float | None = None) -> float:
-        value = self.get(section, key)
         where = f"{section}.{key}" if section else key
+        return self.check_number(where, self.get(section, key), positive=positive,
+                                 minimum=minimum)
+
+    def check_number(self, where: str, value: Any, *, positive: bool = False,
+                     minimum: float | None = None) -> float:
+        """A finite number (not a boolean), > 0 or >= ``minimum`` if asked; ``where`` names it."""
         if (
             isinstance(value, bool)
             or not isinstance(value, int | float)
@@ -457,14 +462,6 @@ class Scenario:
         return dump_toml(self.data)
 
 
-def _fault_time(c: _Checker, where: str, value: Any) -> None:
-    if (
-        isinstance(value, bool) or not isinstance(value, int | float)
-        or not math.isfinite(value) or value < 0
-    ):
-        raise c.fail(where, f"must be a finite number >= 0, got {value!r}")
-
-
 def _check_sensor_range(
     c: _Checker, what: str, resolution: float, bits: int, reach: float, of: str
 ) -> None:
@@ -504,7 +501,7 @@ def _fault_plan(c: _Checker, n_followers: int, run_s: float = math.inf) -> Fault
         if not isinstance(entry["node"], str) or entry["node"] not in nodes:
             raise c.fail(f"{where}.node", f"must be one of {', '.join(sorted(nodes))}")
         for key in ("start_s", "duration_s"):
-            _fault_time(c, f"{where}.{key}", entry[key])
+            c.check_number(f"{where}.{key}", entry[key], minimum=0.0)
         silent.append(SilentInterval(entry["node"], float(entry["start_s"]),
                                      float(entry["duration_s"])))
     bus_faults = []
@@ -525,7 +522,7 @@ def _fault_plan(c: _Checker, n_followers: int, run_s: float = math.inf) -> Fault
             ):
                 raise c.fail(f"{where}.node", f"must be one of {', '.join(sorted(node_choices))}")
             for key in sorted(keys - {"node"}):
-                _fault_time(c, f"{where}.{key}", entry[key])
+                c.check_number(f"{where}.{key}", entry[key], minimum=0.0)
             start = float(entry["start_s"])
             length = float(entry.get("duration_s", 0.0))
             if section == "babble":
