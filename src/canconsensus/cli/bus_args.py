@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+import can
 import can.cli
 
 from ..cosim import BusConfig
+from ..errors import CanConsensusError
+from ..scenario import Scenario
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,3 +40,15 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
         bitrate=getattr(args, "bitrate", None),
         kwargs=kwargs,
     )
+
+
+def open_buses(config: BusConfig, scenario: Scenario) -> dict[str, can.BusABC]:
+    """:meth:`BusConfig.open_for`, with a bus that will not open as one line naming -i/-c."""
+    try:
+        return config.open_for(scenario)
+    except (OSError, can.CanError, ValueError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        channel = f" -c {config.channel}" if config.channel is not None else ""
+        raise CanConsensusError(
+            f"-i {config.interface}{channel}: cannot open the bus: {why}"
+        ) from None

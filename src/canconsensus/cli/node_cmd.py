@@ -9,14 +9,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-import can
-
 from ..cosim import make_node, run_node, write_node_result
 from ..dbc import FrameCodec, build_database
 from ..errors import CanConsensusError
 from ..nodes.logger import LoggerNode
 from ..scenario import Scenario, load_scenario
-from .bus_args import add_bus_arguments, bus_config
+from .bus_args import add_bus_arguments, bus_config, open_buses
 from .common import positive_float
 
 LOG = logging.getLogger(__name__)
@@ -124,13 +122,7 @@ def run(args: argparse.Namespace) -> int:
         )
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
-    try:
-        buses = config.open_for(scenario)
-    except (OSError, can.CanError, ValueError) as exc:
-        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise CanConsensusError(
-            f"-i {config.interface} -c {config.channel}: cannot open the bus: {why}"
-        ) from None
+    buses = open_buses(config, scenario)
     try:
         node = make_node(
             args.role, agent, scenario, codec, buses, realtime=args.realtime,

@@ -8,15 +8,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import can
-
 from ..cosim import BusConfig, jitter_summary, run_cosim
 from ..errors import CanConsensusError
 from ..outputs import write_run_outputs
 from ..processes import run_processes
 from ..reference import run_reference
 from ..scenario import Scenario
-from .bus_args import add_bus_arguments, bus_config
+from .bus_args import add_bus_arguments, bus_config, open_buses
 from .common import (
     add_scenario_argument,
     add_scenario_overrides,
@@ -60,14 +58,7 @@ def check_bus(config: BusConfig, scenario: Scenario) -> None:
     """
     if config.interface in ("virtual", "timed"):
         return
-    try:
-        buses = config.open_for(scenario)
-    except (OSError, can.CanError, ValueError) as exc:
-        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        channel = f" -c {config.channel}" if config.channel is not None else ""
-        raise CanConsensusError(
-            f"-i {config.interface}{channel}: cannot open the bus: {why}"
-        ) from None
+    buses = open_buses(config, scenario)
     for bus in {id(b): b for b in buses.values()}.values():
         bus.shutdown()
 
