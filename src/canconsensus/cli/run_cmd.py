@@ -68,13 +68,13 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out or Path("canconsensus-out") / scenario.name
     make_out_dir(out)
     started = time.perf_counter()
-    log_paths: list[Path] = []
+    partials: list[Path] = []
     try:
-        return _run(args, scenario, out, started, log_paths)
+        return _run(args, scenario, out, started, partials)
     finally:
         # Logs are written under a partial name and renamed when the run is done; a run
         # that fails leaves the previous run's logs alone and takes its partial ones away.
-        for partial in log_paths:
+        for partial in partials:
             with contextlib.suppress(OSError):
                 partial.unlink(missing_ok=True)
 
@@ -89,6 +89,7 @@ def _run(
     partials: list[Path],
 ) -> int:
     extra: dict[str, Any] = {}
+    log_paths: list[Path] = []
     if args.reference:
         if args.realtime:
             raise CanConsensusError("--realtime paces the bus; the reference loop has none")
@@ -128,9 +129,9 @@ def _run(
             plot_bus_traffic(0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out)
     extra["wall_time_s"] = time.perf_counter() - started
     summary = write_run_outputs(result, out, extra, plots=not args.no_plots)
-    for partial in partials:
+    for final, partial in zip(log_paths, partials, strict=True):
         if partial.exists():
-            partial.replace(out / partial.name.replace(".partial", "", 1))
+            partial.replace(final)
     print(headline(summary, headline_traffic, out))
     return 0
 
