@@ -12,10 +12,15 @@ from ..quantizers import QUANTIZER_NAMES
 from ..scenario import STATE_CODINGS, Scenario, load_scenario
 
 
-def make_out_dir(out: Path, flag: str = "--out") -> None:
-    """Create the output folder, or one line naming the flag and the path."""
+def check_out_dir(out: Path, flag: str = "--out") -> None:
+    """An output folder that exists must be a folder (one line naming the flag if not)."""
     if out.exists() and not out.is_dir():
         raise CanConsensusError(f"{flag} {out}: exists and is not a folder")
+
+
+def make_out_dir(out: Path, flag: str = "--out") -> None:
+    """Create the output folder, or one line naming the flag and the path."""
+    check_out_dir(out, flag)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

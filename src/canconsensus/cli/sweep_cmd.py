@@ -8,7 +8,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ..errors import CanConsensusError, ScenarioError
 from ..sweep import (
     DEFAULT_TARGET_ERROR,
     SWEEP_KINDS,
@@ -18,7 +17,7 @@ from ..sweep import (
     load_study,
     run_sweep,
 )
-from .common import positive_float, probability
+from .common import check_out_dir, positive_float, probability
 
 T = TypeVar("T")
 
@@ -131,9 +130,6 @@ def run(args: argparse.Namespace) -> int:
     study: dict[str, Any] = load_study(args.study) if args.study else {}
     base = load_base(args.scenario, study)
     axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error")}
-    for name, value in axes.items():
-        if isinstance(value, tuple) and not value:
-            raise ScenarioError(f"{args.study}: sweep.{name}: needs at least one value")
     for flag, name in _AXES:
         value = getattr(args, flag, None)
         if value is not None:
@@ -141,8 +137,7 @@ def run(args: argparse.Namespace) -> int:
     grid = build_grid(base, axes)
     target = args.target_error or study.get("target_error") or DEFAULT_TARGET_ERROR
     out: Path = args.out or Path("canconsensus-out") / f"sweep-{base.name}"
-    if out.exists() and not out.is_dir():
-        raise CanConsensusError(f"--out {out}: exists and is not a folder")
+    check_out_dir(out)  # run_sweep makes it, once the points are valid
     if args.scheduler:
         where = f"on {args.scheduler}"
     else:
