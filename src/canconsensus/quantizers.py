@@ -28,6 +28,7 @@ Conventions (our reading of the paper, see README):
 from __future__ import annotations
 
 import bisect
+import inspect
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -433,7 +434,10 @@ def omega_for_bits(name: str, bits: int, **params: Any) -> float:
     def width(omega: float) -> int:
         return make_quantizer(name, omega=omega, **others).bits
 
-    m_range = float(others.get("M", 1600.0))
+    m_range = others.get("M")
+    if m_range is None:  # the class's own default range, not a copy of it
+        m_range = inspect.signature(_FACTORY[name]).parameters["M"].default
+    m_range = float(m_range)
     coarsest = 2.0 * m_range  # one level up to M: the narrowest codebook this kind has
     narrowest = width(coarsest)
     if narrowest > bits:
