@@ -13,6 +13,7 @@ turn), because these machines are shared and absolute timings drift.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import subprocess
@@ -77,6 +78,12 @@ def record_schedule(scenario: Scenario) -> list[tuple[int, can.Message]]:
     ]
 
 
+@functools.cache
+def paper_schedule() -> list[tuple[int, can.Message]]:
+    """The paper example's frames, recorded once per bench run (two sections replay them)."""
+    return record_schedule(load_scenario("paper"))
+
+
 def _carry(buses: list[can.BusABC], schedule: list[tuple[int, can.Message]],
            settle: Callable[[], Any]) -> None:
     """Send each frame from its bus, let the bus deliver it, take it off every bus."""
@@ -117,7 +124,7 @@ def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: in
 
 def bench_cosim(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
-    schedule = record_schedule(paper)
+    schedule = paper_schedule()
     n_buses = paper.graph.n_agents + 2  # plant, every controller, logger
     t_cosim, t_raw, t_ref = median_times(
         [lambda: run_cosim(paper), lambda: raw_virtual(schedule, n_buses),
@@ -247,7 +254,7 @@ def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
 
 def bench_timed(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
-    schedule = record_schedule(paper)
+    schedule = paper_schedule()
     n_buses = paper.graph.n_agents + 2
     t_virtual, t_timed, t_raw_virtual, t_raw_timed = median_times(
         [lambda: run_cosim(paper),
