@@ -339,3 +339,14 @@ def test_override_errors_name_the_flag(
     code, line = call(capsys, "run", *flags, "--no-plots", "--out", str(tmp_path / "o"))
     assert code == 1
     assert expected in line
+
+
+def test_sweep_input_bits_beyond_any_codebook_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # it built a 2**31-level codebook before and was killed for memory
+    code, line = call(capsys, "sweep", "paper", "--input-bits", "30", "--duration", "0.5",
+                      "--out", str(tmp_path / "sw"))
+    assert code == 1
+    assert "input_bits: at most 21 bits" in line
+    assert not (tmp_path / "sw").exists()

@@ -281,6 +281,9 @@ def test_omega_for_bits_refuses_what_cannot_be(paper) -> None:
         omega_for_bits("adaptive", 5, **paper.quantizer_params)
     with pytest.raises(CanConsensusError, match="no uniform step omega"):
         omega_for_bits("logarithmic", 8, **paper.quantizer_params)
+    # codebooks are lists in every node: wider than 2**20 levels a side is refused, at once
+    with pytest.raises(CanConsensusError, match="at most 21 bits"):
+        omega_for_bits("adaptive", 30, **paper.quantizer_params)
 
 
 def test_input_bits_axis(paper, tmp_path: Path) -> None:
@@ -308,7 +311,7 @@ def test_input_bits_axis(paper, tmp_path: Path) -> None:
         small_grid(paper, omegas=(0.5,), input_bits=(12,))
     study = tmp_path / "study.toml"
     study.write_text("[sweep]\ninput_bits = [12, 40]\n", encoding="utf-8")
-    with pytest.raises(ScenarioError, match=r"sweep.input_bits: must hold integers in 2..24"):
+    with pytest.raises(ScenarioError, match=r"sweep.input_bits: must hold integers in 2..21"):
         load_study(study)
     study.write_text("[sweep]\ninput_bits = [12, 14]\n", encoding="utf-8")
     assert load_study(study)["input_bits"] == (12, 14)

@@ -37,6 +37,8 @@ from typing import Any
 from .errors import ParameterError
 
 __all__ = [
+    "MAX_INPUT_BITS",
+    "MAX_LEVELS",
     "QUANTIZER_NAMES",
     "AdaptiveQuantizer",
     "DynamicUniformQuantizer",
@@ -51,9 +53,18 @@ __all__ = [
 ]
 
 
+#: Levels a codebook may have on each side. Every node holds its codebook as a list, so
+#: this bounds memory (about 32 MB); a 21-bit input codeword (MAX_INPUT_BITS) is the widest.
+MAX_LEVELS = 1 << 20
+
+
 def signed_bits(max_index: int) -> int:
     """Width of a two's-complement field holding every index in ``[-max_index, max_index]``."""
     return max(1, max_index.bit_length() + 1)
+
+
+#: The widest input codeword a codebook of at most MAX_LEVELS levels a side needs.
+MAX_INPUT_BITS = signed_bits(MAX_LEVELS - 1)
 
 
 def _require(condition: bool, name: str, message: str) -> None:
@@ -290,7 +301,7 @@ class UniformQuantizer(Quantizer):
         self.M = _finite_positive("M", M)
         _require(self.omega / 2 <= self.M, "M", f"must be at least omega/2 = {self.omega / 2}")
         n = math.floor(self.M / self.omega + 0.5)
-        _require(n <= 1 << 30, "omega", "gives more than 2**30 levels over the range M")
+        _require(n <= MAX_LEVELS, "omega", "gives more than 2**20 levels over the range M")
         super().__init__([j * self.omega for j in range(n + 1)])
         self._range = self.M
 
@@ -361,7 +372,7 @@ class AdaptiveQuantizer(Quantizer):
         self._j0 = self._grid_index(self.u_th)
         self._j_max = self._grid_index(self.M)
         _require(
-            self._j_max - self._j0 <= 1 << 30, "omega", "gives more than 2**30 levels up to M"
+            self._j_max - self._j0 <= MAX_LEVELS, "omega", "gives more than 2**20 levels up to M"
         )
         mags = list(self._table.levels[: n_log + 1])
         mags.extend(self.q_th + j * self.omega for j in range(self._j0, self._j_max + 1))
@@ -429,10 +440,18 @@ def omega_for_bits(name: str, bits: int, **params: Any) -> float:
             f"input_bits: the {name} quantizer has no uniform step omega to set its codeword "
             "width; use uniform, dynamic-uniform or adaptive"
         )
+    if bits > MAX_INPUT_BITS:
+        raise ParameterError(
+            f"input_bits: at most {MAX_INPUT_BITS} bits (codebooks of up to 2**20 levels "
+            f"a side), got {bits}"
+        )
     others = {key: value for key, value in params.items() if key != "omega"}
 
     def width(omega: float) -> int:
-        return make_quantizer(name, omega=omega, **others).bits
+        try:
+            return make_quantizer(name, omega=omega, **others).bits
+        except ParameterError:  # more levels than MAX_LEVELS: wider than any codeword asked
+            return MAX_INPUT_BITS + 1
 
     m_range = others.get("M")
     if m_range is None:  # the class's own default range, not a copy of it
@@ -445,9 +464,12 @@ def omega_for_bits(name: str, bits: int, **params: Any) -> float:
             f"input_bits: {bits} bits cannot hold the {name} codebook; it needs at least "
             f"{narrowest} (its levels below the uniform part alone)"
         )
-    # The finest bound: 2**(bits + 2) uniform levels over M are more than the bits hold.
-    lo, hi = math.log(m_range / 2.0 ** (bits + 2)), math.log(coarsest)
-    for _ in range(80):
+    # Bracket the answer on a log scale: 2**(bits + 1) steps over M are more levels than
+    # the bits hold (widened until they are, e.g. for a logarithmic part reaching near M).
+    lo, hi = math.log(m_range / 2.0 ** (bits + 1)), math.log(coarsest)
+    while width(math.exp(lo)) <= bits:
+        lo -= math.log(4.0)
+    for _ in range(40):  # to a relative 1e-6 or better: far below the 3-digit rounding
         mid = 0.5 * (lo + hi)
         if width(math.exp(mid)) <= bits:
             hi = mid

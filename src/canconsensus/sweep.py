@@ -72,7 +72,7 @@ from . import __version__
 from .errors import CanConsensusError, ScenarioError
 from .outputs import write_json
 from .pareto import pareto_front
-from .quantizers import QUANTIZER_NAMES, omega_for_bits
+from .quantizers import MAX_INPUT_BITS, QUANTIZER_NAMES, omega_for_bits
 from .scenario import Scenario, load_scenario, with_followers
 
 __all__ = [
@@ -476,8 +476,8 @@ def _positive_number(value: Any, where: str) -> float:
 
 
 # What a scenario accepts: states.position_bits, graph.followers, seed; an input codeword
-# of up to 24 bits (the CMD frame holds BETA, SAT and CNT besides).
-_INT_RANGES = {"state_bits": (2, 32), "input_bits": (2, 24), "followers": (1, 120),
+# as wide as a codebook may be (quantizers.MAX_INPUT_BITS).
+_INT_RANGES = {"state_bits": (2, 32), "input_bits": (2, MAX_INPUT_BITS), "followers": (1, 120),
                "seeds": (0, 2**63 - 1)}
 
 
