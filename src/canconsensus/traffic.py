@@ -66,6 +66,8 @@ class TrafficMeter:
         for m in self.codec.db.messages:
             self._info_bits_by_id[m.frame_id] = sum(sig.length for sig in m.signals)
         self._acc: dict[tuple[str, Any], list[int]] = {}
+        # the last windowed() result, keyed on (frames counted, window)
+        self._windowed: tuple[tuple[int, float], dict[str, list[int]]] | None = None
         self._known: dict[int, _Known] = {}
         messages = {m.frame_id: m for m in self.codec.db.messages}
         for frame_id, kind, agent in self.codec.catalogue():
@@ -224,28 +226,39 @@ class TrafficMeter:
     def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, x1, x2) over steps at which every hanging point reported."""
         n_agents = self.scenario.graph.n_agents
+        agents = range(n_agents)
         steps = [n for n in sorted(self._sensor) if len(self._sensor[n]) == n_agents]
-        t = np.array([n * self.scenario.control_period_s for n in steps])
-        x1 = np.array([[self._sensor[n][i][0] for i in range(n_agents)] for n in steps])
-        x2 = np.array([[self._sensor[n][i][1] for i in range(n_agents)] for n in steps])
-        return t, x1.reshape(len(steps), n_agents), x2.reshape(len(steps), n_agents)
+        # One flat row of (x1, x2) pairs per step, agent by agent, then split.
+        flat = np.array([[v for i in agents for v in self._sensor[n][i]] for n in steps],
+                        dtype=float).reshape(len(steps), n_agents, 2)
+        t = np.array(steps, dtype=float) * self.scenario.control_period_s
+        return t, flat[:, :, 0], flat[:, :, 1]
 
     def windowed(self, window_s: float = PEAK_WINDOW_S) -> dict[str, list[int]]:
+        """Wire bits per ``window_s`` window and traffic class, from the first frame on."""
         self.flush()
+        key = (len(self._times), window_s)
+        if self._windowed is not None and self._windowed[0] == key:
+            return {kind: list(series) for kind, series in self._windowed[1].items()}
         start = self._first_ts or 0.0
         out: dict[str, list[int]] = {}
-        times = np.asarray(self._times)
-        bits = np.asarray(self._bits)
-        classes = np.asarray(self._classes)
+        times = np.asarray(self._times, dtype=float)
+        bits = np.asarray(self._bits, dtype=np.int64)
+        # Classes as small integers: comparing a 36k-element array of strings per
+        # class cost more than the binning itself.
+        codes: dict[str, int] = {}
+        index = np.fromiter((codes.setdefault(c, len(codes)) for c in self._classes),
+                            dtype=np.int64, count=len(self._classes))
         n_windows = 0
-        for kind in sorted(set(self._classes)):
-            mask = classes == kind
+        for kind in sorted(codes):
+            mask = index == codes[kind]
             series = windowed_bits(times[mask], bits[mask], window_s, start)
             n_windows = max(n_windows, len(series))
             out[kind] = series
         for series in out.values():
             series.extend([0] * (n_windows - len(series)))
-        return out
+        self._windowed = (key, out)
+        return {kind: list(series) for kind, series in out.items()}
 
     def summary(self, bitrate: int | None = None) -> dict[str, Any]:
         self.flush()
