@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg
 
 from .errors import ParameterError
 
@@ -76,6 +75,10 @@ def design_zoom(
     lc = np.block([[np.zeros((n, n)), np.eye(n)], [-lbar, -lbar]])
     if np.max(np.linalg.eigvals(lc).real) >= 0:
         raise ParameterError("lbar: Lc = [[0, I], [-Lbar, -Lbar]] is not Hurwitz")
+    # Imported here, not at the top: scipy.linalg takes about 0.4 s to import, which
+    # every CLI command (``--help`` included) would pay whether it designs or not.
+    import scipy.linalg
+
     theta = theta_scale * np.eye(2 * n)
     # scipy solves A X + X A^H = Q; we need Lc eta + eta Lc^T = -theta.
     eta = scipy.linalg.solve_continuous_lyapunov(lc, -theta)
