@@ -635,7 +635,14 @@ def _ignore_sigint() -> None:  # pragma: no cover - runs in pool workers
 
 def _pool_context() -> Any:
     methods = multiprocessing.get_all_start_methods()
-    return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" not in methods:
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    # The fork server imports what a point runs once; each worker forked from it then
+    # starts with python-can, cantools, numpy and scipy loaded instead of importing them
+    # itself (about a second per worker, while the other worker already runs points).
+    context.set_forkserver_preload(["canconsensus.cosim", "canconsensus.outputs", "scipy.linalg"])
+    return context
 
 
 def _terminate_pool(executor: cf.ProcessPoolExecutor) -> None:
@@ -650,6 +657,15 @@ def _terminate_pool(executor: cf.ProcessPoolExecutor) -> None:
 
 Job = tuple[str, Mapping[str, Any], str]  # (point id, scenario data, source)
 OnResult = Callable[[str, dict[str, Any] | None, BaseException | None], None]
+
+
+def _expected_cost(scenario: Scenario) -> tuple[int, bool]:
+    """How long a point will take, for ordering: the frames it sends at most (every
+    step: SYNC, a SENSOR and a STATE per hanging point, a CMD per follower), and
+    periodic before event-triggered, which sends no more and usually fewer."""
+    n_agents = scenario.graph.n_agents
+    return (scenario.n_steps * (1 + 2 * n_agents + scenario.n_followers),
+            not scenario.event_triggered)
 
 
 def _run_serial(jobs: Sequence[Job], on_result: OnResult) -> bool:
@@ -766,6 +782,9 @@ def run_sweep(
             rows[pid] = row
         else:
             pending.append((pid, scenario.data, scenario.source))
+    # Longest first, so that the pool does not end on one long point while the other
+    # workers idle (results keep the grid's order whatever order points run in).
+    pending.sort(key=lambda job: _expected_cost(resolved[job[0]]), reverse=True)
     # Connect before any file is made: no Dask or no cluster is one line, no empty folder.
     dask = _dask_client(scheduler) if scheduler and pending else None
     try:
