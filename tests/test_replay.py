@@ -343,6 +343,25 @@ def test_replay_meter_equals_traffic_meter_on_a_run(run: dict[str, Any]) -> None
     _assert_meters_agree(base, fast)
 
 
+def test_windowed_follows_frames_added_after_a_summary(run: dict[str, Any]) -> None:
+    """summary() and windowed() share one computation; a later frame must show in both."""
+    base, fast = _meter_pair()
+    msgs = frames_of(run["paths"]["mcap"])
+    half = len(msgs) // 2
+    for m in msgs[:half]:
+        base.add(m)
+        fast.add(m)
+    early = fast.windowed()
+    fast.summary()
+    early["SYNC"].append(-1)  # a caller's change to its copy is not the meter's
+    assert fast.windowed() == base.windowed()
+    for m in msgs[half:]:
+        base.add(m)
+        fast.add(m)
+    _assert_meters_agree(base, fast)
+    assert sum(map(sum, fast.windowed().values())) == fast.summary()["wire_bits"]
+
+
 _known_ids = [0x080, 0x100, 0x101, 0x103, 0x104, 0x201, 0x203, 0x204, 0x300, 0x303, 0x304]
 
 

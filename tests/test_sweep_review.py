@@ -203,3 +203,29 @@ def test_front_table_lists_exactly_the_non_dominated_points(pts) -> None:
     listed = {line.split()[-1] for line in table[2:] if line.strip()}
     assert listed == expected
     assert table[0].endswith(f"{len(expected)} of {len(rows)} points")
+
+
+# --------------------------------------------------------------------------- run order
+
+
+def test_points_run_longest_first_and_rows_keep_grid_order(paper, tmp_path, monkeypatch):
+    """More steps and periodic points go first (a pool then does not end on a long
+    one); the results keep the grid's order whatever order the points ran in."""
+    ran: list[tuple[float, bool]] = []
+    real = sweep.run_point
+
+    def recording(data, source):
+        scenario = sweep.Scenario.from_dict(data, source)
+        ran.append((scenario.control_period_s, scenario.event_triggered))
+        return real(data, source)
+
+    monkeypatch.setattr(sweep, "run_point", recording)
+    grid = build_grid(paper, {"quantizers": ("adaptive",), "state_bits": (8,),
+                              "periods": (0.02, 0.01), "duration_s": 0.4,
+                              "event_triggered": (True, False)})
+    outcome = run_sweep(paper, grid, tmp_path / "s", jobs=1, plots=False)
+    assert ran == [(0.01, False), (0.01, True), (0.02, False), (0.02, True)]
+    grid_order = [(p.control_period_s, p.event_triggered) for p in grid.points()]
+    assert grid_order != ran
+    assert [(row["control_period_s"], row["event_triggered"]) for row in outcome.rows] == (
+        grid_order)
