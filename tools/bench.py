@@ -106,6 +106,27 @@ def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
     _carry(buses, schedule, lambda: None)  # the virtual bus delivers inside send()
 
 
+def raw_virtual_exact(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
+    """:func:`raw_virtual` taking each copy exactly once: no ``recv(0)`` that finds nothing.
+
+    A reader cannot know that a bus is empty without asking, so :func:`raw_virtual`
+    drains each bus until ``recv(0)`` gives None (6 empty polls per frame; the
+    co-simulation's lockstep makes 1). This one knows the virtual bus put one copy on
+    each other bus: the least work python-can's virtual bus can do for the schedule.
+    """
+    buses = [can.Bus(interface="virtual", channel="bench-raw-exact", preserve_timestamps=True)
+             for _ in range(n_buses)]
+    others = [[b for j, b in enumerate(buses) if j != i] for i in range(n_buses)]
+    try:
+        for src, msg in schedule:
+            buses[src].send(msg)
+            for bus in others[src]:
+                bus.recv(0)
+    finally:
+        for bus in buses:
+            bus.shutdown()
+
+
 def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: int) -> None:
     """:func:`raw_virtual` on our timed bus: each frame sent, carried to every bus, taken."""
     from canconsensus.timedbus import get_segment
@@ -126,15 +147,18 @@ def bench_cosim(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     schedule = paper_schedule()
     n_buses = paper.graph.n_agents + 2  # plant, every controller, logger
-    t_cosim, t_raw, t_ref = median_times(
+    t_cosim, t_raw, t_exact, t_ref = median_times(
         [lambda: run_cosim(paper), lambda: raw_virtual(schedule, n_buses),
-         lambda: run_reference(paper)], repeats)
+         lambda: raw_virtual_exact(schedule, n_buses), lambda: run_reference(paper)], repeats)
     return {
         "cosim_vs_raw_virtual": t_cosim / t_raw,
+        # against the leanest baseline: each copy taken once, no empty poll
+        "cosim_vs_raw_virtual_exact": t_cosim / t_exact,
         "cosim_vs_reference": t_cosim / t_ref,
         "realtime_factor": paper.duration_s / t_cosim,
         "frames": len(schedule),
-        "seconds": {"cosim": t_cosim, "raw_virtual": t_raw, "reference": t_ref},
+        "seconds": {"cosim": t_cosim, "raw_virtual": t_raw, "raw_virtual_exact": t_exact,
+                    "reference": t_ref},
     }
 
 
