@@ -121,7 +121,8 @@ def raw_virtual_exact(schedule: list[tuple[int, can.Message]], n_buses: int) -> 
         for src, msg in schedule:
             buses[src].send(msg)
             for bus in others[src]:
-                bus.recv(0)
+                if bus.recv(0) is None:  # cannot happen on the virtual bus; be sure
+                    raise RuntimeError("raw_virtual_exact: a copy did not arrive")
     finally:
         for bus in buses:
             bus.shutdown()

@@ -1,0 +1,57 @@
+"""The benchmark's baselines carry the frames they claim to (tools/bench.py; no timing here)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import can
+import pytest
+
+from canconsensus.cosim import run_cosim
+from canconsensus.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("canconsensus_bench", ROOT / "tools" / "bench.py")
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    yield module
+    del sys.modules[spec.name]
+
+
+@pytest.fixture(scope="module")
+def short():
+    return load_scenario("paper").with_overrides(duration_s=0.2)
+
+
+def test_schedule_is_the_runs_frames(bench, short) -> None:
+    schedule = bench.record_schedule(short)
+    _, nodes = run_cosim(short)
+    assert len(schedule) == nodes["logger"]["traffic"]["frames"]
+    n_buses = short.graph.n_agents + 2
+    assert {src for src, _ in schedule} == set(range(n_buses - 1))  # every node but the logger
+    assert [m.timestamp for _, m in schedule] == sorted(m.timestamp for _, m in schedule)
+
+
+@pytest.mark.parametrize("carry", ["raw_virtual", "raw_virtual_exact"])
+def test_raw_virtual_baselines_carry_every_frame(bench, short, carry) -> None:
+    schedule = bench.record_schedule(short)
+    n_buses = short.graph.n_agents + 2
+    channel = {"raw_virtual": "bench-raw", "raw_virtual_exact": "bench-raw-exact"}[carry]
+    spy = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    try:
+        getattr(bench, carry)(schedule, n_buses)
+        seen = []
+        while (msg := spy.recv(0)) is not None:
+            seen.append((msg.arbitration_id, bytes(msg.data)))
+    finally:
+        spy.shutdown()
+    assert seen == [(m.arbitration_id, bytes(m.data)) for _, m in schedule]
