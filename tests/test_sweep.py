@@ -449,8 +449,11 @@ def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, cap
 def test_ctrl_c_on_a_process_pool(tmp_path: Path) -> None:
     """A real SIGINT to a sweep with 2 workers: exit 130, finished points kept."""
     out = tmp_path / "sigint"
+    # A background job of a non-interactive shell (``cmd &``, nohup) starts with SIGINT
+    # ignored, and Python keeps it ignored: give the child what a terminal gives it.
     code = textwrap.dedent(f"""
-        import argparse, sys
+        import argparse, signal, sys
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         from canconsensus.cli import sweep_cmd
         if __name__ == "__main__":
             p = argparse.ArgumentParser(); sub = p.add_subparsers(dest="command")
