@@ -11,6 +11,10 @@ from ..errors import CanConsensusError, ScenarioError
 from ..quantizers import QUANTIZER_NAMES
 from ..scenario import STATE_CODINGS, Scenario, load_scenario
 
+#: The log formats a run writes (``run --log-format``, ``node logger --log``): python-can's
+#: writers chosen by suffix, and our MCAP writer.
+LOG_FORMATS = ("log", "mcap", "asc", "blf", "csv")
+
 
 def check_out_dir(out: Path, flag: str = "--out") -> None:
     """An output folder that exists must be a folder (one line naming the flag if not)."""

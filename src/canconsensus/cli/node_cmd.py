@@ -15,13 +15,13 @@ from ..errors import CanConsensusError
 from ..nodes.logger import LoggerNode
 from ..scenario import Scenario, load_scenario
 from .bus_args import add_bus_arguments, bus_config, open_buses
-from .common import positive_float
+from .common import LOG_FORMATS, positive_float
 
 LOG = logging.getLogger(__name__)
 
 ROLES = ("plant", "leader", "follower", "logger")
 #: Suffixes --log writes (the formats ``run --log-format`` offers and ``replay`` reads).
-LOG_SUFFIXES = (".log", ".mcap", ".asc", ".blf", ".csv")
+LOG_SUFFIXES = tuple(f".{fmt}" for fmt in LOG_FORMATS)
 
 
 def check_output_file(flag: str, path: Path) -> None:

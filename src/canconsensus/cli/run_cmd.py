@@ -16,14 +16,13 @@ from ..reference import run_reference
 from ..scenario import Scenario
 from .bus_args import add_bus_arguments, bus_config, open_buses
 from .common import (
+    LOG_FORMATS,
     add_scenario_argument,
     add_scenario_overrides,
     make_out_dir,
     positive_float,
     scenario_from_args,
 )
-
-LOG_FORMATS = ("log", "mcap", "asc", "blf", "csv")
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
