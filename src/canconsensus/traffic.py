@@ -238,8 +238,11 @@ class TrafficMeter:
         """Wire bits per ``window_s`` window and traffic class, from the first frame on."""
         self.flush()
         key = (len(self._times), window_s)
-        if self._windowed is not None and self._windowed[0] == key:
-            return {kind: list(series) for kind, series in self._windowed[1].items()}
+        if self._windowed is None or self._windowed[0] != key:
+            self._windowed = (key, self._bin_windows(window_s))
+        return {kind: list(series) for kind, series in self._windowed[1].items()}
+
+    def _bin_windows(self, window_s: float) -> dict[str, list[int]]:
         start = self._first_ts or 0.0
         out: dict[str, list[int]] = {}
         times = np.asarray(self._times, dtype=float)
@@ -257,8 +260,7 @@ class TrafficMeter:
             out[kind] = series
         for series in out.values():
             series.extend([0] * (n_windows - len(series)))
-        self._windowed = (key, out)
-        return {kind: list(series) for kind, series in out.items()}
+        return out
 
     def summary(self, bitrate: int | None = None) -> dict[str, Any]:
         self.flush()
