@@ -99,10 +99,14 @@ def _carry(buses: list[can.BusABC], schedule: list[tuple[int, can.Message]],
             bus.shutdown()
 
 
+def _virtual_buses(channel: str, n_buses: int) -> list[can.BusABC]:
+    return [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+            for _ in range(n_buses)]
+
+
 def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
     """The same frames over the same number of virtual buses, no codec, no control."""
-    buses = [can.Bus(interface="virtual", channel="bench-raw", preserve_timestamps=True)
-             for _ in range(n_buses)]
+    buses = _virtual_buses("bench-raw", n_buses)
     _carry(buses, schedule, lambda: None)  # the virtual bus delivers inside send()
 
 
@@ -114,8 +118,7 @@ def raw_virtual_exact(schedule: list[tuple[int, can.Message]], n_buses: int) -> 
     co-simulation's lockstep makes 1). This one knows the virtual bus put one copy on
     each other bus: the least work python-can's virtual bus can do for the schedule.
     """
-    buses = [can.Bus(interface="virtual", channel="bench-raw-exact", preserve_timestamps=True)
-             for _ in range(n_buses)]
+    buses = _virtual_buses("bench-raw-exact", n_buses)
     others = [[b for j, b in enumerate(buses) if j != i] for i in range(n_buses)]
     try:
         for src, msg in schedule:
