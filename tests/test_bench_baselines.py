@@ -55,3 +55,21 @@ def test_raw_virtual_baselines_carry_every_frame(bench, short, carry) -> None:
     finally:
         spy.shutdown()
     assert seen == [(m.arbitration_id, bytes(m.data)) for _, m in schedule]
+
+
+def test_codec_floor_rebuilds_every_frame_byte_for_byte(bench, short) -> None:
+    schedule = bench.record_schedule(short)
+    assert {bench.message_class(m.arbitration_id) for _, m in schedule} >= {
+        "SYNC", "SENSOR", "STATE", "CMD"}
+    bench.codec_floor(schedule, short)  # raises on a frame that does not decode or encode back
+
+
+def test_codec_floor_notices_a_frame_it_cannot_rebuild(bench, short) -> None:
+    schedule = bench.record_schedule(short)
+    src, msg = next((s, m) for s, m in schedule if bench.message_class(m.arbitration_id) == "STATE")
+    data = bytearray(msg.data)
+    data[-1] ^= 0x01  # one payload bit: the E2E CRC no longer matches
+    bad = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=data,
+                      timestamp=msg.timestamp)
+    with pytest.raises(RuntimeError, match=r"codec_floor: frame 0x1[0-9A-F]{2} does not decode"):
+        bench.codec_floor([(src, bad)], short)

@@ -147,6 +147,24 @@ def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: in
     _carry(buses, schedule, deliver)
 
 
+def codec_floor(schedule: list[tuple[int, can.Message]], scenario: Scenario) -> None:
+    """Each frame of the schedule decoded once through the DBC codec and built again from
+    its values (signals packed, E2E CRC, a ``can.Message``): the frame work no node design on
+    python-can and the DBC can skip. No control, no plant, no metering, no lockstep."""
+    from canconsensus.dbc import FrameCodec, build_database
+
+    codec = FrameCodec(build_database(scenario), scenario)
+    for _, msg in schedule:
+        aid = msg.arbitration_id
+        data = bytes(msg.data)
+        decoded = codec._decode(codec._by_id[aid], aid, data)  # uncached, as a first receiver
+        if decoded is None or decoded.crc_ok is False:
+            raise RuntimeError(f"codec_floor: frame 0x{aid:03X} does not decode")
+        rebuilt = codec._frame(aid, dict(decoded.values), msg.timestamp)
+        if bytes(rebuilt.data) != data:
+            raise RuntimeError(f"codec_floor: frame 0x{aid:03X} does not encode back")
+
+
 def bench_cosim(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     schedule = paper_schedule()
@@ -284,19 +302,24 @@ def bench_timed(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     schedule = paper_schedule()
     n_buses = paper.graph.n_agents + 2
-    t_virtual, t_timed, t_raw_virtual, t_raw_timed = median_times(
+    t_virtual, t_timed, t_raw_virtual, t_raw_timed, t_codec = median_times(
         [lambda: run_cosim(paper),
          lambda: run_cosim(paper, bus=BusConfig("timed", bitrate=paper.bitrate)),
          lambda: raw_virtual(schedule, n_buses),
-         lambda: raw_timed(schedule, n_buses, paper.bitrate)], repeats)
+         lambda: raw_timed(schedule, n_buses, paper.bitrate),
+         lambda: codec_floor(schedule, paper)], repeats)
     return {"timed_vs_virtual": t_timed / t_virtual,
+            # the least any timed run can cost against the same virtual run: the bus
+            # model carrying the frames, plus each frame decoded once and built once
+            "timed_floor_vs_virtual": (t_raw_timed + t_codec) / t_virtual,
             "timed_realtime_factor": paper.duration_s / t_timed,
             # the bus models alone: the paper's frames over the same buses, no nodes
             "timed_bus_vs_virtual_bus": t_raw_timed / t_raw_virtual,
             # what of the timed co-simulation is not the bus: nodes, codec, lockstep
             "timed_nodes_share": (t_timed - t_raw_timed) / t_timed,
             "seconds": {"timed": t_timed, "virtual": t_virtual,
-                        "raw_timed_bus": t_raw_timed, "raw_virtual_bus": t_raw_virtual}}
+                        "raw_timed_bus": t_raw_timed, "raw_virtual_bus": t_raw_virtual,
+                        "codec_floor": t_codec}}
 
 
 SECTIONS = {
