@@ -150,3 +150,21 @@ def test_separate_plant_bus_on_the_timed_bus_equals_the_reference(paper_short: S
     assert co.trajectory.equal(ref.trajectory)
     assert co.counters["overruns"] == 0
     assert set(nodes["logger"]["traffic"]["by_channel"]) == {"backbone", "plant"}
+
+
+@pytest.mark.parametrize("plant_io", ["shared", "separate"])
+def test_timed_logger_records_every_frame_of_the_last_step(paper_short: Scenario,
+                                                           plant_io: str) -> None:
+    """The logger, which nobody waits on, is drained once more before a timed run ends:
+    it records the frames of the last control step and the closing SYNC, as on the
+    virtual bus, and its accuracy figures come from the same last step."""
+    s = paper_short.with_overrides(extra={"can": {"plant_io": plant_io}})
+    _, virtual = run_cosim(s)
+    _, timed = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    steps, n = s.n_steps + 1, s.graph.n_agents
+    for nodes in (virtual, timed):
+        traffic = nodes["logger"]["traffic"]
+        assert traffic["frames"] == steps * (1 + n + (n - 1) + n) + 1
+        assert traffic["by_class"]["SYNC"]["frames"] == steps + 1
+    for key in ("final_position_error", "rms_position_error", "settling_time_s"):
+        assert timed["logger"]["traffic"][key] == virtual["logger"]["traffic"][key], key

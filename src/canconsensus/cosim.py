@@ -366,6 +366,9 @@ def _drive_timed(
                         pass
                 poll_all = True
                 continue
+            if any(bus.inbox for _, bus, _ in polls):  # the logger's frames since its last poll
+                poll_all = True
+                continue
             return
         t_wake = min(wake, default=inf)
         if single is not None:
