@@ -168,3 +168,15 @@ def test_timed_logger_records_every_frame_of_the_last_step(paper_short: Scenario
         assert traffic["by_class"]["SYNC"]["frames"] == steps + 1
     for key in ("final_position_error", "rms_position_error", "settling_time_s"):
         assert timed["logger"]["traffic"][key] == virtual["logger"]["traffic"][key], key
+
+
+def test_rates_are_per_period_the_frames_fill(paper_short: Scenario) -> None:
+    """Steps 0..n each open a period with their frames: the wire figures divide by n + 1
+    periods, so the bus load is the per-period load of the schedule and the timed bus's own
+    utilisation says the same."""
+    _, nodes = run_cosim(paper_short, bus=BusConfig("timed", bitrate=500_000))
+    traffic = nodes["logger"]["traffic"]
+    periods = (paper_short.n_steps + 1) * paper_short.control_period_s
+    assert traffic["bits_per_second"] == traffic["wire_bits"] / periods
+    assert traffic["bus_load"] == pytest.approx(nodes["plant"]["timing"]["utilisation"],
+                                                rel=1e-12)

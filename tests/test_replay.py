@@ -97,9 +97,10 @@ def assert_same_figures(got: dict[str, Any], live: dict[str, Any], *, peak_exact
         assert same(got[key], live[key]), (key, got[key], live[key])
     # The peak load bins frames into 0.1 s windows by timestamp. The co-simulation stamps
     # frames at k * 0.01 s in floating point (0.30000000000000004, ...); .log and .asc keep
-    # microseconds, BLF nanoseconds from a start rounded to the millisecond, so a frame at
-    # a window edge can move to the neighbouring window: at most a few frames, each
-    # < 160 bits, i.e. < 0.01 of a 0.1 s window at 500 kbit/s.
+    # microseconds, BLF nanoseconds from a start rounded to the millisecond (0.0999999990
+    # for 0.1). The binning takes a timestamp within a microsecond below a window edge to
+    # the next window, so every complete log gives the live peak exactly; only a log that
+    # lost frames (damage) may move it, by less than 0.01 of a window at 500 kbit/s.
     if peak_exact:
         assert got["peak_bus_load"] == live["peak_bus_load"]
     else:
@@ -192,7 +193,7 @@ def test_replay_gives_the_live_figures(run: dict[str, Any], fmt: str) -> None:
     assert got["source"] == str(path)
     assert got["damage"] is None
     assert got["damaged"] is False
-    assert_same_figures(got, run["live"], peak_exact=fmt == "mcap")
+    assert_same_figures(got, run["live"], peak_exact=True)
     if fmt in ("mcap", "log"):  # these keep the channel name
         assert got["by_channel"] == run["live"]["by_channel"]
 
@@ -201,7 +202,7 @@ def test_default_scenario_gives_the_same_figures(run: dict[str, Any]) -> None:
     """Rates come from the SENSOR steps in the log, not the scenario's duration (30 s)."""
     got = replay(run["paths"]["log"])
     assert got["scenario"] == "paper"
-    assert_same_figures(got, run["live"], peak_exact=False)
+    assert_same_figures(got, run["live"], peak_exact=True)
 
 
 def test_mcap_attachments_win(run: dict[str, Any]) -> None:
@@ -216,7 +217,7 @@ def test_dbc_file(run: dict[str, Any], tmp_path: Path) -> None:
     dbc.write_text(dbc_text(run["scenario"]))
     got = replay(run["paths"]["log"], dbc=dbc, scenario=run["scenario"])
     assert got["dbc_source"] == str(dbc)
-    assert_same_figures(got, run["live"], peak_exact=False)
+    assert_same_figures(got, run["live"], peak_exact=True)
     wrong = tmp_path / "single.dbc"
     wrong.write_text(dbc_text(load_scenario("single")))
     with pytest.raises(DbcError):
@@ -229,7 +230,7 @@ def test_golden_run() -> None:
     assert_same_figures(got, live, peak_exact=True)
     # A candump log holds no scenario: give the one it was recorded with.
     got = replay(DATA / "paper_0.5s.log", scenario=DATA / "paper_0.5s.toml")
-    assert_same_figures(got, live, peak_exact=False)
+    assert_same_figures(got, live, peak_exact=True)
 
 
 def test_out_dir_summary_and_plots(run: dict[str, Any], tmp_path: Path) -> None:
@@ -341,6 +342,24 @@ def test_replay_meter_equals_traffic_meter_on_a_run(run: dict[str, Any]) -> None
         base.add(m)
         fast.add(m)
     _assert_meters_agree(base, fast)
+
+
+def test_a_sensor_frame_behind_the_next_sync_is_filed_at_its_own_step() -> None:
+    """On a saturated timed bus a SENSOR frame can arrive after the next step's SYNC. The
+    meter files it at the nearest step its counter names (the step before), not 15 ahead,
+    which stretched the run's duration and cut every rate of a 125 kbit/s run by 0.5%."""
+    for meter in _meter_pair():
+        codec, n_agents = meter.codec, meter.scenario.graph.n_agents
+        for step in range(3):
+            meter.add(codec.sync(step, 0, step * 0.01))
+            late = step == 1  # step 1's SENSOR of agent 0 comes after SYNC(2)
+            for agent in range(n_agents):
+                if not (late and agent == 0):
+                    meter.add(codec.sensor(agent, step, 100 * step, 0, step * 0.01))
+        meter.add(codec.sensor(0, 1, 100, 0, 0.025))  # behind SYNC(2)
+        assert sorted(meter._sensor) == [0, 1, 2]
+        assert meter._sensor[1][0] == meter._sensor[1][1]  # same position as its peers
+        assert meter.duration_s() == 3 * meter.scenario.control_period_s
 
 
 def test_windowed_follows_frames_added_after_a_summary(run: dict[str, Any]) -> None:

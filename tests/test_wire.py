@@ -301,6 +301,21 @@ def test_windowed_bits_basic() -> None:
     assert windowed_bits([1.0], [50], 0.25) == [0, 0, 0, 0, 50]
 
 
+def test_windowed_bits_takes_a_rounded_edge_timestamp_to_its_window() -> None:
+    """Ten steps of 0.01 s per 0.1 s window, stamped as a log hands them back: n * 0.01 in
+    floating point, or a nanosecond early (BLF keeps nanoseconds from a start of its own).
+    Either way each window holds its own ten steps, not nine or eleven."""
+    steps = range(30)
+    exact = [n * 0.01 for n in steps]
+    # 1.00000008e-9 s early: what python-can's BLF reader gave back for frames at 0.1 s
+    # steps of a 5 s run (a 1 ns tolerance put each window edge's step in the window before)
+    early = [n * 0.01 - (1.00000008e-9 if n % 10 == 0 and n else 0.0) for n in steps]
+    for times in (exact, early):
+        assert windowed_bits(times, [100] * len(times), 0.1) == [1000, 1000, 1000]
+    # A frame that truly ends before the edge (here 2 us, two bits at 1 Mbit/s) stays put.
+    assert windowed_bits([0.0, 0.1 - 2e-6], [100, 100], 0.1) == [200]
+
+
 @FAST
 @given(
     frames=st.lists(st.tuples(st.floats(0.0, 10.0), st.integers(0, 160)), min_size=1, max_size=50),

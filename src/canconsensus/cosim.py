@@ -435,7 +435,9 @@ def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any
                    "max": c["delay_max"]}
             for kind, c in sorted(by_class.items())
         },
-        "utilisation": busy / (len(segments) * max(scenario.duration_s, 1e-12)),
+        # over the periods the run's frames fill, as the meter's bus_load (n_steps + 1)
+        "utilisation": busy / (len(segments) * (scenario.n_steps + 1)
+                               * scenario.control_period_s),
     }
 
 

@@ -17,7 +17,7 @@ import can
 import numpy as np
 from can.typechecking import Channel
 
-from .dbc import FrameCodec, message_class
+from .dbc import COUNTER_MOD, FrameCodec, message_class
 from .metrics import consensus_metrics
 from .scenario import Scenario
 from .wire import data_frame_bits, frame_bits_for_message, windowed_bits
@@ -186,9 +186,11 @@ class TrafficMeter:
             s = self.scenario
             step = self._sync_step
             cnt = values.get("CNT")
-            if cnt is not None and int(cnt) != step % 16:
-                # A SENSOR frame delivered ahead of its SYNC: file it by its counter.
-                step += (int(cnt) - step) % 16
+            if cnt is not None and int(cnt) != step % COUNTER_MOD:
+                # A SENSOR frame delivered ahead of its SYNC, or behind the next one on
+                # a saturated bus: file it by its counter, at the nearest step it names.
+                delta = (int(cnt) - step) % COUNTER_MOD
+                step += delta - COUNTER_MOD if delta >= COUNTER_MOD // 2 else delta
             self._sensor.setdefault(step, {})[agent] = (
                 int(values["POS"]) * s.sensor_position_resolution,
                 int(values["VEL"]) * s.sensor_velocity_resolution,
@@ -214,11 +216,16 @@ class TrafficMeter:
 
     # -- figures --------------------------------------------------------------
     def duration_s(self) -> float:
-        """The run's length in simulated time: n_steps control periods."""
+        """The run's length in simulated time: the control periods its frames fill.
+
+        Steps 0..n each send their frames at the start of a period, so the traffic
+        of a run of n steps fills n + 1 periods (a 30 s run at 100 Hz: 3001 periods,
+        30.01 s); dividing by n periods would overstate every rate by 1/n.
+        """
         self.flush()
         if self._sensor:
             steps = sorted(self._sensor)
-            return (steps[-1] - steps[0]) * self.scenario.control_period_s
+            return (steps[-1] - steps[0] + 1) * self.scenario.control_period_s
         if self._first_ts is None or self._last_ts is None:
             return 0.0
         return self._last_ts - self._first_ts

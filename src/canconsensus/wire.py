@@ -535,6 +535,10 @@ def frame_bits_for_message(msg: MessageLike) -> int:
     return frame_bits(msg.arbitration_id, data, msg.is_extended_id, False, dlc=msg.dlc)
 
 
+#: How far below a window edge a timestamp may fall and still count in the next window.
+EDGE_TOLERANCE_S = 1e-6
+
+
 def windowed_bits(
     times: Sequence[float] | np.ndarray,
     bits: Sequence[int] | np.ndarray,
@@ -559,10 +563,12 @@ def windowed_bits(
     t, b = t[keep], b[keep]
     if t.size == 0:
         return []
-    # A timestamp within a nanosecond below a window edge belongs to the next window:
-    # frames stamped n*h in floating point (n*0.01 is a hair under k*0.1 for some n)
-    # would otherwise alias into alternate windows of 9 and 11 periods.
-    index = np.floor((t - start + 1e-9) / window_s).astype(np.int64)
+    # A timestamp within a microsecond below a window edge belongs to the next window:
+    # frames stamped n*h in floating point (n*0.01 is a hair under k*0.1 for some n), or
+    # read back from a log that rounds them (BLF keeps nanoseconds from a start of its
+    # own: 0.0999999990 for 0.1), would otherwise alias a whole step's frames into the
+    # window before. A microsecond is one bit at 1 Mbit/s, below what a CAN timestamp means.
+    index = np.floor((t - start + EDGE_TOLERANCE_S) / window_s).astype(np.int64)
     totals = np.zeros(int(index.max()) + 1, dtype=np.int64)
     np.add.at(totals, index, b)
     return [int(x) for x in totals]
