@@ -214,6 +214,25 @@ def test_failed_run_keeps_the_previous_logs(
     assert sorted(p.name for p in out.iterdir()) == ["run.log", "run.mcap"]
 
 
+def test_a_rerun_leaves_one_runs_files(tmp_path: Path) -> None:
+    """A run with plots and two logs, then one with --no-plots and a CSV log into the same
+    folder: the folder then describes the second run only (the first one's PNGs and logs
+    would have sat beside a summary they do not belong to); a user's own file stays."""
+    from canconsensus.outputs import RUN_FILES
+
+    out = tmp_path / "out"
+    first = cli("run", "single", "--duration", "0.5", "--out", str(out))
+    assert first.returncode == 0, first.stderr
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs == sorted(n for n in RUN_FILES if n.endswith(".png"))  # the list is complete
+    (out / "notes.txt").write_text("mine", encoding="utf-8")
+    second = cli("run", "single", "--duration", "0.5", "--no-plots", "--log-format", "csv",
+                 "--out", str(out))
+    assert second.returncode == 0, second.stderr
+    assert sorted(p.name for p in out.iterdir()) == [
+        "notes.txt", "run.csv", "summary.json", "trajectory.csv"]
+
+
 def test_run_writes_logs_under_their_names(tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = cli("run", "single", "--duration", "0.5", "--no-plots", "--out", str(out))
@@ -232,6 +251,53 @@ def test_run_bad_bus_names_the_bus(tmp_path: Path, capsys: pytest.CaptureFixture
     assert not list(tmp_path.iterdir())
 
 
+def test_run_bus_missing_a_backend_argument_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """python-can passes a backend's TypeError on (socketcand needs host and port)."""
+    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
+                      "--out", str(tmp_path), "-i", "socketcand", "-c", "can0")
+    assert code == 1
+    assert "-i socketcand -c can0: cannot open the bus" in line
+    assert "host" in line
+    assert not list(tmp_path.iterdir())
+
+
+def test_derived_omega_from_rho_for_a_uniform_quantizer(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A KeyError traceback before: "derived" read delta, and the scenario gave rho."""
+    text = PAPER.read_text("utf-8")
+    assert 'kind = "adaptive"' in text
+    assert "delta = " in text
+    text = text.replace('kind = "adaptive"', 'kind = "uniform"')
+    text = "\n".join("rho = 0.6" if line.startswith("delta = ") else
+                     'omega = "derived"' if line.startswith("omega = ") else line
+                     for line in text.splitlines())
+    path = tmp_path / "rho.toml"
+    path.write_text(text, encoding="utf-8")
+    code, line = call(capsys, "design", str(path))
+    assert code == 1
+    assert line.startswith(f"canconsensus design: error: {path}")
+
+
+def test_an_unexpected_error_is_still_one_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from canconsensus.cli import design_cmd
+
+    def broken(args: Any) -> int:
+        raise RuntimeError("something we did not foresee\nsecond line")
+
+    monkeypatch.setattr(design_cmd, "run", broken)
+    code, line = call(capsys, "design", "paper")
+    assert code == 1
+    assert line == ("canconsensus design: internal error: RuntimeError: something we did not "
+                    "foresee (a bug; --debug shows the traceback)")
+    with pytest.raises(RuntimeError):
+        main(["--debug", "design", "paper"])
+
+
 @pytest.mark.parametrize("target", ["folder", "missing/x.dbc"])
 def test_dbc_output_errors(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], target: str
@@ -242,6 +308,38 @@ def test_dbc_output_errors(
     assert code == 1
     assert f"-o {out}" in line
     assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_dbc_output_through_a_link_or_into_a_fifo(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Rename-into-place put a regular file where a symlink, a FIFO or a device was (as
+    root, ``-o /dev/full`` replaced the device node). A link's target is replaced, the
+    link stays; a FIFO is written into, as a shell redirection would."""
+    import os
+    import threading
+
+    from canconsensus.dbc import dbc_text
+
+    expected = dbc_text(load_scenario("single"))
+    target, link = tmp_path / "target.dbc", tmp_path / "link.dbc"
+    target.write_text("old", encoding="utf-8")
+    link.symlink_to(target.name)
+    assert main(["dbc", "single", "-o", str(link)]) == 0
+    assert link.is_symlink()
+    assert target.read_bytes() == expected.encode("utf-8")
+
+    fifo = tmp_path / "fifo.dbc"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader.start()
+    assert main(["dbc", "single", "-o", str(fifo)]) == 0
+    reader.join(30)
+    assert got == [expected.encode("utf-8")]
+    assert fifo.is_fifo()
+    assert not list(tmp_path.glob("*.tmp"))
+    capsys.readouterr()
 
 
 @pytest.mark.parametrize(
@@ -331,6 +429,9 @@ def test_sweep_empty_study_axis_names_the_study(
         (["--bus", "timed", "-b", "7"],
          "--bitrate (sets can.bitrate of paper.toml): must be an integer in 1000..1000000"),
         (["--silent", "nobody@1+1"], "--silent (sets faults.silent[0].node of paper.toml)"),
+        # named --states before, whose key prefixes states.event_triggered
+        (["--event-triggered", "--states", "float32"],
+         "--event-triggered (sets states.event_triggered of paper.toml): needs differential"),
     ],
 )
 def test_override_errors_name_the_flag(
@@ -350,3 +451,47 @@ def test_sweep_input_bits_beyond_any_codebook_is_one_line(
     assert code == 1
     assert "input_bits: at most 21 bits" in line
     assert not (tmp_path / "sw").exists()
+
+
+@pytest.mark.parametrize("earlier_run", [False, True])
+def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(tmp_path: Path,
+                                                           earlier_run: bool) -> None:
+    """SIGINT to the whole process group (what a terminal's Ctrl-C sends): the log writer
+    child no longer dies with a traceback of its own; the run says it was interrupted, exits
+    130, takes away its partial logs, and leaves an earlier run's files alone (or no folder
+    of its own)."""
+    import os
+    import signal
+    import textwrap
+
+    out = tmp_path / "out"
+    if earlier_run:
+        out.mkdir()
+        (out / "summary.json").write_text("{}\n", encoding="utf-8")
+    # A background job of a non-interactive shell starts with SIGINT ignored, and Python
+    # keeps it ignored: give the child what a terminal gives it.
+    script = tmp_path / "run.py"
+    script.write_text(textwrap.dedent(f"""
+        import signal, sys
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        from canconsensus.cli.main import main
+        if __name__ == "__main__":
+            sys.exit(main(["run", "paper", "--duration", "20", "--no-plots",
+                           "--out", {str(out)!r}]))
+    """), encoding="utf-8")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    partial = out / "run.partial.mcap"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (partial.exists() and partial.stat().st_size):
+        time.sleep(0.05)
+    assert partial.exists(), "the run never started writing its log"
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert one_line(err) == "canconsensus: interrupted"
+    if earlier_run:
+        assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+        assert (out / "summary.json").read_text("utf-8") == "{}\n"
+    else:
+        assert not out.exists()

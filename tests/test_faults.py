@@ -175,6 +175,18 @@ def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(
         run_cosim(s)  # python-can's virtual bus has no arbitration to flood
 
 
+def test_a_flood_to_the_end_of_the_run_loads_the_bus_at_most_fully(paper: Scenario) -> None:
+    """A babbler from t = 0 on starves every SENSOR frame after the first steps: the rates
+    then divide by the traffic's own span, not by the few steps the SENSOR frames name
+    (which gave a bus load of 419% at 500 kbit/s)."""
+    s = faulty(paper.with_overrides(duration_s=0.5),
+               babble=[{"start_s": 0.0, "duration_s": 1e300}])
+    _, nodes = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
+    traffic = nodes["logger"]["traffic"]
+    assert 0.99 <= traffic["bus_load"] <= 1.001
+    assert traffic["peak_bus_load"] <= 1.01
+
+
 def test_bus_off_follower_recovers_after_128_times_11_bits(paper: Scenario) -> None:
     s = faulty(paper.with_overrides(duration_s=12.0),
                bus_off=[{"node": "follower_2", "start_s": 10.0}])

@@ -621,6 +621,17 @@ def test_make_quantizer_derived_omega_for_uniform() -> None:
     assert q.omega == pytest.approx(derived_omega(D, DELTA, U_TH))  # type: ignore[attr-defined]
 
 
+@pytest.mark.parametrize("name", ["uniform", "dynamic-uniform"])
+def test_derived_omega_for_uniform_takes_rho_and_names_what_is_missing(name: str) -> None:
+    by_rho = {k: v for k, v in PAPER.items() if k != "delta"} | {"rho": RHO, "omega": "derived"}
+    q = make_quantizer(name, **by_rho)
+    assert q.omega == pytest.approx(derived_omega(D, DELTA, U_TH))  # type: ignore[attr-defined]
+    with pytest.raises(ParameterError, match="omega: 'derived' needs d and u_th"):
+        make_quantizer(name, omega="derived", M=M)
+    with pytest.raises(ParameterError, match="delta: missing"):
+        make_quantizer(name, d=D, u_th=U_TH, omega="derived", M=M)
+
+
 def test_rho_and_delta_give_the_same_quantizer() -> None:
     a = LogarithmicQuantizer(D, delta=DELTA, M=M)
     b = LogarithmicQuantizer(D, rho=RHO, M=M)

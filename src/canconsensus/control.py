@@ -216,7 +216,10 @@ class AgentController:
             codec.reset(*refresh_value(int(word.c1), int(word.c2)))  # type: ignore[union-attr]
             since = self.desync_since[j]
             if since is not None:
-                self.desync_steps.append(step - since)
+                # A REFRESH of the very step that missed its deadline (a late one, used a
+                # step late) is a late frame, as receive_late's, not a loss: no episode.
+                if step > since:
+                    self.desync_steps.append(step - since)
                 self.desync_since[j] = None
         elif word.kind is None:
             codec.apply(0, 0, 1.0)

@@ -32,6 +32,7 @@ from .nodes.base import BACKBONE, PLANT_BUS, Node
 from .nodes.controller import make_agent_node
 from .nodes.logger import LoggerNode
 from .nodes.plant import PlantNode
+from .outputs import replace_text
 from .reference import RunResult
 from .scenario import Scenario
 from .trajectory import Trajectory
@@ -574,6 +575,4 @@ def jitter_summary(sync_wall: Sequence[float], period: float) -> dict[str, float
 
 def write_node_result(path: Path, result: Mapping[str, Any]) -> None:
     """A node's result as JSON (floats round-trip exactly through repr)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result), encoding="utf-8")
-    tmp.replace(path)
+    replace_text(path, json.dumps(result))

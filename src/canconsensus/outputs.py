@@ -7,15 +7,21 @@ only once their successors are complete.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from .metrics import consensus_metrics
 from .reference import RunResult
 
-__all__ = ["summarize", "write_json", "write_run_outputs"]
+__all__ = [
+    "RUN_FILES", "remove_stale_outputs", "replace_text", "summarize", "write_json",
+    "write_run_outputs",
+]
 
 
 def _clean(value: Any) -> Any:
@@ -28,10 +34,32 @@ def _clean(value: Any) -> Any:
     return value
 
 
-def write_json(path: Path, data: Any) -> None:
+def replace_text(path: Path, text: str) -> None:
+    """Write a whole text file so that no reader ever sees half of it.
+
+    A regular file (or a new one) is written under a temporary name beside it and
+    renamed into place. A symbolic link is followed: its target is replaced, the link
+    stays. A FIFO, a device (``/dev/stdout``) or a socket is written into directly, as
+    a shell redirection would: renaming over it would put a regular file in its place.
+    """
+    if path.exists() and not path.is_file() and not path.is_dir():  # stat follows links
+        with path.open("w", encoding="utf-8") as fh:
+            fh.write(text)
+        return
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_clean(data), indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, data: Any) -> None:
+    replace_text(path, json.dumps(_clean(data), indent=2, sort_keys=False) + "\n")
 
 
 def summarize(result: RunResult) -> dict[str, Any]:
@@ -67,19 +95,54 @@ def summarize(result: RunResult) -> dict[str, Any]:
 
 
 def write_run_outputs(
-    result: RunResult, out_dir: Path, extra: dict[str, Any] | None = None, plots: bool = True
+    result: RunResult,
+    out_dir: Path,
+    extra: dict[str, Any] | None = None,
+    plots: bool = True,
+    written: list[Path] | None = None,
 ) -> dict[str, Any]:
-    """Write summary.json, trajectory.csv and the plots; returns the summary."""
+    """Write summary.json, trajectory.csv and the plots; returns the summary.
+
+    ``written``, if given, gets the path of every file written.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(result)
     if extra:
         summary.update(extra)
+    paths = []
     tmp_csv = out_dir / "trajectory.csv.tmp"
     result.trajectory.write_csv(tmp_csv)
-    tmp_csv.replace(out_dir / "trajectory.csv")
+    paths.append(tmp_csv.replace(out_dir / "trajectory.csv"))
     if plots:
         from .plots import plot_trajectory  # matplotlib only when plotting
 
-        plot_trajectory(result.trajectory, out_dir, title=f"({result.scenario.name})")
+        paths += plot_trajectory(result.trajectory, out_dir, title=f"({result.scenario.name})")
     write_json(out_dir / "summary.json", summary)
+    paths.append(out_dir / "summary.json")
+    if written is not None:
+        written.extend(paths)
     return summary
+
+
+#: Every file a run may write into its folder (besides ``run.<log format>``).
+RUN_FILES = (
+    "summary.json", "trajectory.csv", "zoom_k.png", "quantization_error.png", "speeds.png",
+    "speed_errors.png", "position_errors.png", "positions.png", "bits_per_second.png",
+    "bus_load.png",
+)
+
+
+def remove_stale_outputs(
+    out_dir: Path, names: Sequence[str], written: Sequence[Path]
+) -> list[Path]:
+    """After a run succeeded: take away the files of an earlier run that this one did not
+    write again (its plots after ``--no-plots``, its run.mcap after ``--log-format csv``), so
+    the folder describes one run. Only the given names: a user's own files stay."""
+    keep = {p.name for p in written}
+    removed = []
+    for name in names:
+        path = out_dir / name
+        if name not in keep and path.is_file():
+            path.unlink()
+            removed.append(path)
+    return removed

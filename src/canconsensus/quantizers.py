@@ -495,5 +495,12 @@ def make_quantizer(name: str, **params: Any) -> Quantizer:
         ) from None
     used = {key: params[key] for key in _PARAMETERS[name] if params.get(key) is not None}
     if name in ("uniform", "dynamic-uniform") and used.get("omega") == "derived":
-        used["omega"] = derived_omega(params["d"], params["delta"], params["u_th"])
+        # The definition needs the logarithmic part the scenario describes (d, delta or
+        # rho, u_th), which these quantizers do not use themselves.
+        missing = [key for key in ("d", "u_th") if params.get(key) is None]
+        if missing:
+            raise ParameterError(f"omega: 'derived' needs {' and '.join(missing)} "
+                                 "(the definition is omega/2 = |q_l(u_th) - u_th|)")
+        d, delta = _validate_log(params["d"], params.get("delta"), params.get("rho"))
+        used["omega"] = derived_omega(d, delta, _finite_positive("u_th", params["u_th"]))
     return cls(**used)

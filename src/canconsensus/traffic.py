@@ -223,12 +223,16 @@ class TrafficMeter:
         30.01 s); dividing by n periods would overstate every rate by 1/n.
         """
         self.flush()
+        span = (self._last_ts - self._first_ts
+                if self._first_ts is not None and self._last_ts is not None else 0.0)
         if self._sensor:
+            h = self.scenario.control_period_s
             steps = sorted(self._sensor)
-            return (steps[-1] - steps[0] + 1) * self.scenario.control_period_s
-        if self._first_ts is None or self._last_ts is None:
-            return 0.0
-        return self._last_ts - self._first_ts
+            periods = (steps[-1] - steps[0] + 1) * h
+            # Unless the SENSOR frames stopped while traffic went on (a node flooding the
+            # bus starves them): then the frames' own span is the run's length.
+            return span if span > periods + h else periods
+        return span
 
     def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, x1, x2) over steps at which every hanging point reported."""

@@ -46,7 +46,9 @@ def open_buses(config: BusConfig, scenario: Scenario) -> dict[str, can.BusABC]:
     """:meth:`BusConfig.open_for`, with a bus that will not open as one line naming -i/-c."""
     try:
         return config.open_for(scenario)
-    except (OSError, can.CanError, ValueError) as exc:
+    # TypeError: a python-can backend called without an argument it needs
+    # (socketcand without host and port), which python-can passes on as is.
+    except (OSError, can.CanError, ValueError, TypeError) as exc:
         why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         channel = f" -c {config.channel}" if config.channel is not None else ""
         raise CanConsensusError(

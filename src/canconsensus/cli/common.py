@@ -212,7 +212,9 @@ _FLAG_KEYS = (
     ("babble", "--babble", "faults.babble"), ("bus_off", "--bus-off", "faults.bus_off"),
     ("refresh", "--refresh", "protection.refresh_steps"), ("bitrate", "--bitrate", "can.bitrate"),
     ("duration", "--duration", "duration_s"), ("quantizer", "--quantizer", "quantizer"),
-    ("states", "--states", "states"),
+    # before --states, whose key prefixes it: the first match names the flag
+    ("event_triggered", "--event-triggered", "states.event_triggered"),
+    ("states", "--states", "states"), ("no_zoom", "--no-zoom", "zoom"),
 )
 
 

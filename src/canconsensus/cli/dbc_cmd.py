@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 from pathlib import Path
 
 from ..dbc import dbc_text
 from ..errors import CanConsensusError
+from ..outputs import replace_text
 from .common import add_scenario_argument, add_scenario_overrides, scenario_from_args
 
 
@@ -28,13 +28,9 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.output
     if out.is_dir() or not out.name:
         raise CanConsensusError(f"-o {out}: is a folder; give the DBC file to write")
-    tmp = out.with_name(out.name + ".tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(out)
+        replace_text(out, text)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
         raise CanConsensusError(f"-o {out}: cannot write: {exc.strerror or exc}") from None
-    print(f"wrote {out}")
+    print(f"wrote {out}", file=sys.stderr)  # stdout may be the file itself (-o /dev/stdout)
     return 0

@@ -60,6 +60,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"canconsensus {args.command}: error: {message}", file=sys.stderr)
         return 1
+    except Exception as exc:  # a bug of ours or of a library: still one line, still exit 1
+        if args.debug:
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"canconsensus {args.command}: internal error: {type(exc).__name__}: {message} "
+              "(a bug; --debug shows the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,7 +10,7 @@ from typing import Any
 
 from ..cosim import BusConfig, jitter_summary, run_cosim
 from ..errors import CanConsensusError
-from ..outputs import write_run_outputs
+from ..outputs import RUN_FILES, remove_stale_outputs, write_run_outputs
 from ..processes import run_processes
 from ..reference import run_reference
 from ..scenario import Scenario
@@ -65,17 +65,24 @@ def check_bus(config: BusConfig, scenario: Scenario) -> None:
 def run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     out: Path = args.out or Path("canconsensus-out") / scenario.name
+    created = not out.exists()
     make_out_dir(out)
     started = time.perf_counter()
     partials: list[Path] = []
+    done = False
     try:
-        return _run(args, scenario, out, started, partials)
+        code = _run(args, scenario, out, started, partials)
+        done = True
+        return code
     finally:
         # Logs are written under a partial name and renamed when the run is done; a run
         # that fails leaves the previous run's logs alone and takes its partial ones away.
         for partial in partials:
             with contextlib.suppress(OSError):
                 partial.unlink(missing_ok=True)
+        if created and not done:  # a folder this run made and never filled
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only if empty
 
 
 def partial_name(path: Path) -> Path:
@@ -89,6 +96,7 @@ def _run(
 ) -> int:
     extra: dict[str, Any] = {}
     log_paths: list[Path] = []
+    traffic_plots: list[Path] = []
     if args.reference:
         if args.realtime:
             raise CanConsensusError("--realtime paces the bus; the reference loop has none")
@@ -125,12 +133,16 @@ def _run(
         if not args.no_plots:
             from ..plots import plot_bus_traffic
 
-            plot_bus_traffic(0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out)
+            traffic_plots = plot_bus_traffic(
+                0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out
+            )
     extra["wall_time_s"] = time.perf_counter() - started
-    summary = write_run_outputs(result, out, extra, plots=not args.no_plots)
+    written: list[Path] = list(traffic_plots)
+    summary = write_run_outputs(result, out, extra, plots=not args.no_plots, written=written)
     for final, partial in zip(log_paths, partials, strict=True):
         if partial.exists():
-            partial.replace(final)
+            written.append(partial.replace(final))
+    remove_stale_outputs(out, [*RUN_FILES, *(f"run.{fmt}" for fmt in LOG_FORMATS)], written)
     print(headline(summary, headline_traffic, out))
     return 0
 
