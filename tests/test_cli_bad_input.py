@@ -95,6 +95,8 @@ def scenario_with(tmp_path: Path, section: str, key: str, value: str) -> Path:
         ("graph", "edges", "[[0, 1, 2]]", "graph.edges: each edge must be a [source, destination]"),
         # the name is the default output folder: ../ would write outside canconsensus-out
         ("", "name", '"../elsewhere"', "name: must be a plain name"),
+        # a control character in the output folder's name: accepted before
+        ("", "name", '"a\\u0001b"', "name: must be a plain name"),
         # OverflowError traceback in the run before; 3000 m saturates the 32-bit SENSOR field
         ("initial", "leader_position", "1e308", "sensor.position_resolution"),
         ("initial", "leader_position", "3000.0", "sensor.position_resolution"),
@@ -349,6 +351,7 @@ def test_dbc_output_through_a_link_or_into_a_fifo(
         (["--log", "{tmp}/missing/run.log"], "--log {tmp}/missing/run.log: folder"),
         (["--result", "{tmp}/missing/r.json"], "--result {tmp}/missing/r.json: folder"),
         (["--result", "{tmp}"], "--result {tmp}: is a folder"),
+        (["--collect-faults", "{tmp}/missing"], "--collect-faults {tmp}/missing: not a folder"),
     ],
 )
 def test_node_output_files_checked_first(

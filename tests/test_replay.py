@@ -428,6 +428,7 @@ def test_replay_meter_equals_traffic_meter_on_any_frames(msgs: list[can.Message]
 FOREIGN = [
     can.Message(timestamp=2.05, arbitration_id=0x7FF, is_extended_id=False, data=b"\x01\x02"),
     can.Message(timestamp=2.05, arbitration_id=0x1FF, is_extended_id=False, data=b"\x00" * 5),
+    # SENSOR_0's ID on one byte: a frame the DBC names but cannot read, malformed
     can.Message(timestamp=2.06, arbitration_id=0x300, is_extended_id=False, data=b"\x00"),
     can.Message(timestamp=2.06, arbitration_id=0x18FF0001, is_extended_id=True, data=b"\x01"),
 ]
@@ -435,7 +436,8 @@ FOREIGN = [
 
 def _check_foreign(got: dict[str, Any], live: dict[str, Any]) -> None:
     assert got["frames"] == live["frames"] + len(FOREIGN)
-    assert got["unknown_frames"] == len(FOREIGN)
+    assert got["unknown_frames"] == len(FOREIGN) - 1
+    assert got["malformed_frames"] == 1
     assert got["by_class"]["OTHER"]["frames"] == len(FOREIGN)
     extra = sum(frame_bits(m.arbitration_id, m.data, m.is_extended_id) for m in FOREIGN)
     assert got["wire_bits"] == live["wire_bits"] + extra
@@ -634,6 +636,14 @@ def test_stray_timestamp_is_one_clear_error(tmp_path: Path) -> None:
     path = tmp_path / "stray.log"
     path.write_text("(0.000100) can0 123#00 R\n(1700000000.0) can0 123#00 R\n")
     with pytest.raises(LogFormatError, match="span"):
+        replay(path)
+
+
+def test_a_timestamp_that_is_not_a_number_is_named(tmp_path: Path) -> None:
+    """"timestamps run from nan s to nan s" before, which named neither the frame nor NaN."""
+    path = tmp_path / "nan.log"
+    path.write_text("(0.000100) can0 123#00 R\n(nan) can0 123#00 R\n(inf) can0 123#00 R\n")
+    with pytest.raises(LogFormatError, match=r"frame 2 has timestamp nan \(2 frame"):
         replay(path)
 
 

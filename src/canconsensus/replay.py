@@ -657,6 +657,12 @@ MAX_WINDOWS = 10**7
 
 def _check_time_span(path: Path, meter: TrafficMeter) -> None:
     times = np.asarray(meter._times, dtype=float)
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise LogFormatError(
+            f"{path}: frame {int(bad[0]) + 1} has timestamp {float(times[bad[0]])} "
+            f"({bad.size} frame(s) without a finite time); the figures need real times"
+        )
     first = meter._first_ts if meter._first_ts is not None else 0.0
     span = float(np.max(times) - first) if times.size else 0.0
     if not math.isfinite(span) or span / PEAK_WINDOW_S > MAX_WINDOWS:

@@ -225,7 +225,8 @@ class Scenario:
         name = c.get("", "name")
         if not isinstance(name, str) or not name:
             raise c.fail("name", "must be a non-empty string")
-        if name in (".", "..") or any(ch in name for ch in '/\\\0') or name != name.strip():
+        if (name in (".", "..") or any(ch in name for ch in '/\\') or not name.isprintable()
+                or name != name.strip()):
             raise c.fail("name", f"must be a plain name (it names the output folder), got {name!r}")
         if not isinstance(c.get("", "description"), str):
             raise c.fail("description", "must be a string")

@@ -48,7 +48,9 @@ class TrafficMeter:
     wire_bits: int = 0
     payload_bits: int = 0
     information_bits: int = 0
-    unknown_frames: int = 0
+    unknown_frames: int = 0  # IDs the DBC does not name
+    #: frames no CAN controller would send (9 data bytes, ...: not in the wire figures), and
+    #: frames whose ID names a DBC message they do not fit (too short: in the wire figures)
     malformed_frames: int = 0
     by_class: dict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
     by_channel: dict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
@@ -113,15 +115,19 @@ class TrafficMeter:
             return
         known = self._known.get(arbitration_id)
         decoded = None
+        misfit = False  # a DBC message's ID on a frame that does not fit the message
         if known is not None:
             if len(data) < known.length:
-                known = None
+                known, misfit = None, True
             elif known.decode_always:
                 decoded = self.codec.decode_data(arbitration_id, data)  # cached per frame
                 if decoded is None:  # a frame the DBC cannot read
-                    known = None
+                    known, misfit = None, True
         if known is None:
-            self.unknown_frames += 1
+            if misfit:
+                self.malformed_frames += 1
+            else:
+                self.unknown_frames += 1
             cls = "OTHER"
         else:
             cls = known.cls
@@ -151,7 +157,10 @@ class TrafficMeter:
         kind = message_class(msg.arbitration_id) if not msg.is_extended_id else "OTHER"
         decoded = self.codec.decode(msg)
         if decoded is None:
-            self.unknown_frames += 1
+            if not msg.is_extended_id and self.codec.knows(msg.arbitration_id):
+                self.malformed_frames += 1  # its ID names a message it does not fit
+            else:
+                self.unknown_frames += 1
             kind = "OTHER"
         self.wire_bits += bits
         self.payload_bits += 8 * len(msg.data)

@@ -109,6 +109,16 @@ def run(args: argparse.Namespace) -> int:
     for flag, target in (("--result", args.result), ("--ready", args.ready)):
         if target is not None:
             check_output_file(flag, target)
+    if args.collect_faults is not None:
+        if args.role != "logger":
+            raise CanConsensusError(
+                f"node {args.role}: --collect-faults is for the logger node only"
+            )
+        if not args.collect_faults.is_dir():
+            raise CanConsensusError(
+                f"--collect-faults {args.collect_faults}: not a folder (the other nodes' "
+                "--result files are read from it)"
+            )
     config = bus_config(args)
     if config.channel is None:
         raise CanConsensusError("node: give the bus channel with -c (e.g. -c vcan0)")

@@ -65,6 +65,8 @@ def headline(summary: dict[str, Any]) -> str:
         parts.append("no SENSOR frames, no accuracy figures")
     if summary.get("unknown_frames"):
         parts.append(f"{summary['unknown_frames']} frames unknown to the DBC")
+    if summary.get("malformed_frames"):
+        parts.append(f"{summary['malformed_frames']} malformed frames")
     if summary.get("damage_note"):
         parts.append(f"DAMAGED: {summary['damage_note']}")
     return "; ".join(parts)
