@@ -445,6 +445,27 @@ def test_override_errors_name_the_flag(
     assert expected in line
 
 
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [
+        # accepted and ignored before: the reference loop has no bus and injects no faults
+        (["--reference", "--loss", "0.5"], "--reference runs the bus-free loop"),
+        (["--reference", "--bus", "timed", "--log-format", "blf"], "drop --bus, --log-format"),
+        # -i won silently before
+        (["-i", "virtual", "--bus", "timed"], "-i virtual and --bus timed name two buses"),
+    ],
+)
+def test_flags_that_contradict_each_other(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str], expected: str
+) -> None:
+    out = tmp_path / "o"
+    code, line = call(capsys, "run", "single", *flags, "--duration", "0.5", "--no-plots",
+                      "--out", str(out))
+    assert code == 1
+    assert expected in line
+    assert not out.exists()
+
+
 def test_sweep_input_bits_beyond_any_codebook_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

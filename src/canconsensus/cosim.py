@@ -436,9 +436,11 @@ def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any
                    "max": c["delay_max"]}
             for kind, c in sorted(by_class.items())
         },
-        # over the periods the run's frames fill, as the meter's bus_load (n_steps + 1)
-        "utilisation": busy / (len(segments) * (scenario.n_steps + 1)
-                               * scenario.control_period_s),
+        # over the periods the run's frames fill, as the meter's bus_load (n_steps + 1),
+        # or until the bus fell idle if a backlog outlasted them (a bus too slow)
+        "utilisation": busy / (len(segments) * max(
+            (scenario.n_steps + 1) * scenario.control_period_s,
+            *(seg.idle_since for seg in segments))),
     }
 
 

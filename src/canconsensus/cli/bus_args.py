@@ -32,7 +32,10 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     for name in ("fd", "data_bitrate", "timing"):
         if name in args:
             kwargs[name] = getattr(args, name)
-    interface = getattr(args, "interface", None) or getattr(args, "bus", None) or "virtual"
+    given, bus = getattr(args, "interface", None), getattr(args, "bus", None)
+    if given is not None and bus is not None and given != bus:
+        raise CanConsensusError(f"-i {given} and --bus {bus} name two buses: give one")
+    interface = given or bus or "virtual"
     return BusConfig(
         interface=interface,
         channel=getattr(args, "channel", None),

@@ -25,7 +25,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(data))
         return 0
-    print(f"Lyapunov design for scenario {scenario.name!r} ({scenario.n_followers} followers)")
+    n = scenario.n_followers
+    print(f"Lyapunov design for scenario {scenario.name!r} ({n} follower{'s' * (n != 1)})")
     print("eta =")
     with np.printoptions(precision=6, suppress=True, linewidth=120):
         print(design.eta)

@@ -62,7 +62,24 @@ def check_bus(config: BusConfig, scenario: Scenario) -> None:
         bus.shutdown()
 
 
+#: What only a run over a bus has: (attribute, flag) that --reference refuses.
+_BUS_ONLY = (
+    ("interface", "-i"), ("channel", "-c"), ("bus", "--bus"), ("plant_channel", "--plant-channel"),
+    ("log_formats", "--log-format"), ("step_timeout", "--step-timeout"), ("loss", "--loss"),
+    ("loss_all", "--loss-all"), ("burst", "--burst"), ("corrupt", "--corrupt"),
+    ("silent", "--silent"), ("delay", "--delay"), ("jitter", "--jitter"), ("babble", "--babble"),
+    ("bus_off", "--bus-off"),
+)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.reference:
+        given = [flag for attr, flag in _BUS_ONLY if getattr(args, attr, None) not in (None, [])]
+        if given:
+            raise CanConsensusError(
+                f"--reference runs the bus-free loop, which has no bus, logs or faults: "
+                f"drop {', '.join(given)}"
+            )
     scenario = scenario_from_args(args)
     out: Path = args.out or Path("canconsensus-out") / scenario.name
     created = not out.exists()
