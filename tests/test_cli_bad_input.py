@@ -165,6 +165,9 @@ def test_scenario_folder_is_named_as_a_folder(
         (["replay", "x.log", "--speed", "0"], "argument --speed"),
         (["run", "-i", "nosuch"], "argument -i/--interface"),
         (["sweep", "--jobs", "0"], "argument --jobs"),
+        # the same rule said two ways before ("must be >= 0" for -3, "must be > 0" for 0)
+        (["run", "--burst", "-3"], "argument --burst: must be > 0, got '-3'"),
+        (["run", "--burst", "0"], "argument --burst: must be > 0, got '0'"),
         ([], "COMMAND"),
     ],
 )
@@ -352,11 +355,14 @@ def test_dbc_output_through_a_link_or_into_a_fifo(
         (["--result", "{tmp}/missing/r.json"], "--result {tmp}/missing/r.json: folder"),
         (["--result", "{tmp}"], "--result {tmp}: is a folder"),
         (["--collect-faults", "{tmp}/missing"], "--collect-faults {tmp}/missing: not a folder"),
+        # "folder afile does not exist" before, for a file that does
+        (["--log", "{tmp}/afile/x.log"], "--log {tmp}/afile/x.log: {tmp}/afile is a file"),
     ],
 )
 def test_node_output_files_checked_first(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], expected: str
 ) -> None:
+    (tmp_path / "afile").write_text("", encoding="utf-8")
     started = time.monotonic()
     args = [a.format(tmp=tmp_path) for a in extra]
     code, line = call(capsys, "node", "logger", "single", "-c", "lonely", *args)

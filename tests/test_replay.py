@@ -647,6 +647,19 @@ def test_a_timestamp_that_is_not_a_number_is_named(tmp_path: Path) -> None:
         replay(path)
 
 
+def test_timestamps_going_backwards_are_counted_and_said(run: dict[str, Any],
+                                                        tmp_path: Path) -> None:
+    """The run's log in reverse order gave "2 bit/s ... final error 2 m" and no word why."""
+    path = tmp_path / "backwards.log"
+    lines = run["paths"]["log"].read_text().splitlines()
+    path.write_text("\n".join(reversed(lines)) + "\n")
+    got = replay(path, scenario=run["scenario"])
+    steps = run["scenario"].n_steps
+    assert got["timestamps_backwards"] >= steps  # every step's frames before the last one's
+    assert replay(run["paths"]["log"], scenario=run["scenario"])["timestamps_backwards"] == 0
+    assert "WARNING: " in replay_cmd.headline(got)
+
+
 def test_unknown_suffix_and_missing_file(tmp_path: Path) -> None:
     (tmp_path / "x.pcap").write_bytes(b"")
     with pytest.raises(LogFormatError, match="unknown log format"):

@@ -40,8 +40,8 @@ class HangingPoint:
             raise ParameterError(f"friction: must be >= 0, got {self.friction!r}")
         if self.hold_force > self.force_max:
             raise ParameterError(
-                f"force_max: {self.force_max} N cannot even hold the point "
-                f"({self.hold_force:.0f} N)"
+                f"force_max: {self.force_max:.6g} N cannot even hold the point "
+                f"({self.hold_force:.6g} N)"
             )
 
     @property

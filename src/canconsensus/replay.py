@@ -735,6 +735,11 @@ def replay(
         "damage_note": damage.note() if damage is not None else None,
     }
     summary.update(meter.summary())
+    # A log is written in order of reception; frames stamped earlier than the frame before
+    # them (a log spliced or sorted by hand, clocks of several channels) make the windows
+    # and the step filing unreliable: say how many.
+    times = np.asarray(meter._times, dtype=float)
+    summary["timestamps_backwards"] = int(np.count_nonzero(np.diff(times) < 0))
     summary["elapsed_s"] = elapsed
     summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
     if out_dir is not None:

@@ -29,6 +29,8 @@ def check_output_file(flag: str, path: Path) -> None:
     if path.is_dir():
         raise CanConsensusError(f"{flag} {path}: is a folder, not a file")
     parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise CanConsensusError(f"{flag} {path}: {parent} is a file, not a folder")
     if not parent.is_dir():
         raise CanConsensusError(f"{flag} {path}: folder {parent} does not exist")
 

@@ -67,6 +67,9 @@ def headline(summary: dict[str, Any]) -> str:
         parts.append(f"{summary['unknown_frames']} frames unknown to the DBC")
     if summary.get("malformed_frames"):
         parts.append(f"{summary['malformed_frames']} malformed frames")
+    if summary.get("timestamps_backwards"):
+        parts.append(f"WARNING: {summary['timestamps_backwards']} frames stamped earlier than "
+                     "the frame before them (figures unreliable)")
     if summary.get("damage_note"):
         parts.append(f"DAMAGED: {summary['damage_note']}")
     return "; ".join(parts)
