@@ -240,6 +240,8 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
         for processes, out in ((1, spins[0]), (2, spins[1])):
             out.append(_spin_in_processes(processes))
     c1, c2 = statistics.median(spins[0]), statistics.median(spins[1])
+    w1, w2 = median_times([lambda: _cosims_in_processes(1), lambda: _cosims_in_processes(2)],
+                          max(1, repeats // 2))
     return {"sweep_parallel_efficiency": t1 / (2 * t2),
             # How well the pool kept both workers busy: the points' own times over
             # 2 x the wall time (1.0: no scheduling or start-up loss at all) ...
@@ -247,7 +249,11 @@ def bench_sweep(repeats: int) -> dict[str, Any]:
             # ... and what the machine itself gives: the same pure-Python loop in 1 and
             # in 2 processes at once (shared machines often give less than 2 cores' worth).
             "machine_parallel_efficiency": c1 / c2,
-            "seconds": {"jobs1": t1, "jobs2": t2, "spin1": c1, "spin2": c2}}
+            # ... and for this very work: one paper co-simulation alone against two at once
+            # (the most a 2-job sweep can get here; the points cannot share a core better).
+            "workload_parallel_efficiency": w1 / w2,
+            "seconds": {"jobs1": t1, "jobs2": t2, "spin1": c1, "spin2": c2,
+                        "one_cosim": w1, "two_cosims": w2}}
 
 
 def _spin(n: int) -> int:
@@ -265,6 +271,23 @@ def _spin_in_processes(processes: int) -> float:
         pool.map(_spin, [1] * processes)  # started and warm
         t0 = time.perf_counter()
         pool.map(_spin, [10_000_000] * processes, chunksize=1)
+        return time.perf_counter() - t0
+
+
+def _paper_cosim(_: int) -> None:
+    run_cosim(load_scenario("paper"))
+
+
+def _cosims_in_processes(processes: int) -> float:
+    """Wall time of one paper co-simulation in each of ``processes`` started processes: the
+    sweep's own work, which shares caches and memory where a spin loop shares nothing."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(processes) as pool:
+        pool.map(_spin, [1] * processes)  # started
+        pool.map(_paper_cosim, [0] * processes, chunksize=1)  # imported and warm
+        t0 = time.perf_counter()
+        pool.map(_paper_cosim, [0] * processes, chunksize=1)
         return time.perf_counter() - t0
 
 
