@@ -719,7 +719,10 @@ def test_cli_play_in_process(run: dict[str, Any], tmp_path: Path) -> None:
     assert "bit/s" in lines[0]
     assert "bus load" in lines[0]
     assert "final error" in lines[0]
-    assert lines[1].startswith(f"played {len(got)} frames")
+    # how long it will take, before it starts (at --speed 1e-9 that is years)
+    assert lines[1] == (f"playing {len(got)} frames, 2.01 s of traffic at speed 10: "
+                        "0.201 s (Ctrl-C stops)")
+    assert lines[2].startswith(f"played {len(got)} frames")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["play"]["frames"] == len(got)
 

@@ -740,6 +740,7 @@ def replay(
     # and the step filing unreliable: say how many.
     times = np.asarray(meter._times, dtype=float)
     summary["timestamps_backwards"] = int(np.count_nonzero(np.diff(times) < 0))
+    summary["log_span_s"] = float(times.max() - times[0]) if times.size else 0.0
     summary["elapsed_s"] = elapsed
     summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
     if out_dir is not None:

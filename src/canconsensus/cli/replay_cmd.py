@@ -96,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
         raise CanConsensusError(
             f"--play: cannot open the {getattr(args, 'interface', '?')} bus{where}: {why}"
         ) from None
+    span = float(summary.get("log_span_s") or 0.0)
+    # Say up front how long the play-back takes: at --speed 1e-9 a 5 s log is 160 years.
+    print(f"playing {summary['frames']} frames, {span:.6g} s of traffic at speed "
+          f"{args.speed:g}: {span / args.speed:.6g} s (Ctrl-C stops)", flush=True)
     try:
         played = play(args.file, bus, speed=args.speed)
     finally:
