@@ -3,6 +3,7 @@ no wait, and nothing already written lost."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -222,20 +223,27 @@ def test_failed_run_keeps_the_previous_logs(
 def test_a_rerun_leaves_one_runs_files(tmp_path: Path) -> None:
     """A run with plots and two logs, then one with --no-plots and a CSV log into the same
     folder: the folder then describes the second run only (the first one's PNGs and logs
-    would have sat beside a summary they do not belong to); a user's own file stays."""
-    from canconsensus.outputs import RUN_FILES
-
+    would have sat beside a summary they do not belong to). What no run of ours listed in
+    its summary.json stays, even under a name a run might write."""
     out = tmp_path / "out"
-    first = cli("run", "single", "--duration", "0.5", "--out", str(out))
-    assert first.returncode == 0, first.stderr
-    pngs = sorted(p.name for p in out.glob("*.png"))
-    assert pngs == sorted(n for n in RUN_FILES if n.endswith(".png"))  # the list is complete
+    out.mkdir()
+    (out / "speeds.png").write_bytes(b"a user's own plot")  # before any run: not ours
     (out / "notes.txt").write_text("mine", encoding="utf-8")
-    second = cli("run", "single", "--duration", "0.5", "--no-plots", "--log-format", "csv",
-                 "--out", str(out))
+    first = cli("run", "single", "--duration", "0.5", "--no-plots", "--out", str(out))
+    assert first.returncode == 0, first.stderr
+    assert (out / "speeds.png").read_bytes() == b"a user's own plot"  # no earlier run's
+    second = cli("run", "single", "--duration", "0.5", "--out", str(out))
     assert second.returncode == 0, second.stderr
+    files = json.loads((out / "summary.json").read_text("utf-8"))["files"]
+    assert sorted(p.name for p in out.iterdir()) == sorted([*files, "notes.txt"])
+    assert len([f for f in files if f.endswith(".png")]) == 8
+    third = cli("run", "single", "--duration", "0.5", "--no-plots", "--log-format", "csv",
+                "--out", str(out))
+    assert third.returncode == 0, third.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "notes.txt", "run.csv", "summary.json", "trajectory.csv"]
+    assert json.loads((out / "summary.json").read_text("utf-8"))["files"] == [
+        "run.csv", "summary.json", "trajectory.csv"]
 
 
 def test_run_writes_logs_under_their_names(tmp_path: Path) -> None:
@@ -283,7 +291,9 @@ def test_derived_omega_from_rho_for_a_uniform_quantizer(
     path.write_text(text, encoding="utf-8")
     code, line = call(capsys, "design", str(path))
     assert code == 1
-    assert line.startswith(f"canconsensus design: error: {path}")
+    # past the quantizer (rho read, omega derived from it): the zoom design is what fails,
+    # as for the paper's own omega above 0.8
+    assert line.startswith(f"canconsensus design: error: {path}: zoom: M: range too small")
 
 
 def test_an_unexpected_error_is_still_one_line(
@@ -337,7 +347,7 @@ def test_dbc_output_through_a_link_or_into_a_fifo(
     fifo = tmp_path / "fifo.dbc"
     os.mkfifo(fifo)
     got: list[bytes] = []
-    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
     reader.start()
     assert main(["dbc", "single", "-o", str(fifo)]) == 0
     reader.join(30)
@@ -345,6 +355,17 @@ def test_dbc_output_through_a_link_or_into_a_fifo(
     assert fifo.is_fifo()
     assert not list(tmp_path.glob("*.tmp"))
     capsys.readouterr()
+
+    # -o /dev/stdout >> file: /dev/stdout leads to the file; renaming over it lost what
+    # the file held before
+    combined = tmp_path / "combined.txt"
+    combined.write_text("kept\n", encoding="utf-8")
+    with combined.open("a", encoding="utf-8") as out:
+        proc = subprocess.run([sys.executable, "-m", "canconsensus", "dbc", "single", "-o",
+                               "/dev/stdout"], stdout=out, stderr=subprocess.PIPE, text=True,
+                              timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert combined.read_bytes() == b"kept\n" + expected.encode("utf-8")
 
 
 @pytest.mark.parametrize(

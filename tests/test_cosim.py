@@ -180,3 +180,19 @@ def test_rates_are_per_period_the_frames_fill(paper_short: Scenario) -> None:
     assert traffic["bits_per_second"] == traffic["wire_bits"] / periods
     assert traffic["bus_load"] == pytest.approx(nodes["plant"]["timing"]["utilisation"],
                                                 rel=1e-12)
+
+
+def test_two_timed_segments_share_one_clock(paper_short: Scenario, tmp_path) -> None:
+    """A frame a node sends on the backbone in reaction to a SENSOR frame on the plant
+    segment is queued at that SENSOR frame's delivery, not at the backbone's last delivery
+    (its clock stood still): before, REFRESH_3 of step 0 was delivered at 1.108 ms, before
+    the SENSOR_3 it answers (1.160 ms). The logger's capture is then in time order across
+    both channels, as one capture of the network would be."""
+    from canconsensus.replay import replay
+
+    s = paper_short.with_overrides(duration_s=0.5, extra={"can": {"plant_io": "separate"}})
+    log = tmp_path / "run.asc"  # a format that keeps no channel names
+    run_cosim(s, bus=BusConfig("timed", bitrate=500_000), log_paths=[log])
+    stamps = [m.timestamp for m in can.LogReader(str(log))]
+    assert stamps == sorted(stamps)
+    assert replay(log, scenario=s)["timestamps_backwards"] == 0

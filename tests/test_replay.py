@@ -427,6 +427,7 @@ def test_replay_meter_equals_traffic_meter_on_any_frames(msgs: list[can.Message]
 
 FOREIGN = [
     can.Message(timestamp=2.05, arbitration_id=0x7FF, is_extended_id=False, data=b"\x01\x02"),
+    can.Message(timestamp=9.5, arbitration_id=0x7FF, is_extended_id=False, data=b"\x03"),
     can.Message(timestamp=2.05, arbitration_id=0x1FF, is_extended_id=False, data=b"\x00" * 5),
     # SENSOR_0's ID on one byte: a frame the DBC names but cannot read, malformed
     can.Message(timestamp=2.06, arbitration_id=0x300, is_extended_id=False, data=b"\x00"),
@@ -441,6 +442,10 @@ def _check_foreign(got: dict[str, Any], live: dict[str, Any]) -> None:
     assert got["by_class"]["OTHER"]["frames"] == len(FOREIGN)
     extra = sum(frame_bits(m.arbitration_id, m.data, m.is_extended_id) for m in FOREIGN)
     assert got["wire_bits"] == live["wire_bits"] + extra
+    # Foreign frames add their bits, not their time: the run still lasts its SENSOR steps
+    # (frames after the run's end stretched every rate to the capture's length before).
+    duration = live["wire_bits"] / live["bits_per_second"]
+    assert got["bits_per_second"] == pytest.approx((live["wire_bits"] + extra) / duration)
     for key in ("final_position_error", "final_velocity_error", "rms_position_error"):
         assert got[key] == live[key]
 

@@ -102,7 +102,7 @@ def test_study_file_with_a_byte_order_mark(tmp_path: Path) -> None:
 def _flat(summary: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in summary.items():
-        if key in ("by_class", "by_channel", "logs", "wall_time_s", "quantizer"):
+        if key in ("by_class", "by_channel", "logs", "files", "wall_time_s", "quantizer"):
             continue
         if isinstance(value, dict):
             for sub, v in value.items():

@@ -339,10 +339,14 @@ def _drive_timed(
     ]
     polled = {id(bus): (node, bus, slots) for node, bus, slots in polls}
 
+    # The logger takes what waits on all its buses at once, in delivery order: drained bus
+    # by bus, a run with its plant I/O on a second segment would log the two interleaved.
+    logger_buses = {id(n): n.unique_buses() for n in nodes if isinstance(n, LoggerNode)}
+
     def drain(node: Any, bus: Any, slots: list[int] | None, now: float) -> None:
         node._now = now
         if slots is None:
-            node.receive_all(bus)
+            node.receive_all_in_order(logger_buses[id(node)])
             return
         inbox = bus.inbox
         while inbox:
@@ -392,6 +396,12 @@ def _drive_timed(
                     t_delivery, first = t, seg
             if first is not None and t_delivery <= t_wake:
                 first.advance()
+                # One virtual time for every segment: a frame that a node sends on another
+                # segment in reaction to this one is queued now, not at that segment's last
+                # delivery (its clock stood still while this one ran on).
+                for seg in segments:
+                    if seg is not first:
+                        seg.advance_until(first.now)
                 poll_all = True
                 continue
         if t_wake == inf:

@@ -15,6 +15,7 @@ import contextlib
 import logging
 import multiprocessing as mp
 import queue
+import signal
 import threading
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
@@ -118,7 +119,16 @@ class LogWriterProcess:
             target=_serve, args=(child, [str(p) for p in paths], scenario_toml, dbc_text),
             name="canconsensus-log-writer",
         )
-        self._proc.start()
+        # The child ignores SIGINT from its first instruction: it inherits the ignored
+        # disposition (and Python keeps it), so a Ctrl-C while it still imports cannot
+        # kill it with a traceback of its own either. Only the main thread may set it.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            self._proc.start()
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
         child.close()
         self._batch: list[Frame] = []
         self._closed = False

@@ -19,7 +19,7 @@ from .metrics import consensus_metrics
 from .reference import RunResult
 
 __all__ = [
-    "RUN_FILES", "remove_stale_outputs", "replace_text", "summarize", "write_json",
+    "previous_run_files", "remove_stale_outputs", "replace_text", "summarize", "write_json",
     "write_run_outputs",
 ]
 
@@ -42,6 +42,12 @@ def replace_text(path: Path, text: str) -> None:
     stays. A FIFO, a device (``/dev/stdout``) or a socket is written into directly, as
     a shell redirection would: renaming over it would put a regular file in its place.
     """
+    if _is_open_descriptor(path):
+        # /dev/stdout, /dev/fd/3: a file the shell opened for us, with the mode it chose
+        # (``>>`` appends). Reopened for appending, writes land where the shell's would.
+        with path.open("a", encoding="utf-8") as fh:
+            fh.write(text)
+        return
     if path.exists() and not path.is_file() and not path.is_dir():  # stat follows links
         with path.open("w", encoding="utf-8") as fh:
             fh.write(text)
@@ -56,6 +62,14 @@ def replace_text(path: Path, text: str) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
         raise
+
+
+def _is_open_descriptor(path: Path) -> bool:
+    """Whether ``path`` names a descriptor of this process (Linux: /dev/fd -> /proc/self/fd)."""
+    text = str(path)
+    if text in ("/dev/stdout", "/dev/stderr") or text.startswith(("/dev/fd/", "/proc/self/fd/")):
+        return True
+    return path.is_symlink() and os.path.realpath(path).startswith("/proc/")
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -100,10 +114,13 @@ def write_run_outputs(
     extra: dict[str, Any] | None = None,
     plots: bool = True,
     written: list[Path] | None = None,
+    also: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Write summary.json, trajectory.csv and the plots; returns the summary.
 
-    ``written``, if given, gets the path of every file written.
+    summary.json lists under ``files`` every file of the run: these, and ``also`` (the
+    run's logs and traffic plots, written by others). ``written``, if given, gets the
+    path of every file written here.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(result)
@@ -117,6 +134,7 @@ def write_run_outputs(
         from .plots import plot_trajectory  # matplotlib only when plotting
 
         paths += plot_trajectory(result.trajectory, out_dir, title=f"({result.scenario.name})")
+    summary["files"] = sorted({p.name for p in paths} | set(also) | {"summary.json"})
     write_json(out_dir / "summary.json", summary)
     paths.append(out_dir / "summary.json")
     if written is not None:
@@ -124,23 +142,29 @@ def write_run_outputs(
     return summary
 
 
-#: Every file a run may write into its folder (besides ``run.<log format>``).
-RUN_FILES = (
-    "summary.json", "trajectory.csv", "zoom_k.png", "quantization_error.png", "speeds.png",
-    "speed_errors.png", "position_errors.png", "positions.png", "bits_per_second.png",
-    "bus_load.png",
-)
+def previous_run_files(out_dir: Path) -> list[str]:
+    """The files an earlier run listed in its summary.json (none if it listed none)."""
+    try:
+        files = json.loads((out_dir / "summary.json").read_text("utf-8")).get("files", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    if not isinstance(files, list):
+        return []
+    # plain names only: a summary.json edited by hand cannot reach outside the folder
+    return [f for f in files if isinstance(f, str) and f and "/" not in f and "\\" not in f
+            and f not in (".", "..")]
 
 
 def remove_stale_outputs(
-    out_dir: Path, names: Sequence[str], written: Sequence[Path]
+    out_dir: Path, previous: Sequence[str], written: Sequence[Path]
 ) -> list[Path]:
-    """After a run succeeded: take away the files of an earlier run that this one did not
-    write again (its plots after ``--no-plots``, its run.mcap after ``--log-format csv``), so
-    the folder describes one run. Only the given names: a user's own files stay."""
+    """After a run succeeded: take away the files that the earlier run in this folder wrote
+    (as its summary.json lists them) and this one did not write again (its plots after
+    ``--no-plots``, its run.mcap after ``--log-format csv``), so the folder describes one
+    run. Files no run of ours listed (a user's own) stay."""
     keep = {p.name for p in written}
     removed = []
-    for name in names:
+    for name in previous:
         path = out_dir / name
         if name not in keep and path.is_file():
             path.unlink()

@@ -736,11 +736,11 @@ def replay(
     }
     summary.update(meter.summary())
     # A log is written in order of reception; frames stamped earlier than the frame before
-    # them (a log spliced or sorted by hand, clocks of several channels) make the windows
-    # and the step filing unreliable: say how many.
+    # them on their channel (a log spliced or sorted by hand) make the windows and the step
+    # filing unreliable: say how many.
     times = np.asarray(meter._times, dtype=float)
-    summary["timestamps_backwards"] = int(np.count_nonzero(np.diff(times) < 0))
-    summary["log_span_s"] = float(times.max() - times[0]) if times.size else 0.0
+    summary["timestamps_backwards"] = meter.timestamps_backwards
+    summary["log_span_s"] = float(times.max() - times.min()) if times.size else 0.0
     summary["elapsed_s"] = elapsed
     summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
     if out_dir is not None:

@@ -60,6 +60,12 @@ class TrafficMeter:
     _sync_step: int | None = None
     _sensor: dict[int, dict[int, tuple[float, float]]] = field(default_factory=dict)
     _info_bits_by_id: dict[int, int] = field(default_factory=dict)
+    #: When the run began, if the meter's clock knows it (a live run in virtual time: 0);
+    #: None for a log, whose first frames may be anyone's.
+    run_start_s: float | None = None
+    #: frames stamped earlier than the frame before them on the same channel
+    timestamps_backwards: int = 0
+    _last_by_channel: dict[str, float] = field(default_factory=dict)
     _first_ts: float | None = None
     _last_ts: float | None = None
     closed: bool = False
@@ -139,6 +145,7 @@ class TrafficMeter:
         acc[2] += len(data)
         if known is not None:
             acc[3] += known.info_bits
+        self._in_order("" if channel is None else str(channel), timestamp)
         self._times.append(timestamp)
         self._bits.append(bits)
         self._classes.append(cls)
@@ -168,18 +175,28 @@ class TrafficMeter:
         c = self.by_class[kind]
         c["frames"] += 1
         c["wire_bits"] += bits
-        ch = self.by_channel[str(channel if channel is not None else msg.channel or "")]
+        ch_key = str(channel if channel is not None else msg.channel or "")
+        ch = self.by_channel[ch_key]
         ch["frames"] += 1
         ch["wire_bits"] += bits
         ts = float(msg.timestamp)
         if self._first_ts is None:
             self._first_ts = ts
         self._last_ts = ts
+        self._in_order(ch_key, ts)
         self._times.append(ts)
         self._bits.append(bits)
         self._classes.append(kind)
         if decoded is not None:
             self._note(decoded.kind, decoded.agent, decoded.values)
+
+    def _in_order(self, channel: str, timestamp: float) -> None:
+        """Count a frame stamped earlier than the one before it on its channel (a logger
+        that drains two buses in turn interleaves them; that is no disorder)."""
+        last = self._last_by_channel.get(channel)
+        if last is not None and timestamp < last:
+            self.timestamps_backwards += 1
+        self._last_by_channel[channel] = timestamp
 
     def _note(self, kind: str, agent: int, values: dict[str, Any]) -> None:
         """SYNC frames set the step; SENSOR frames give the accuracy figures."""
@@ -238,10 +255,26 @@ class TrafficMeter:
             h = self.scenario.control_period_s
             steps = sorted(self._sensor)
             periods = (steps[-1] - steps[0] + 1) * h
-            # Unless the SENSOR frames stopped while traffic went on (a node flooding the
-            # bus starves them): then the frames' own span is the run's length.
-            return span if span > periods + h else periods
+            # Unless the SENSOR frames came late or stopped while the run went on (a node
+            # flooding the bus delays them all): then the run lasted from its start to its
+            # last frame. Frames the DBC does not know (another device; a capture started
+            # early or stopped late) do not make a run longer.
+            known = self._known_span()
+            return known if known > periods + h else periods
         return span
+
+    def _known_span(self) -> float:
+        """From the run's start (or the start of the first frame the DBC knows) to the end
+        of the last frame it knows."""
+        classes = np.asarray(self._classes)
+        index = np.flatnonzero(classes != "OTHER")
+        if index.size == 0:
+            return 0.0
+        first, last = int(index[0]), int(index[-1])
+        start = self._times[first] - self._bits[first] / self.scenario.bitrate  # ends stamped
+        if self.run_start_s is not None:
+            start = min(start, self.run_start_s)
+        return self._times[last] - start
 
     def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, x1, x2) over steps at which every hanging point reported."""

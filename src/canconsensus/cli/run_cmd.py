@@ -10,7 +10,7 @@ from typing import Any
 
 from ..cosim import BusConfig, jitter_summary, run_cosim
 from ..errors import CanConsensusError
-from ..outputs import RUN_FILES, remove_stale_outputs, write_run_outputs
+from ..outputs import previous_run_files, remove_stale_outputs, write_run_outputs
 from ..processes import run_processes
 from ..reference import run_reference
 from ..scenario import Scenario
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             )
     scenario = scenario_from_args(args)
     out: Path = args.out or Path("canconsensus-out") / scenario.name
-    created = not out.exists()
+    created = _first_missing(out)  # the top folder this run makes, if it makes one
     make_out_dir(out)
     started = time.perf_counter()
     partials: list[Path] = []
@@ -97,9 +97,27 @@ def run(args: argparse.Namespace) -> int:
         for partial in partials:
             with contextlib.suppress(OSError):
                 partial.unlink(missing_ok=True)
-        if created and not done:  # a folder this run made and never filled
-            with contextlib.suppress(OSError):
-                out.rmdir()  # only if empty
+        if created is not None and not done:  # folders this run made and never filled
+            _remove_empty_tree(created)
+
+
+def _first_missing(path: Path) -> Path | None:
+    """The outermost folder of ``path`` that does not exist yet (None: it exists)."""
+    missing = None
+    for folder in (path, *path.parents):
+        if folder.exists():
+            break
+        missing = folder
+    return missing
+
+
+def _remove_empty_tree(top: Path) -> None:
+    """Remove ``top`` and the folders under it, deepest first, as far as they are empty."""
+    folders = sorted((p for p in top.rglob("*") if p.is_dir() and not p.is_symlink()),
+                     key=lambda p: len(p.parts), reverse=True)
+    for folder in [*folders, top]:
+        with contextlib.suppress(OSError):
+            folder.rmdir()  # only if empty
 
 
 def partial_name(path: Path) -> Path:
@@ -154,12 +172,16 @@ def _run(
                 0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out
             )
     extra["wall_time_s"] = time.perf_counter() - started
+    previous = previous_run_files(out)
     written: list[Path] = list(traffic_plots)
-    summary = write_run_outputs(result, out, extra, plots=not args.no_plots, written=written)
+    summary = write_run_outputs(
+        result, out, extra, plots=not args.no_plots, written=written,
+        also=[p.name for p in [*traffic_plots, *log_paths]],
+    )
     for final, partial in zip(log_paths, partials, strict=True):
         if partial.exists():
             written.append(partial.replace(final))
-    remove_stale_outputs(out, [*RUN_FILES, *(f"run.{fmt}" for fmt in LOG_FORMATS)], written)
+    remove_stale_outputs(out, previous, written)
     print(headline(summary, headline_traffic, out))
     return 0
 

@@ -40,6 +40,8 @@ class LoggerNode(Node):
     ) -> None:
         super().__init__(*args, **kwargs)
         self.meter = TrafficMeter(self.scenario, self.codec)
+        if not self.realtime:
+            self.meter.run_start_s = 0.0  # virtual time: the plant opens step 0 at t = 0
         self.writers: list[can.Listener] = []
         self.writer_process: LogWriterProcess | None = None
         self._channel_names: dict[int, str] = {}
@@ -71,6 +73,20 @@ class LoggerNode(Node):
     def receive_all(self, bus: can.BusABC) -> None:
         """:meth:`receive` every frame waiting on ``bus`` (what a lockstep driver calls)."""
         while (msg := bus.recv(0)) is not None:
+            self.receive(msg, bus)
+
+    def receive_all_in_order(self, buses: list[can.BusABC]) -> None:
+        """:meth:`receive_all` of several buses at once, merged by timestamp (stable: equal
+        times keep the buses' order), as one capture of the whole network would list them."""
+        if len(buses) == 1:
+            self.receive_all(buses[0])
+            return
+        waiting: list[tuple[float, can.Message, can.BusABC]] = []
+        for bus in buses:
+            while (msg := bus.recv(0)) is not None:
+                waiting.append((float(msg.timestamp), msg, bus))
+        waiting.sort(key=lambda item: item[0])
+        for _, msg, bus in waiting:
             self.receive(msg, bus)
 
     def handle(self, msg: can.Message) -> None:  # pragma: no cover - receive() is used
