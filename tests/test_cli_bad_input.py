@@ -296,6 +296,19 @@ def test_derived_omega_from_rho_for_a_uniform_quantizer(
     assert line.startswith(f"canconsensus design: error: {path}: zoom: M: range too small")
 
 
+def test_a_library_warning_does_not_add_a_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """python-can's TRC reader warned "Failed to parse message ''" above our one line."""
+    empty = tmp_path / "empty.trc"
+    empty.write_text("\n", encoding="utf-8")
+    proc = cli("replay", str(empty))
+    assert proc.returncode == 1
+    assert one_line(proc.stderr).endswith(f"{empty}: no CAN frames could be read")
+    verbose = cli("-v", "replay", str(empty))
+    assert "TRCReader" in verbose.stderr  # -v still shows it
+
+
 def test_an_unexpected_error_is_still_one_line(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

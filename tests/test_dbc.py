@@ -110,6 +110,14 @@ def test_mismatched_dbc_is_one_clear_error(tmp_path: Path, paper: Scenario) -> N
     missing.write_text(text[:start] + text[end:], encoding="utf-8")
     with pytest.raises(DbcError, match=r"message CMD_2 \(0x202\) is missing"):
         load_database(missing, paper)
+    # two messages on one frame ID: cantools keeps the second and only warns, and the
+    # check then said "signal SENSOR_0_CNT is missing", which was not the problem
+    assert "BO_ 769 SENSOR_1:" in text
+    twice = tmp_path / "twice.dbc"
+    twice.write_text(text.replace("BO_ 769 SENSOR_1:", "BO_ 768 SENSOR_1:"), encoding="utf-8")
+    with pytest.raises(DbcError, match=r"frame ID 0x300 is given to two messages, "
+                                       r"SENSOR_0 and SENSOR_1"):
+        load_database(twice, paper)
     broken = tmp_path / "broken.dbc"
     broken.write_text("BO_ this is not a DBC", encoding="utf-8")
     with pytest.raises(DbcError, match="not a valid DBC"):

@@ -287,6 +287,12 @@ def load_database(source: str | Path, scenario: Scenario) -> Database:
 
 def check_database(db: Database, scenario: Scenario, where: str = "DBC") -> None:
     """The DBC must hold every message the scenario needs, each signal wide enough."""
+    seen: dict[int, str] = {}
+    for message in db.messages:  # cantools keeps the last of two and only warns
+        other = seen.setdefault(message.frame_id, message.name)
+        if other != message.name:
+            raise DbcError(f"{where}: frame ID 0x{message.frame_id:03X} is given to two "
+                           f"messages, {other} and {message.name}")
     expected = build_database(scenario)
     for want in expected.messages:
         try:

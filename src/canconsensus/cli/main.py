@@ -49,6 +49,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if args.verbose == 0:
+        # python-can's and cantools' own warnings (a log line their reader skips, a retry
+        # per connection attempt, a bus left open by a failed constructor, a DBC message
+        # overwritten) would add lines to our one-line errors, which say what matters;
+        # -v shows them.
+        for name in ("can", "cantools"):
+            logging.getLogger(name).setLevel(logging.ERROR)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
