@@ -52,8 +52,6 @@ def open_writers(
 
 def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str | None) -> None:
     """The writer process: frames and fault events in, log files out."""
-    import signal
-
     # Ctrl-C reaches the whole process group. The parent decides what an interrupt
     # means and closes the pipe; the writer finishes writing what reached it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)

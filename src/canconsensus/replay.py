@@ -655,7 +655,8 @@ def _database_for(
 MAX_WINDOWS = 10**7
 
 
-def _check_time_span(path: Path, meter: TrafficMeter) -> None:
+def _check_time_span(path: Path, meter: TrafficMeter) -> float:
+    """The log's span from its first frame to its latest, seconds; one line if unusable."""
     times = np.asarray(meter._times, dtype=float)
     bad = np.flatnonzero(~np.isfinite(times))
     if bad.size:
@@ -671,6 +672,7 @@ def _check_time_span(path: Path, meter: TrafficMeter) -> None:
             f"a span of more than {MAX_WINDOWS * PEAK_WINDOW_S:.0f} s cannot be binned "
             "(a stray timestamp?)"
         )
+    return span
 
 
 def replay(
@@ -722,7 +724,7 @@ def replay(
     if meter.frames == 0:
         note = f": {damage.note()}" if damage is not None else ""
         raise LogFormatError(f"{p}: no CAN frames could be read{note}")
-    _check_time_span(p, meter)
+    span = _check_time_span(p, meter)
     summary: dict[str, Any] = {
         "mode": "replay",
         "source": str(p),
@@ -738,9 +740,8 @@ def replay(
     # A log is written in order of reception; frames stamped earlier than the frame before
     # them on their channel (a log spliced or sorted by hand) make the windows and the step
     # filing unreliable: say how many.
-    times = np.asarray(meter._times, dtype=float)
     summary["timestamps_backwards"] = meter.timestamps_backwards
-    summary["log_span_s"] = float(times.max() - times.min()) if times.size else 0.0
+    summary["log_span_s"] = span  # from the first frame, as --play times it
     summary["elapsed_s"] = elapsed
     summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
     if out_dir is not None:

@@ -249,8 +249,6 @@ class TrafficMeter:
         30.01 s); dividing by n periods would overstate every rate by 1/n.
         """
         self.flush()
-        span = (self._last_ts - self._first_ts
-                if self._first_ts is not None and self._last_ts is not None else 0.0)
         if self._sensor:
             h = self.scenario.control_period_s
             steps = sorted(self._sensor)
@@ -261,16 +259,18 @@ class TrafficMeter:
             # early or stopped late) do not make a run longer.
             known = self._known_span()
             return known if known > periods + h else periods
-        return span
+        if self._first_ts is None or self._last_ts is None:
+            return 0.0
+        return self._last_ts - self._first_ts
 
     def _known_span(self) -> float:
         """From the run's start (or the start of the first frame the DBC knows) to the end
         of the last frame it knows."""
-        classes = np.asarray(self._classes)
-        index = np.flatnonzero(classes != "OTHER")
-        if index.size == 0:
+        classes = self._classes
+        first = next((i for i, c in enumerate(classes) if c != "OTHER"), None)
+        if first is None:
             return 0.0
-        first, last = int(index[0]), int(index[-1])
+        last = len(classes) - 1 - next(i for i, c in enumerate(reversed(classes)) if c != "OTHER")
         start = self._times[first] - self._bits[first] / self.scenario.bitrate  # ends stamped
         if self.run_start_s is not None:
             start = min(start, self.run_start_s)

@@ -218,6 +218,10 @@ _FLAG_KEYS = (
 )
 
 
+#: The fault flags (attribute, flag): the overrides that set a key of ``[faults]``.
+FAULT_FLAGS = tuple((attr, flag) for attr, flag, key in _FLAG_KEYS if key.startswith("faults."))
+
+
 def _blame_flag(args: argparse.Namespace, source: str, exc: ScenarioError) -> ScenarioError:
     """An error in a key that a flag set names the flag (the user never wrote the key)."""
     text = str(exc)

@@ -16,6 +16,7 @@ from ..reference import run_reference
 from ..scenario import Scenario
 from .bus_args import add_bus_arguments, bus_config, open_buses
 from .common import (
+    FAULT_FLAGS,
     LOG_FORMATS,
     add_scenario_argument,
     add_scenario_overrides,
@@ -65,10 +66,7 @@ def check_bus(config: BusConfig, scenario: Scenario) -> None:
 #: What only a run over a bus has: (attribute, flag) that --reference refuses.
 _BUS_ONLY = (
     ("interface", "-i"), ("channel", "-c"), ("bus", "--bus"), ("plant_channel", "--plant-channel"),
-    ("log_formats", "--log-format"), ("step_timeout", "--step-timeout"), ("loss", "--loss"),
-    ("loss_all", "--loss-all"), ("burst", "--burst"), ("corrupt", "--corrupt"),
-    ("silent", "--silent"), ("delay", "--delay"), ("jitter", "--jitter"), ("babble", "--babble"),
-    ("bus_off", "--bus-off"),
+    ("log_formats", "--log-format"), ("step_timeout", "--step-timeout"), *FAULT_FLAGS,
 )
 
 
