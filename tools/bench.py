@@ -263,32 +263,31 @@ def _spin(n: int) -> int:
     return x
 
 
-def _spin_in_processes(processes: int) -> float:
-    """Wall time of one fixed pure-Python loop in each of ``processes`` started processes."""
-    import multiprocessing as mp
-
-    with mp.get_context("spawn").Pool(processes) as pool:
-        pool.map(_spin, [1] * processes)  # started and warm
-        t0 = time.perf_counter()
-        pool.map(_spin, [10_000_000] * processes, chunksize=1)
-        return time.perf_counter() - t0
-
-
 def _paper_cosim(_: int) -> None:
     run_cosim(load_scenario("paper"))
 
 
-def _cosims_in_processes(processes: int) -> float:
-    """Wall time of one paper co-simulation in each of ``processes`` started processes: the
-    sweep's own work, which shares caches and memory where a spin loop shares nothing."""
+def _in_processes(work: Callable[[int], Any], arg: int, warm: int, processes: int) -> float:
+    """Wall time of ``work(arg)`` in each of ``processes`` started processes, once each has
+    run ``work(warm)`` (started, imports done)."""
     import multiprocessing as mp
 
     with mp.get_context("spawn").Pool(processes) as pool:
-        pool.map(_spin, [1] * processes)  # started
-        pool.map(_paper_cosim, [0] * processes, chunksize=1)  # imported and warm
+        pool.map(work, [warm] * processes, chunksize=1)  # started and warm
         t0 = time.perf_counter()
-        pool.map(_paper_cosim, [0] * processes, chunksize=1)
+        pool.map(work, [arg] * processes, chunksize=1)
         return time.perf_counter() - t0
+
+
+def _spin_in_processes(processes: int) -> float:
+    """A fixed pure-Python loop in each of ``processes`` processes: it shares nothing."""
+    return _in_processes(_spin, 10_000_000, 1, processes)
+
+
+def _cosims_in_processes(processes: int) -> float:
+    """One paper co-simulation in each of ``processes`` processes: the sweep's own work,
+    which shares caches and memory where a spin loop shares nothing."""
+    return _in_processes(_paper_cosim, 0, 0, processes)
 
 
 def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
