@@ -19,6 +19,11 @@ File layout written by :class:`McapWriter`:
 :class:`McapReader` reads the raw frame channel back sequentially (in file order) and
 tolerates truncated files: it yields every frame of every complete chunk, then stops
 cleanly and records what happened in :attr:`McapReader.damaged`.
+
+python-can imports this module for *every* ``can.Logger(...)`` and ``can.LogReader(...)``
+call, whatever the file suffix, so it imports nothing heavy at module level: cantools only
+when a DBC is given as path or text, and :class:`canconsensus.dbc.SignalPacking` (which
+brings numpy and the scenario code with it) only when decoded channels are registered.
 """
 
 from __future__ import annotations
@@ -33,10 +38,9 @@ import time
 from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, BinaryIO, cast
+from typing import IO, TYPE_CHECKING, Any, BinaryIO, cast
 
 import can
-import cantools
 from can.io.generic import BinaryIOMessageReader, BinaryIOMessageWriter
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -44,7 +48,8 @@ from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from .dbc import SignalPacking
+if TYPE_CHECKING:
+    from .dbc import SignalPacking
 
 try:  # optional: chunk compression
     import zstandard
@@ -247,6 +252,10 @@ def _load_database(
     given = [x is not None for x in (database, dbc_path, dbc_text)]
     if sum(given) > 1:
         raise ValueError("give at most one of database=, dbc_path=, dbc_text=")
+    if dbc_path is None and dbc_text is None:
+        return database, None
+    import cantools  # only when a DBC is to be parsed
+
     if dbc_path is not None:
         raw = Path(dbc_path).read_bytes()  # attached byte for byte
         text = raw.decode("utf-8", errors="replace")
@@ -415,6 +424,8 @@ class McapWriter(BinaryIOMessageWriter):
 
     def _register_decoded_channels(self, db: Any) -> None:
         """One JSON channel per DBC message, cached by arbitration id."""
+        from .dbc import SignalPacking  # heavy (numpy, scenario): only with a DBC
+
         for message in db.messages:
             signals = {
                 sig.name: {

@@ -38,7 +38,10 @@ extended frame ``67 + 8n`` bits (interframe space included).
 
 Everything here is pure computation: no I/O and no python-can import; any
 object with the attributes of a :class:`can.Message` is accepted by
-:func:`frame_bits_for_message`.
+:func:`frame_bits_for_message`.  numpy is imported only inside
+:func:`windowed_bits` and :func:`bus_load`, so the frame-length functions (all
+that :mod:`canconsensus.timedbus`, a python-can plugin loaded by every
+``can.Bus(interface="timed")``, needs) import nothing heavy.
 """
 
 from __future__ import annotations
@@ -47,9 +50,10 @@ import re
 from array import array
 from collections.abc import Iterable, Sequence
 from functools import lru_cache
-from typing import Final, Protocol
+from typing import TYPE_CHECKING, Final, Protocol
 
-import numpy as np
+if TYPE_CHECKING:  # numpy is imported where it is used: this module is plugin-light
+    import numpy as np
 
 __all__ = [
     "CRC15_POLY",
@@ -553,6 +557,8 @@ def windowed_bits(
     none).  Divide by ``window_s`` for bits per second, or by
     ``bitrate * window_s`` for bus load.
     """
+    import numpy as np
+
     if window_s <= 0:
         raise ValueError("window_s must be positive")
     t = np.asarray(times, dtype=float)
@@ -599,6 +605,8 @@ def bus_load(
     pairs = list(bit_counts_and_times)
     if not pairs:
         return 0.0, 0.0
+    import numpy as np
+
     times = np.fromiter((float(p[0]) for p in pairs), dtype=float, count=len(pairs))
     bits = np.fromiter((int(p[1]) for p in pairs), dtype=np.int64, count=len(pairs))
     if np.any(bits < 0):
