@@ -264,6 +264,8 @@ def test_run_bad_bus_names_the_bus(tmp_path: Path, capsys: pytest.CaptureFixture
     assert not list(tmp_path.iterdir())
 
 
+# On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
+@pytest.mark.socketcan
 def test_run_bus_missing_a_backend_argument_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -405,12 +407,16 @@ def test_node_output_files_checked_first(
     assert time.monotonic() - started < 10  # not after waiting for frames that never come
 
 
+# On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
+@pytest.mark.socketcan
 def test_node_bad_bus_names_the_bus(capsys: pytest.CaptureFixture[str]) -> None:
     code, line = call(capsys, "node", "plant", "single", "-i", "socketcan", "-c", "nosuch0")
     assert code == 1
     assert "-i socketcan -c nosuch0: cannot open the bus" in line
 
 
+# On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
+@pytest.mark.socketcan
 def test_replay_damaged_mcap_is_one_line(tmp_path: Path) -> None:
     # McapReader's own warning came on top of the error line before.
     path = tmp_path / "cut.mcap"

@@ -26,6 +26,7 @@ from typing import Any
 import can
 import numpy as np
 
+from . import socketcan
 from .dbc import FrameCodec, build_database, message_class
 from .errors import CanConsensusError, NodeTimeoutError
 from .nodes.base import BACKBONE, PLANT_BUS, Node
@@ -35,6 +36,7 @@ from .nodes.plant import PlantNode
 from .outputs import replace_text
 from .reference import RunResult
 from .scenario import Scenario
+from .traffic import Clock
 from .trajectory import Trajectory
 
 LOG = logging.getLogger(__name__)
@@ -64,15 +66,43 @@ class BusConfig:
             plant_channel = f"{channel}-plant"
         return BusConfig(self.interface, channel, plant_channel, self.bitrate, dict(self.kwargs))
 
-    def open(self, channel: str) -> can.BusABC:
+    def open(self, channel: str | None, *, virtual_time: bool = True) -> can.BusABC:
+        """A python-can bus on ``channel`` (None: the interface's default channel).
+
+        ``virtual_time``: frames on the virtual bus keep the timestamps their senders
+        gave them (a node's step time) instead of the time of sending.
+        """
         kwargs: dict[str, Any] = dict(self.kwargs)
-        if self.interface in ("virtual", "remote"):
+        if virtual_time and self.interface in ("virtual", "remote"):
             # Virtual time: frames keep the step time their sender stamped
             # (a remote server hands this on to its virtual bus).
             kwargs.setdefault("preserve_timestamps", True)
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
-        return can.Bus(interface=self.interface, channel=channel, **kwargs)
+        if self.interface != "socketcan":
+            return can.Bus(interface=self.interface, channel=channel, **kwargs)
+        socketcan.check_interface(channel or "")
+        try:
+            bus = can.Bus(interface=self.interface, channel=channel, **kwargs)
+        except OSError as exc:
+            socketcan.close_half_open(exc)
+            raise
+        # A node that falls behind a burst must not lose frames in the kernel.
+        socketcan.enlarge_receive_buffer(bus)
+        return bus
+
+    def clock(self, realtime: bool) -> Clock:
+        """How the logger times frames on these buses.
+
+        The virtual bus (and a python-can-remote server hosting one) keeps the step time
+        each sender stamped, and the timed bus stamps its own virtual time; a bus that
+        stamps the wall clock (SocketCAN and every hardware interface) tells the run's
+        time only when SYNC is paced by the wall clock (``realtime``). Otherwise each
+        frame is timed by the step it follows, as the virtual bus would have stamped it.
+        """
+        if realtime or self.interface in ("virtual", "remote", "timed"):
+            return Clock.TIMESTAMPS
+        return Clock.STEPS
 
     def open_for(self, scenario: Scenario) -> dict[str, can.BusABC]:
         buses = {BACKBONE: self.open(str(self.channel))}
@@ -93,6 +123,7 @@ def make_node(
     dbc_text: str | None = None,
     clocked: bool = False,
     writer_process: bool = False,
+    clock: Clock = Clock.TIMESTAMPS,
 ) -> Node:
     node: Node
     if role == "plant":
@@ -109,7 +140,7 @@ def make_node(
     elif role == "logger":
         return LoggerNode(  # records every frame: no acceptance filters
             scenario, codec, buses, realtime=realtime, log_paths=log_paths, dbc_text=dbc_text,
-            writer_process=writer_process,
+            writer_process=writer_process, clock=clock,
         )
     else:
         raise CanConsensusError(f"unknown node role {role!r}: plant, leader, follower or logger")
@@ -149,7 +180,7 @@ def run_cosim(
             try:
                 node = make_node(role, agent, scenario, codec, buses, realtime=realtime,
                                  log_paths=log_paths, dbc_text=text, clocked=timed,
-                                 writer_process=True)
+                                 writer_process=True, clock=config.clock(realtime))
             except BaseException:
                 for opened in {id(b): b for b in buses.values()}.values():
                     opened.shutdown()
@@ -459,12 +490,21 @@ def run_node(
     *,
     step_timeout: float = 2.0,
     idle_timeout: float = 30.0,
+    start_timeout: float = 300.0,
 ) -> dict[str, Any]:
-    """Run one node on its own buses until done (one OS process per node)."""
+    """Run one node on its own buses until done (one OS process per node).
+
+    Until its first frame a node waits up to ``start_timeout`` (the other nodes may
+    still be starting: a launcher, or a person, starts them one after another); after
+    it, a bus silent for ``idle_timeout`` means the run is gone.
+    """
     buses = node.unique_buses()
+    if isinstance(node, LoggerNode) and len(buses) > 1:
+        return _run_logger(node, buses, idle_timeout, max(start_timeout, idle_timeout))
     is_logger = isinstance(node, LoggerNode)
     node.start()
     last_frame = time.monotonic()
+    silence_limit = max(start_timeout, idle_timeout)
     # With two buses, alternate short waits; with one, block up to the deadline.
     slice_s = step_timeout if len(buses) == 1 else 0.002
     waited = 0.0
@@ -483,13 +523,72 @@ def run_node(
         if got:
             last_frame = now
             waited = 0.0
+            silence_limit = idle_timeout
             continue
         waited += slice_s * len(buses)
-        if now - last_frame > idle_timeout:
-            raise NodeTimeoutError(f"{_key(node)}: no frame for {idle_timeout:g} s")
+        if now - last_frame > silence_limit:
+            what = "no frame" if silence_limit == idle_timeout else "no first frame"
+            raise NodeTimeoutError(f"{_key(node)}: {what} for {silence_limit:g} s")
         if waited >= step_timeout * (1 + node.deadline_rank) and node.waiting():
             waited = 0.0
             node.on_deadline()
+    return node.result()
+
+
+def _run_logger(
+    node: LoggerNode, buses: Sequence[can.BusABC], idle_timeout: float, start_timeout: float,
+    grace_s: float = 0.2,
+) -> dict[str, Any]:
+    """The logger on the backbone and the plant bus: one capture of both, in time order.
+
+    Read bus by bus, the two interleave wrongly: the closing SYNC on the backbone can be
+    read while the last CMD still waits on the plant bus, and in an unpaced run (timed by
+    step) a CMD read after the next SYNC would count in the next step. So the backbone
+    is drained first, then the plant bus, and a plant frame is taken only once a
+    backbone frame stamped at or after it has been read: by then every plant frame
+    stamped before that had been queued (the frames that open and close each step are the
+    backbone's). At the end both are drained for ``grace_s`` more.
+    """
+    backbone, *others = buses
+    held: list[tuple[float, int, can.Message, can.BusABC]] = []
+    order = itertools.count()  # ties keep the order of reading (backbone first)
+    watermark = -math.inf
+
+    def read(bus: can.BusABC, timeout: float) -> int:
+        nonlocal watermark
+        n = 0
+        while (msg := bus.recv(timeout if n == 0 else 0)) is not None:
+            ts = float(msg.timestamp)
+            if bus is backbone:
+                watermark = max(watermark, ts)
+            held.append((ts, next(order), msg, bus))
+            n += 1
+        return n
+
+    def emit(final: bool) -> None:
+        held.sort(key=lambda item: (item[0], item[1]))
+        cut = len(held) if final else next(
+            (i for i, item in enumerate(held) if item[0] > watermark), len(held))
+        for _, _, msg, bus in held[:cut]:
+            node.receive(msg, bus)
+        del held[:cut]
+
+    last_frame = time.monotonic()
+    silence_limit = start_timeout
+    while not node.done:
+        got = read(backbone, 0.002) + sum(read(bus, 0) for bus in others)
+        emit(final=False)
+        now = time.monotonic()
+        if got:
+            last_frame, silence_limit = now, idle_timeout
+        elif now - last_frame > silence_limit:
+            what = "no frame" if silence_limit == idle_timeout else "no first frame"
+            raise NodeTimeoutError(f"{_key(node)}: {what} for {silence_limit:g} s")
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline:
+        for bus in buses:
+            read(bus, 0.01)
+    emit(final=True)
     return node.result()
 
 

@@ -73,6 +73,7 @@ def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
 def _node_command(
     role: str, agent: int | None, scenario_file: Path, bus: BusConfig, out: Path,
     realtime: bool, log_paths: Sequence[Path], step_timeout: float | None = None,
+    go: Path | None = None, start_timeout: float = 300.0,
 ) -> tuple[list[str], Path, Path]:
     name = f"{role}_{agent}" if agent is not None else role
     result = out / f"{name}.json"
@@ -81,7 +82,9 @@ def _node_command(
     if agent is not None:
         cmd.append(str(agent))
     cmd += [str(scenario_file), "--result", str(result), "--ready", str(ready),
-            "-i", bus.interface, "-c", str(bus.channel)]
+            "-i", bus.interface, "-c", str(bus.channel), "--start-timeout", repr(start_timeout)]
+    if go is not None:
+        cmd += ["--wait-for", str(go)]
     if bus.plant_channel is not None:
         cmd += ["--plant-channel", bus.plant_channel]
     if bus.bitrate is not None:
@@ -106,8 +109,12 @@ def run_processes(
     log_paths: Sequence[Path] = (),
     timeout: float = 600.0,
     step_timeout: float | None = None,
+    start_timeout: float = 300.0,
 ) -> tuple[RunResult, dict[str, Any]]:
     """Run every node as its own OS process; (result, node results).
+
+    ``start_timeout`` bounds how long the nodes may take to open their buses; ``timeout``
+    how long the run may take after that.
 
     In virtual time a node can only tell a lost frame from a slow one by waiting:
     ``step_timeout`` (default 2 s; half a period with ``realtime``) is that wait, per
@@ -131,16 +138,23 @@ def run_processes(
         elif scenario.plant_io == "separate" and config.plant_channel is None:
             raise CanConsensusError("plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
         roles: list[tuple[str, int | None]] = [
-            ("leader", None), *[("follower", i) for i in range(1, scenario.n_followers + 1)],
-            ("logger", None),
+            ("plant", None), ("leader", None),
+            *[("follower", i) for i in range(1, scenario.n_followers + 1)], ("logger", None),
         ]
         procs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
+        readies: dict[str, Path] = {}
         logs = nodes_dir / "stderr"
         logs.mkdir(exist_ok=True)
+        # Every node starts at once and says when its bus is open; the plant, the SYNC
+        # master, opens the run only when all have (a node's start-up may take seconds on
+        # a slow machine, and must not race the run).
+        go = nodes_dir / "go"
+        go.unlink(missing_ok=True)
 
-        def spawn(role: str, agent: int | None, wait_ready: bool) -> None:
+        def spawn(role: str, agent: int | None) -> None:
             cmd, result, ready = _node_command(
-                role, agent, scenario_file, config, nodes_dir, realtime, log_paths, step_timeout
+                role, agent, scenario_file, config, nodes_dir, realtime, log_paths,
+                step_timeout, go if role == "plant" else None, start_timeout,
             )
             name = result.stem
             for stale in (result, ready):
@@ -148,21 +162,25 @@ def run_processes(
             err = stack.enter_context((logs / f"{name}.txt").open("wb"))
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
             procs[name] = (proc, result)
-            if wait_ready:
-                deadline = time.monotonic() + 60
-                while not ready.exists():
-                    if proc.poll() is not None:
-                        raise CanConsensusError(
-                            f"node {name} exited early: {_tail(logs / f'{name}.txt')}"
-                        )
-                    if time.monotonic() > deadline:
-                        raise NodeTimeoutError(f"node {name} did not open its bus within 60 s")
-                    time.sleep(0.02)
+            readies[name] = ready
 
         try:
             for role, agent in roles:
-                spawn(role, agent, wait_ready=True)
-            spawn("plant", None, wait_ready=False)  # the SYNC master goes last
+                spawn(role, agent)
+            deadline = time.monotonic() + start_timeout
+            while not all(ready.exists() for ready in readies.values()):
+                for name, (proc, _) in procs.items():
+                    if proc.poll() is not None and not readies[name].exists():
+                        raise CanConsensusError(
+                            f"node {name} exited early: {_tail(logs / f'{name}.txt')}"
+                        )
+                if time.monotonic() > deadline:
+                    late = ", ".join(n for n, r in readies.items() if not r.exists())
+                    raise NodeTimeoutError(
+                        f"node(s) {late} did not open their bus within {start_timeout:g} s"
+                    )
+                time.sleep(0.02)
+            go.touch()
             deadline = time.monotonic() + timeout
             for name, (proc, _) in procs.items():
                 remaining = max(0.1, deadline - time.monotonic())

@@ -103,7 +103,7 @@ SWEEP_KINDS = (
 assert set(SWEEP_KINDS) - {FLOAT32} == set(QUANTIZER_NAMES)
 DEFAULT_TARGET_ERROR = 2.5e-3
 DASK_CONNECT_TIMEOUT = "10s"
-POINT_FORMAT = 2  # bump when a point file's row changes meaning
+POINT_FORMAT = 3  # bump when a point file's row changes meaning
 COST_KEY = "bits_per_second"
 BACKBONE_KEY = "backbone_bits_per_second"
 # The final error without the luck of one sample: max over the last 10% of the run.
@@ -119,7 +119,7 @@ TRAFFIC_COLUMNS = (
     "sync_bits_per_second", "state_bits_per_second", "cmd_bits_per_second",
     "sensor_bits_per_second", "payload_bits_per_second", "information_bits_per_second",
     "frames", "wire_bits", "bitrate", "bus_load", "peak_bus_load", "unknown_frames",
-    "malformed_frames",
+    "malformed_frames", "clock", "kernel_rx_drops",
 )
 
 

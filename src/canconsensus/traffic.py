@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import can
@@ -22,10 +23,19 @@ from .metrics import consensus_metrics
 from .scenario import Scenario
 from .wire import data_frame_bits, frame_bits_for_message, windowed_bits
 
-__all__ = ["BACKBONE_CLASSES", "TrafficMeter"]
+__all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter"]
 
 BACKBONE_CLASSES = ("SYNC", "STATE")
 PEAK_WINDOW_S = 0.1
+#: SYNC frames whose median spacing is within this fraction of the control period are paced
+PACED_TOLERANCE = 0.02
+
+
+class Clock(StrEnum):
+    """How a meter times frames: by their timestamps, or by the control step they follow."""
+
+    TIMESTAMPS = "timestamps"
+    STEPS = "steps"
 
 
 @dataclass(frozen=True)
@@ -63,9 +73,14 @@ class TrafficMeter:
     #: When the run began, if the meter's clock knows it (a live run in virtual time: 0);
     #: None for a log, whose first frames may be anyone's.
     run_start_s: float | None = None
+    #: How frames are timed (:class:`Clock`); None: inferred from the SYNC frames (a log).
+    clock: Clock | None = None
     #: frames stamped earlier than the frame before them on the same channel
     timestamps_backwards: int = 0
     _last_by_channel: dict[str, float] = field(default_factory=dict)
+    #: per frame, the step of the SYNC it follows (-1: before the first SYNC)
+    _steps: list[int] = field(default_factory=list)
+    _sync_times: list[float] = field(default_factory=list)
     _first_ts: float | None = None
     _last_ts: float | None = None
     closed: bool = False
@@ -150,7 +165,9 @@ class TrafficMeter:
         self._bits.append(bits)
         self._classes.append(cls)
         if decoded is not None:
-            self._note(decoded.kind, decoded.agent, decoded.values)
+            self._note(decoded.kind, decoded.agent, decoded.values, timestamp)
+        step = self._sync_step
+        self._steps.append(-1 if step is None else step)
 
     def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
         """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""
@@ -188,7 +205,9 @@ class TrafficMeter:
         self._bits.append(bits)
         self._classes.append(kind)
         if decoded is not None:
-            self._note(decoded.kind, decoded.agent, decoded.values)
+            self._note(decoded.kind, decoded.agent, decoded.values, ts)
+        step = self._sync_step
+        self._steps.append(-1 if step is None else step)
 
     def _in_order(self, channel: str, timestamp: float) -> None:
         """Count a frame stamped earlier than the one before it on its channel (a logger
@@ -198,9 +217,10 @@ class TrafficMeter:
             self.timestamps_backwards += 1
         self._last_by_channel[channel] = timestamp
 
-    def _note(self, kind: str, agent: int, values: dict[str, Any]) -> None:
+    def _note(self, kind: str, agent: int, values: dict[str, Any], timestamp: float) -> None:
         """SYNC frames set the step; SENSOR frames give the accuracy figures."""
         if kind == "SYNC":
+            self._sync_times.append(timestamp)
             counter = int(values["COUNTER"])
             if self._sync_step is None:
                 self._sync_step = counter
@@ -241,6 +261,36 @@ class TrafficMeter:
             self._last_ts = self._times[-1]
 
     # -- figures --------------------------------------------------------------
+    def clock_used(self) -> Clock:
+        """The clock the figures use: as set, else inferred from the SYNC frames.
+
+        A run paced by its SYNC master (virtual time, the timed bus, ``--realtime``) has
+        its SYNC frames one control period apart, and its frames' timestamps are the run's
+        time. A run that is not paced, on a bus that stamps frames with the wall clock
+        (SocketCAN), has not: its timestamps say how fast the host was, not when the
+        frames were due. Such frames are timed by the step they belong to instead.
+        """
+        if self.clock is not None:
+            return self.clock
+        syncs = self._sync_times
+        if len(syncs) < 3:
+            return Clock.TIMESTAMPS
+        h = self.scenario.control_period_s
+        median = float(np.median(np.diff(np.asarray(syncs, dtype=float))))
+        return Clock.TIMESTAMPS if abs(median - h) <= PACED_TOLERANCE * h else Clock.STEPS
+
+    def frame_times(self) -> np.ndarray:
+        """Every frame's time on the figures' clock (:meth:`clock_used`), seconds."""
+        self.flush()
+        if self.clock_used() is Clock.TIMESTAMPS:
+            return np.asarray(self._times, dtype=float)
+        steps = np.asarray(self._steps, dtype=np.int64)
+        if steps.size and steps[0] < 0:  # frames before the first SYNC: the step before it
+            known = steps[steps >= 0]
+            steps = np.where(steps < 0, (known[0] - 1) if known.size else 0, steps)
+        # As a sender on the virtual bus stamps its frames: the start of its step.
+        return steps * self.scenario.control_period_s
+
     def duration_s(self) -> float:
         """The run's length in simulated time: the control periods its frames fill.
 
@@ -261,7 +311,8 @@ class TrafficMeter:
             return known if known > periods + h else periods
         if self._first_ts is None or self._last_ts is None:
             return 0.0
-        return self._last_ts - self._first_ts
+        times = self.frame_times()
+        return float(times[-1] - times[0])
 
     def _known_span(self) -> float:
         """From the run's start (or the start of the first frame the DBC knows) to the end
@@ -271,10 +322,11 @@ class TrafficMeter:
         if first is None:
             return 0.0
         last = len(classes) - 1 - next(i for i, c in enumerate(reversed(classes)) if c != "OTHER")
-        start = self._times[first] - self._bits[first] / self.scenario.bitrate  # ends stamped
+        times = self.frame_times()
+        start = float(times[first]) - self._bits[first] / self.scenario.bitrate  # ends stamped
         if self.run_start_s is not None:
             start = min(start, self.run_start_s)
-        return self._times[last] - start
+        return float(times[last]) - start
 
     def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, x1, x2) over steps at which every hanging point reported."""
@@ -296,9 +348,9 @@ class TrafficMeter:
         return {kind: list(series) for kind, series in self._windowed[1].items()}
 
     def _bin_windows(self, window_s: float) -> dict[str, list[int]]:
-        start = self._first_ts or 0.0
+        times = self.frame_times()
+        start = float(times[0]) if times.size else 0.0
         out: dict[str, list[int]] = {}
-        times = np.asarray(self._times, dtype=float)
         bits = np.asarray(self._bits, dtype=np.int64)
         # Classes as small integers: comparing a 36k-element array of strings per
         # class cost more than the binning itself.
@@ -336,6 +388,7 @@ class TrafficMeter:
             "bitrate": bitrate,
             "bus_load": per_s(self.wire_bits) / bitrate,
             "peak_bus_load": peak,
+            "clock": self.clock_used().value,
             "unknown_frames": self.unknown_frames,
             "malformed_frames": self.malformed_frames,
             "by_class": {

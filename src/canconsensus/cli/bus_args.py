@@ -49,11 +49,24 @@ def open_buses(config: BusConfig, scenario: Scenario) -> dict[str, can.BusABC]:
     """:meth:`BusConfig.open_for`, with a bus that will not open as one line naming -i/-c."""
     try:
         return config.open_for(scenario)
+    except (OSError, can.CanError, ValueError, TypeError) as exc:
+        raise _open_error(config, config.channel, exc) from None
+
+
+def open_bus(config: BusConfig, what: str = "") -> can.BusABC:
+    """One bus on ``config.channel`` (python-can's default channel if None); one line if it
+    will not open. ``what`` names the use in that line (e.g. ``--play: ``)."""
+    try:
+        return config.open(config.channel, virtual_time=False)
+    except (OSError, can.CanError, ValueError, TypeError) as exc:
+        raise _open_error(config, config.channel, exc, what) from None
+
+
+def _open_error(
+    config: BusConfig, channel: str | None, exc: BaseException, what: str = ""
+) -> CanConsensusError:
     # TypeError: a python-can backend called without an argument it needs
     # (socketcand without host and port), which python-can passes on as is.
-    except (OSError, can.CanError, ValueError, TypeError) as exc:
-        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        channel = f" -c {config.channel}" if config.channel is not None else ""
-        raise CanConsensusError(
-            f"-i {config.interface}{channel}: cannot open the bus: {why}"
-        ) from None
+    why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    where = f" -c {channel}" if channel is not None else ""
+    return CanConsensusError(f"{what}-i {config.interface}{where}: cannot open the bus: {why}")

@@ -11,7 +11,7 @@ from typing import Any
 
 from ..cosim import make_node, run_node, write_node_result
 from ..dbc import FrameCodec, build_database
-from ..errors import CanConsensusError
+from ..errors import CanConsensusError, NodeTimeoutError
 from ..nodes.logger import LoggerNode
 from ..scenario import Scenario, load_scenario
 from .bus_args import add_bus_arguments, bus_config, open_buses
@@ -56,6 +56,15 @@ def collect_fault_events(
     return events
 
 
+def wait_for_file(path: Path, timeout: float) -> None:
+    """Block until ``path`` exists (a launcher's start signal), at most ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise NodeTimeoutError(f"--wait-for {path}: not there after {timeout:g} s")
+        time.sleep(0.01)
+
+
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "node",
@@ -73,6 +82,12 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="logger only: write every frame to FILE (format by suffix); repeatable")
     p.add_argument("--result", type=Path, help="write the node's result as JSON here")
     p.add_argument("--ready", type=Path, help="create this file once the bus is open")
+    p.add_argument("--wait-for", type=Path, metavar="FILE",
+                   help="after --ready, wait until FILE exists before starting (a launcher "
+                   "that starts every node at once creates it when all are ready)")
+    p.add_argument("--start-timeout", type=positive_float, default=300.0, metavar="S",
+                   help="give up if no frame (or no --wait-for file) comes within S seconds "
+                   "of the start (default 300: the other nodes may still be starting)")
     p.add_argument("--collect-faults", type=Path, metavar="DIR",
                    help="logger only: after the run, wait for the other nodes' result files "
                    "in DIR and log their injected faults on the MCAP /can/faults channel")
@@ -139,6 +154,9 @@ def run(args: argparse.Namespace) -> int:
         node = make_node(
             args.role, agent, scenario, codec, buses, realtime=args.realtime,
             log_paths=args.log, dbc_text=str(db.as_dbc_string()),
+            # The logger only reads and measures; its log files are written by a process
+            # of their own, so that it keeps up with the bus.
+            writer_process=True, clock=config.clock(args.realtime),
         )
     except BaseException:
         for bus in {id(b): b for b in buses.values()}.values():
@@ -147,10 +165,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.ready is not None:
             args.ready.touch()
+        if args.wait_for is not None:
+            wait_for_file(args.wait_for, args.start_timeout)
         timeout = args.step_timeout
         if timeout is None:
             timeout = 0.5 * scenario.control_period_s if args.realtime else 2.0
-        result = run_node(node, step_timeout=timeout)
+        result = run_node(node, step_timeout=timeout, start_timeout=args.start_timeout)
         if args.collect_faults is not None and isinstance(node, LoggerNode):
             events = collect_fault_events(args.collect_faults, scenario)
             if events:

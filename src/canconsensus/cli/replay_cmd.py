@@ -10,9 +10,9 @@ from typing import Any
 import can
 import can.cli
 
-from ..errors import CanConsensusError
 from ..outputs import write_json
 from ..replay import LOG_SUFFIXES, play, replay
+from .bus_args import bus_config, open_bus
 from .common import positive_float
 
 
@@ -86,16 +86,7 @@ def run(args: argparse.Namespace) -> int:
     print(headline(summary))
     if not args.play:
         return 0
-    try:
-        bus = can.cli.create_bus_from_namespace(args)
-    except argparse.ArgumentError as exc:
-        cause = exc.__cause__ or exc
-        why = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
-        channel = getattr(args, "channel", None)
-        where = f" channel {channel!r}" if channel is not None else ""
-        raise CanConsensusError(
-            f"--play: cannot open the {getattr(args, 'interface', '?')} bus{where}: {why}"
-        ) from None
+    bus = open_bus(bus_config(args), "--play: ")
     span = float(summary.get("log_span_s") or 0.0)
     # Say up front how long the play-back takes: at --speed 1e-9 a 5 s log is 160 years.
     print(f"playing {summary['frames']} frames, {span:.6g} s of traffic at speed "

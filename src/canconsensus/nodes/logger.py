@@ -18,7 +18,8 @@ import can
 from ..dbc import Decoded
 from ..logwriter import LogWriterProcess, open_writers
 from ..mcap_log import McapWriter
-from ..traffic import TrafficMeter
+from ..socketcan import receive_drops
+from ..traffic import Clock, TrafficMeter
 from .base import BACKBONE, PLANT_BUS, Node
 
 LOG = logging.getLogger(__name__)
@@ -36,10 +37,11 @@ class LoggerNode(Node):
         log_paths: Sequence[Path] = (),
         dbc_text: str | None = None,
         writer_process: bool = False,
+        clock: Clock = Clock.TIMESTAMPS,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
-        self.meter = TrafficMeter(self.scenario, self.codec)
+        self.meter = TrafficMeter(self.scenario, self.codec, clock=clock)
         if not self.realtime:
             self.meter.run_start_s = 0.0  # virtual time: the plant opens step 0 at t = 0
         self.writers: list[can.Listener] = []
@@ -123,5 +125,10 @@ class LoggerNode(Node):
     def result(self) -> dict[str, Any]:
         out = super().result()
         out["traffic"] = self.meter.summary()
+        # Frames the kernel dropped before this node could read them are missing from every
+        # figure above: say how many (None where the bus cannot tell).
+        drops = [receive_drops(bus) for bus in self.unique_buses()]
+        known = [d for d in drops if d is not None]
+        out["traffic"]["kernel_rx_drops"] = sum(known) if known else None
         out["windowed_bits"] = self.meter.windowed()
         return out
