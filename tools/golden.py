@@ -10,7 +10,7 @@ It runs, through the installed ``canconsensus`` command:
 * ``run paper --bus timed --bitrate 250000 --loss 0.1 --seed 1``;
 * ``run paper --corrupt 0.05 --seed 1``;
 * a short sweep (results.csv);
-* ``replay`` of every log under tests/data/replay (summary.json);
+* ``replay`` of every log under tests/data/replay (summary.json, or the error line);
 
 and keeps each summary.json with the keys that measure the host rather than the run
 (wall times, decode rates, file lists) taken out, in sorted, indented JSON.
@@ -19,6 +19,7 @@ and keeps each summary.json with the keys that measure the host rather than the 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import shutil
 import subprocess
@@ -56,11 +57,21 @@ def _summary(src: Path, dst: Path) -> None:
     dst.write_text(json.dumps(_clean(data), indent=1, sort_keys=True) + "\n", "utf-8")
 
 
-def _canconsensus(*args: str) -> None:
+def _csv(src: Path, dst: Path) -> None:
+    """A results table without its host columns."""
+    with src.open(newline="", encoding="utf-8") as fh:
+        rows = list(csv.reader(fh))
+    keep = [i for i, name in enumerate(rows[0]) if name not in HOST_KEYS]
+    with dst.open("w", newline="", encoding="utf-8") as fh:
+        csv.writer(fh).writerows([[row[i] for i in keep] for row in rows])
+
+
+def _canconsensus(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "canconsensus", *args]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT)
-    if proc.returncode != 0:
+    if check and proc.returncode != 0:
         raise SystemExit(f"golden: {' '.join(args)} failed: {proc.stderr.strip()}")
+    return proc
 
 
 def record(out: Path) -> None:
@@ -79,13 +90,17 @@ def record(out: Path) -> None:
             shutil.copy(folder / "run.log", target / "run.log")
     _canconsensus(*SWEEP, "--out", str(work / "sweep"))
     (out / "sweep").mkdir()
-    shutil.copy(work / "sweep" / "results.csv", out / "sweep" / "results.csv")
+    _csv(work / "sweep" / "results.csv", out / "sweep" / "results.csv")
     (out / "replay").mkdir()
     for log in sorted((ROOT / "tests" / "data" / "replay").iterdir()):
         if log.suffix not in (".log", ".mcap", ".asc", ".blf"):
             continue
         folder = work / "replay" / log.name
-        _canconsensus("replay", str(log), "--no-plots", "--out", str(folder))
+        proc = _canconsensus("replay", str(log), "--no-plots", "--out", str(folder),
+                             check=False)
+        if proc.returncode != 0:  # a log of bad input: its one line is the output
+            (out / "replay" / f"{log.name}.error").write_text(proc.stderr, "utf-8")
+            continue
         _summary(folder / "summary.json", out / "replay" / f"{log.name}.json")
     shutil.rmtree(work)
 
