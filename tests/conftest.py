@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from canconsensus.scenario import Scenario, load_scenario
+from canconsensus.scenario.model import Scenario, load_scenario
 
 
 @pytest.fixture(scope="session")

@@ -9,8 +9,8 @@ from pathlib import Path
 import can
 import pytest
 
-from canconsensus.cosim import run_cosim
-from canconsensus.scenario import load_scenario
+from canconsensus.scenario.model import load_scenario
+from canconsensus.sim.lockstep import run_cosim
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -73,7 +73,7 @@ def test_dbc_command_writes_file(tmp_path: Path) -> None:
 
 
 PAPER = (
-    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenarios" / "paper.toml"
+    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenario" / "builtin" / "paper.toml"
 ).read_text()
 
 
@@ -126,9 +126,9 @@ def test_unwritable_log_is_one_line(tmp_path: Path) -> None:
 
 
 def test_log_writer_failure_is_reported(tmp_path: Path) -> None:
-    from canconsensus.cosim import run_cosim
     from canconsensus.errors import CanConsensusError
-    from canconsensus.scenario import load_scenario
+    from canconsensus.scenario.model import load_scenario
+    from canconsensus.sim.lockstep import run_cosim
 
     bad = tmp_path / "missing-folder" / "run.log"
     with pytest.raises(CanConsensusError, match="writing the logs failed"):

@@ -13,9 +13,9 @@ from typing import Any
 import pytest
 
 from canconsensus.cli.main import main
-from canconsensus.scenario import load_scenario
+from canconsensus.scenario.model import load_scenario
 
-PAPER = Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenarios" / "paper.toml"
+PAPER = Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenario" / "builtin" / "paper.toml"
 
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
@@ -349,7 +349,7 @@ def test_dbc_output_through_a_link_or_into_a_fifo(
     import os
     import threading
 
-    from canconsensus.dbc import dbc_text
+    from canconsensus.network.dbc import dbc_text
 
     expected = dbc_text(load_scenario("single"))
     target, link = tmp_path / "target.dbc", tmp_path / "link.dbc"

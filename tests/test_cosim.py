@@ -5,11 +5,12 @@ from __future__ import annotations
 import can
 import pytest
 
-from canconsensus.cosim import BusConfig, run_cosim
-from canconsensus.dbc import SYNC_ID, message_class
-from canconsensus.outputs import summarize
-from canconsensus.reference import run_reference
-from canconsensus.scenario import Scenario
+from canconsensus.network.ids import SYNC_ID, message_class
+from canconsensus.report.summary import summarize
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import run_cosim
+from canconsensus.sim.reference import run_reference
 
 
 @pytest.mark.parametrize("coding", ["differential", "float32", "exact"])
@@ -89,7 +90,7 @@ def test_separate_plant_bus_keeps_backbone_apart(paper_short: Scenario) -> None:
 
 def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
     """A node that never answers: its neighbours time out, count it and go on."""
-    from canconsensus.nodes import controller
+    from canconsensus.sim.nodes import controller
 
     class Mute(controller.FollowerNode):
         def send(self, msg: can.Message) -> None:
@@ -103,7 +104,7 @@ def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
             return Mute(agent, *args, **kwargs)  # type: ignore[arg-type]
         return original(agent, *args, **kwargs)  # type: ignore[arg-type]
 
-    from canconsensus import cosim
+    from canconsensus.sim import lockstep as cosim
 
     cosim.make_agent_node = make  # type: ignore[assignment]
     try:
@@ -120,8 +121,10 @@ def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
 
 def test_nodes_listen_to_what_the_dbc_names_them_receivers_of(paper: Scenario) -> None:
     """A node's acceptance filters are the messages the DBC lists it as a receiver of."""
-    from canconsensus.cosim import make_node
-    from canconsensus.dbc import FrameCodec, agent_node, build_database
+    from canconsensus.network.codec import FrameCodec
+    from canconsensus.network.dbc import build_database
+    from canconsensus.network.ids import agent_node
+    from canconsensus.sim.lockstep import make_node
 
     db = build_database(paper)
     codec = FrameCodec(db, paper)
@@ -188,7 +191,7 @@ def test_two_timed_segments_share_one_clock(paper_short: Scenario, tmp_path) -> 
     (its clock stood still): before, REFRESH_3 of step 0 was delivered at 1.108 ms, before
     the SENSOR_3 it answers (1.160 ms). The logger's capture is then in time order across
     both channels, as one capture of the network would be."""
-    from canconsensus.replay import replay
+    from canconsensus.studies.replay import replay
 
     s = paper_short.with_overrides(duration_s=0.5, extra={"can": {"plant_io": "separate"}})
     log = tmp_path / "run.asc"  # a format that keeps no channel names

@@ -9,18 +9,11 @@ import can
 import cantools
 import pytest
 
-from canconsensus.dbc import (
-    CMD_BASE,
-    SENSOR_BASE,
-    STATE_BASE,
-    SYNC_ID,
-    FrameCodec,
-    build_database,
-    dbc_text,
-    load_database,
-)
 from canconsensus.errors import DbcError
-from canconsensus.scenario import Scenario
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.dbc import build_database, dbc_text, load_database
+from canconsensus.network.ids import CMD_BASE, SENSOR_BASE, STATE_BASE, SYNC_ID
+from canconsensus.scenario.model import Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "dbc" / "gwcf.dbc"

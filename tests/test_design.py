@@ -1,4 +1,4 @@
-"""Tests for canconsensus.design: the Lyapunov design of the zoom schedule (paper section 4-5)."""
+"""Tests for canconsensus.consensus.design: the Lyapunov zoom design (paper sections 4-5)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from canconsensus.design import ZoomDesign, design_zoom
+from canconsensus.consensus.design import ZoomDesign, design_zoom
 from canconsensus.errors import ParameterError
 
 LBAR = np.array([[2.0, -1.0, 0.0], [-1.0, 2.0, -1.0], [0.0, -1.0, 2.0]])

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.e2e: CRC-8-SAE-J1850, Profile 1 CRC and alive-counter check."""
+"""Tests for canconsensus.network.e2e: CRC-8-SAE-J1850, Profile 1 CRC and alive-counter check."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canconsensus.e2e import (
+from canconsensus.network.e2e import (
     CRC8_POLY,
     P01_COUNTER_MODULUS,
     E2EReceiver,

@@ -7,11 +7,13 @@ from pathlib import Path
 import can
 import pytest
 
-from canconsensus.cosim import BusConfig, run_cosim
-from canconsensus.dbc import FrameCodec, build_database
-from canconsensus.outputs import summarize
-from canconsensus.reference import run_reference
-from canconsensus.scenario import Scenario
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.dbc import build_database
+from canconsensus.report.summary import summarize
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import run_cosim
+from canconsensus.sim.reference import run_reference
 
 
 @pytest.fixture(scope="module")

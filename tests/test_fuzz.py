@@ -15,17 +15,19 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from canconsensus.cosim import BusConfig, make_node
-from canconsensus.dbc import FrameCodec, build_database, dbc_text, load_database
 from canconsensus.errors import CanConsensusError, DbcError, LogFormatError, ScenarioError
-from canconsensus.nodes.base import BACKBONE
-from canconsensus.replay import replay
-from canconsensus.scenario import Scenario, load_scenario
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.dbc import build_database, dbc_text, load_database
+from canconsensus.scenario.model import Scenario, load_scenario
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import make_node
+from canconsensus.sim.nodes.base import BACKBONE
+from canconsensus.studies.replay import replay
 
 FUZZ = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 PAPER_TOML = (
-    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenarios" / "paper.toml"
+    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenario" / "builtin" / "paper.toml"
 ).read_text()
 
 
@@ -193,7 +195,7 @@ def test_bad_inputs_through_the_cli_are_one_line(tmp_path: Path) -> None:
 
 
 def test_timed_bus_config_is_checked(paper: Scenario) -> None:
-    from canconsensus.cosim import run_cosim
+    from canconsensus.sim.lockstep import run_cosim
 
     with pytest.raises(CanConsensusError, match="virtual time"):
         run_cosim(paper.with_overrides(duration_s=0.1), bus=BusConfig("timed"), realtime=True)

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.graph: the leader-follower digraph and its Laplacian."""
+"""Tests for canconsensus.consensus.graph: the leader-follower digraph and its Laplacian."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from canconsensus.consensus.graph import CommunicationGraph
 from canconsensus.errors import GraphError
-from canconsensus.graph import CommunicationGraph
 
 PAPER_EDGES = [[0, 1], [0, 3], [1, 2], [2, 1], [2, 3], [3, 2]]
 PAPER_LBAR = np.array([[2.0, -1.0, 0.0], [-1.0, 2.0, -1.0], [0.0, -1.0, 2.0]])

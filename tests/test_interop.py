@@ -11,8 +11,8 @@ from pathlib import Path
 import can
 import pytest
 
-from canconsensus.cosim import run_cosim
-from canconsensus.scenario import Scenario
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.lockstep import run_cosim
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""Tests of the MCAP python-can writer/reader plugin (:mod:`canconsensus.mcap_log`)."""
+"""Tests of the MCAP python-can writer/reader plugin (:mod:`canconsensus.plugins.mcap_log`)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 
-from canconsensus.mcap_log import (
+from canconsensus.plugins.mcap_log import (
     DBC_MEDIA_TYPE,
     DEFAULT_DBC_ATTACHMENT,
     FRAME_SCHEMA_NAME,
@@ -420,7 +420,7 @@ CRASH_CHILD = """
 import sys, time
 from pathlib import Path
 import can
-from canconsensus.mcap_log import McapWriter
+from canconsensus.plugins.mcap_log import McapWriter
 
 path, flag = sys.argv[1], Path(sys.argv[2])
 writer = McapWriter(path, attachments={"scenario.toml": "crash = true\\n"})
@@ -637,13 +637,13 @@ def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
     import sys
     import time
 
-    from canconsensus.replay import replay
+    from canconsensus.studies.replay import replay
 
     out = tmp_path / "out"
     code = (
         "import sys\n"
         "from pathlib import Path\n"
-        "from canconsensus.cosim import run_cosim\n"
+        "from canconsensus.sim.lockstep import run_cosim\n"
         "from canconsensus.scenario import load_scenario\n"
         "out = Path(sys.argv[1]); out.mkdir()\n"
         "run_cosim(load_scenario('paper').with_overrides(duration_s=600.0),"
@@ -677,8 +677,8 @@ def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
 
 def test_decoded_json_equals_cantools_decode_for_every_gwcf_message(tmp_path: Path) -> None:
     """The writer's packed decoding gives what cantools' own decode gives, value for value."""
-    from canconsensus.dbc import build_database
-    from canconsensus.scenario import load_scenario
+    from canconsensus.network.dbc import build_database
+    from canconsensus.scenario.model import load_scenario
 
     db = build_database(load_scenario("paper"))
     rnd = random.Random(3)

@@ -26,7 +26,7 @@ HEAVY = (
     "matplotlib",
     "cantools",
     "canconsensus.scenario",
-    "canconsensus.dbc",
+    "canconsensus.network.dbc",
 )
 
 #: What a child reports (those of these names its script defines).
@@ -80,9 +80,9 @@ bus.shutdown()
 """,
     "bare_imports": """
 import canconsensus
-import canconsensus.mcap_log
-import canconsensus.timedbus
-import canconsensus.wire
+import canconsensus.plugins.mcap_log
+import canconsensus.plugins.timedbus
+import canconsensus.network.wire
 """,
 }
 
@@ -150,7 +150,7 @@ def test_timed_bus_does_not_import_heavy_modules(tmp_path: Path) -> None:
     _require_entry_point("can.interface", "timed")
     report = _run_child("bus_timed", tmp_path)
     assert report["bus_type"] == "TimedBus"
-    assert report["bus_module"] == "canconsensus.timedbus"
+    assert report["bus_module"] == "canconsensus.plugins.timedbus"
     _assert_light(report, 'can.Bus(interface="timed")')
 
 

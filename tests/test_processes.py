@@ -10,10 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from canconsensus.cosim import BusConfig, run_cosim
-from canconsensus.processes import run_processes
-from canconsensus.reference import run_reference
-from canconsensus.scenario import Scenario
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import run_cosim
+from canconsensus.sim.processes import run_processes
+from canconsensus.sim.reference import run_reference
 
 pytestmark = pytest.mark.multiprocess
 

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.quantizers: the paper's quantizers (section 2.2) and their codebooks."""
+"""Tests for canconsensus.consensus.quantizers: the paper's quantizers (2.2), their codebooks."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ import pytest
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
-from canconsensus.errors import ParameterError
-from canconsensus.quantizers import (
+from canconsensus.consensus.quantizers import (
     QUANTIZER_NAMES,
     AdaptiveQuantizer,
     DynamicUniformQuantizer,
@@ -22,6 +21,7 @@ from canconsensus.quantizers import (
     make_quantizer,
     signed_bits,
 )
+from canconsensus.errors import ParameterError
 
 # The paper's parameters (section 5).
 D = 0.02

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.reference (the bus-free loop) and canconsensus.metrics.
+"""Tests for canconsensus.sim.reference (the bus-free loop) and canconsensus.consensus.metrics.
 
 These reproduce the paper's figures: Fig. 5's quantization errors of system (51)
 and the consensus of the section 5 example under zooming.
@@ -12,15 +12,15 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from canconsensus.metrics import consensus_metrics
-from canconsensus.reference import RunResult, run_reference
-from canconsensus.scenario import Scenario, load_scenario
-from canconsensus.zoom import HOLD, ZOOM_IN
+from canconsensus.consensus.metrics import consensus_metrics
+from canconsensus.consensus.zoom import HOLD, ZOOM_IN
+from canconsensus.scenario.model import Scenario, load_scenario
+from canconsensus.sim.reference import SimResult, run_reference
 
 FIELDS = ("t", "k", "beta", "phase", "x1", "x2", "m1", "m2", "u", "qu")
 
 
-def metrics_of(result: RunResult) -> dict[str, object]:
+def metrics_of(result: SimResult) -> dict[str, object]:
     tr = result.trajectory
     return consensus_metrics(
         tr.t, tr.x1, tr.x2, tolerance=result.scenario.settling_tolerance, u=tr.u, qu=tr.qu
@@ -38,42 +38,42 @@ def single() -> Scenario:
 
 
 @pytest.fixture(scope="module")
-def paper_run(paper: Scenario) -> RunResult:
+def paper_run(paper: Scenario) -> SimResult:
     return run_reference(paper)
 
 
 @pytest.fixture(scope="module")
-def paper_no_zoom_run(paper: Scenario) -> RunResult:
+def paper_no_zoom_run(paper: Scenario) -> SimResult:
     return run_reference(paper.with_overrides(zoom=False))
 
 
 @pytest.fixture(scope="module")
-def single_run(single: Scenario) -> RunResult:
+def single_run(single: Scenario) -> SimResult:
     return run_reference(single)
 
 
 @pytest.fixture(scope="module")
-def single_uniform_run(single: Scenario) -> RunResult:
+def single_uniform_run(single: Scenario) -> SimResult:
     return run_reference(single.with_overrides(quantizer="dynamic-uniform"))
 
 
 # --------------------------------------------------------------------------- paper figures
 
 
-def test_fig5_adaptive_quantization_error_near_012(single_run: RunResult) -> None:
+def test_fig5_adaptive_quantization_error_near_012(single_run: SimResult) -> None:
     e1 = metrics_of(single_run)["max_quantization_error"]
     assert 0.10 <= e1 <= 0.13
 
 
 def test_fig5_dynamic_uniform_quantization_error_reaches_omega_half(
-    single_uniform_run: RunResult,
+    single_uniform_run: SimResult,
 ) -> None:
     e2 = metrics_of(single_uniform_run)["max_quantization_error"]
     assert 0.40 <= e2 <= 0.42 + 1e-9
 
 
 def test_fig5_adaptive_beats_dynamic_uniform(
-    single_run: RunResult, single_uniform_run: RunResult
+    single_run: SimResult, single_uniform_run: SimResult
 ) -> None:
     assert (
         metrics_of(single_run)["max_quantization_error"]
@@ -81,7 +81,7 @@ def test_fig5_adaptive_beats_dynamic_uniform(
     )
 
 
-def test_paper_followers_reach_the_leader(paper_run: RunResult) -> None:
+def test_paper_followers_reach_the_leader(paper_run: SimResult) -> None:
     m = metrics_of(paper_run)
     assert m["final_position_error"] < 5e-3
     assert m["final_velocity_error"] < 5e-3
@@ -92,20 +92,20 @@ def test_paper_followers_reach_the_leader(paper_run: RunResult) -> None:
 
 
 def test_zooming_shrinks_the_final_error(
-    paper_run: RunResult, paper_no_zoom_run: RunResult
+    paper_run: SimResult, paper_no_zoom_run: SimResult
 ) -> None:
     zoomed = metrics_of(paper_run)["final_position_error"]
     unzoomed = metrics_of(paper_no_zoom_run)["final_position_error"]
     assert unzoomed >= 5 * zoomed
 
 
-def test_single_follower_converges(single_run: RunResult) -> None:
+def test_single_follower_converges(single_run: SimResult) -> None:
     m = metrics_of(single_run)
     assert m["final_position_error"] < 5e-3
     assert m["settling_time_s"] is not None
 
 
-def test_no_saturation_in_the_paper_runs(paper_run: RunResult, single_run: RunResult) -> None:
+def test_no_saturation_in_the_paper_runs(paper_run: SimResult, single_run: SimResult) -> None:
     for result in (paper_run, single_run):
         assert result.counters["saturated_steps"] == 0
         assert result.counters["force_limited_steps"] == 0
@@ -114,7 +114,7 @@ def test_no_saturation_in_the_paper_runs(paper_run: RunResult, single_run: RunRe
 # --------------------------------------------------------------------------- the trajectory
 
 
-def test_trajectory_shape(paper_run: RunResult, paper: Scenario) -> None:
+def test_trajectory_shape(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     steps, agents = paper.n_steps + 1, paper.n_followers + 1
     for name in ("t", "k", "beta", "phase"):
@@ -126,7 +126,7 @@ def test_trajectory_shape(paper_run: RunResult, paper: Scenario) -> None:
     assert paper_run.mode == "reference"
 
 
-def test_initial_state(paper_run: RunResult, paper: Scenario) -> None:
+def test_initial_state(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     np.testing.assert_array_equal(tr.x1[0], [paper.leader_position, *paper.positions])
     np.testing.assert_array_equal(tr.x2[0], [paper.leader_velocity, *paper.velocities])
@@ -134,7 +134,7 @@ def test_initial_state(paper_run: RunResult, paper: Scenario) -> None:
     assert tr.k[0] == paper.k0
 
 
-def test_leader_moves_at_constant_speed_one(paper_run: RunResult) -> None:
+def test_leader_moves_at_constant_speed_one(paper_run: SimResult) -> None:
     tr = paper_run.trajectory
     assert np.all(tr.x2[:, 0] == 1.0)
     np.testing.assert_allclose(tr.x1[:, 0], tr.t, rtol=0, atol=1e-9)
@@ -142,7 +142,7 @@ def test_leader_moves_at_constant_speed_one(paper_run: RunResult) -> None:
     assert np.all(tr.qu[:, 0] == 0.0)
 
 
-def test_run_is_deterministic(paper: Scenario, paper_run: RunResult) -> None:
+def test_run_is_deterministic(paper: Scenario, paper_run: SimResult) -> None:
     again = run_reference(paper)
     assert again.trajectory.equal(paper_run.trajectory)
     assert paper_run.trajectory.equal(again.trajectory)
@@ -153,19 +153,19 @@ def test_run_is_deterministic(paper: Scenario, paper_run: RunResult) -> None:
     assert again.counters == paper_run.counters
 
 
-def test_trajectory_equal_detects_a_change(paper: Scenario, paper_run: RunResult) -> None:
+def test_trajectory_equal_detects_a_change(paper: Scenario, paper_run: SimResult) -> None:
     other = run_reference(paper)
     other.trajectory.x1[5, 2] += 1e-12
     assert not other.trajectory.equal(paper_run.trajectory)
 
 
-def test_k_follows_pi_to_the_beta(paper_run: RunResult, paper: Scenario) -> None:
+def test_k_follows_pi_to_the_beta(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     expected = np.array([paper.k0 * paper.pi ** int(b) for b in tr.beta])
     np.testing.assert_array_equal(tr.k, expected)
 
 
-def test_zoom_in_every_psi(paper_run: RunResult, paper: Scenario) -> None:
+def test_zoom_in_every_psi(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     h, psi = paper.control_period_s, paper.psi
     assert np.all(np.diff(tr.beta) >= 0)  # no saturation: only zoom-in
@@ -180,14 +180,14 @@ def test_zoom_in_every_psi(paper_run: RunResult, paper: Scenario) -> None:
     assert np.all(tr.phase[tr.phase != ZOOM_IN] == HOLD)
 
 
-def test_no_zoom_holds_k(paper_no_zoom_run: RunResult, paper: Scenario) -> None:
+def test_no_zoom_holds_k(paper_no_zoom_run: SimResult, paper: Scenario) -> None:
     tr = paper_no_zoom_run.trajectory
     assert np.all(tr.beta == 0)
     assert np.all(tr.k == paper.k0)
     assert np.all(tr.phase == HOLD)
 
 
-def test_commands_are_the_quantized_inputs(paper_run: RunResult, paper: Scenario) -> None:
+def test_commands_are_the_quantized_inputs(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     q = paper.make_quantizer()
     for n in range(0, len(tr.t), 7):
@@ -195,7 +195,7 @@ def test_commands_are_the_quantized_inputs(paper_run: RunResult, paper: Scenario
             assert tr.qu[n, i] == q.quantize(tr.u[n, i], tr.k[n])
 
 
-def test_quantization_error_obeys_eq7(paper_run: RunResult, paper: Scenario) -> None:
+def test_quantization_error_obeys_eq7(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     p = paper.quantizer_params
     for n in range(len(tr.t)):
@@ -209,13 +209,13 @@ def test_quantization_error_obeys_eq7(paper_run: RunResult, paper: Scenario) -> 
             assert abs(tr.qu[n, i] - u) <= bound + 1e-9 * max(1.0, abs(u))
 
 
-def test_dynamic_uniform_error_obeys_eq5(single_uniform_run: RunResult) -> None:
+def test_dynamic_uniform_error_obeys_eq5(single_uniform_run: SimResult) -> None:
     tr = single_uniform_run.trajectory
     err = np.abs(tr.qu[:, 1] - tr.u[:, 1])
     assert np.all(err <= tr.k * 0.84 / 2 + 1e-12)
 
 
-def test_eq13_input_for_single_follower(single_run: RunResult) -> None:
+def test_eq13_input_for_single_follower(single_run: SimResult) -> None:
     # One follower listening to the leader: u = -(x1 - x10) - (x2 - x20) on the
     # states the follower received; the sensor and codeword resolutions are fine.
     tr = single_run.trajectory
@@ -223,7 +223,7 @@ def test_eq13_input_for_single_follower(single_run: RunResult) -> None:
     np.testing.assert_allclose(tr.u[:, 1], expected, atol=0.01)
 
 
-def test_measurements_track_true_states(paper_run: RunResult, paper: Scenario) -> None:
+def test_measurements_track_true_states(paper_run: SimResult, paper: Scenario) -> None:
     tr = paper_run.trajectory
     assert np.max(np.abs(tr.m1 - tr.x1)) <= paper.sensor_position_resolution
     assert np.max(np.abs(tr.m2 - tr.x2)) <= paper.sensor_velocity_resolution

@@ -35,18 +35,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from canconsensus.cli import main, replay_cmd
-from canconsensus.cosim import run_cosim
-from canconsensus.dbc import FrameCodec, build_database, dbc_text
 from canconsensus.errors import CanConsensusError, DbcError, LogFormatError, ParameterError
-from canconsensus.mcap_log import McapWriter
-from canconsensus.replay import (
-    play,
-    read_log,
-    replay,
-)
-from canconsensus.scenario import load_scenario
-from canconsensus.traffic import TrafficMeter
-from canconsensus.wire import data_frame_bits, frame_bits
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.dbc import build_database, dbc_text
+from canconsensus.network.traffic import TrafficMeter
+from canconsensus.network.wire import data_frame_bits, frame_bits
+from canconsensus.plugins.mcap_log import McapWriter
+from canconsensus.scenario.model import load_scenario
+from canconsensus.sim.lockstep import run_cosim
+from canconsensus.studies.replay import play, read_log, replay
 
 DATA = Path(__file__).parent / "data" / "replay"
 FORMATS = ("mcap", "log", "asc", "blf")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from canconsensus.errors import ScenarioError
-from canconsensus.scenario import BUILTIN_SCENARIOS, Scenario, load_scenario
+from canconsensus.scenario.model import BUILTIN_SCENARIOS, Scenario, load_scenario
 
-PAPER_TEXT = resources.files("canconsensus.scenarios").joinpath("paper.toml").read_text("utf-8")
+PAPER_TEXT = resources.files("canconsensus.scenario.builtin").joinpath("paper.toml").read_text("utf-8")
 
 
 @pytest.fixture(scope="module")

@@ -25,10 +25,13 @@ from typing import Any
 import can
 import pytest
 
-from canconsensus.cosim import BusConfig, make_node
-from canconsensus.dbc import STATE_BASE, SYNC_ID, FrameCodec, build_database
-from canconsensus.scenario import load_scenario
-from canconsensus.socketcan import receive_drops
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.dbc import build_database
+from canconsensus.network.ids import STATE_BASE, SYNC_ID
+from canconsensus.network.socketcan import receive_drops
+from canconsensus.scenario.model import load_scenario
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import make_node
 
 
 def _socketcan_missing() -> str | None:
@@ -385,7 +388,7 @@ def test_python_can_socket_closed_when_bind_fails(monkeypatch: pytest.MonkeyPatc
     an unclosed socket would fail this test as an unraisable ResourceWarning."""
     import gc
 
-    from canconsensus import socketcan
+    from canconsensus.network import socketcan
 
     with pytest.raises(can.CanInitializationError, match="nosuch0"):
         BusConfig("socketcan", "nosuch0").open("nosuch0")

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.sweep: grids, point ids, resumability, Pareto front, headline."""
+"""Tests for canconsensus.studies.sweep: grids, point ids, resumability, Pareto front, headline."""
 
 from __future__ import annotations
 
@@ -21,12 +21,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canconsensus import sweep
 from canconsensus.cli import sweep_cmd
 from canconsensus.errors import CanConsensusError, ScenarioError
-from canconsensus.pareto import dominates, pareto_front
-from canconsensus.scenario import load_scenario
-from canconsensus.sweep import (
+from canconsensus.scenario.model import load_scenario
+from canconsensus.studies import sweep
+from canconsensus.studies.pareto import dominates, pareto_front
+from canconsensus.studies.sweep import (
     FLOAT32,
     SweepGrid,
     SweepPoint,
@@ -264,7 +264,7 @@ def test_loss_axis(paper, tmp_path: Path) -> None:
 @pytest.mark.parametrize(("kind", "bits"), [("adaptive", 12), ("adaptive", 14),
                                           ("adaptive", 7), ("uniform", 4), ("uniform", 9)])
 def test_omega_for_bits_is_the_finest_step_that_fits(paper, kind: str, bits: int) -> None:
-    from canconsensus.quantizers import make_quantizer, omega_for_bits
+    from canconsensus.consensus.quantizers import make_quantizer, omega_for_bits
 
     params = paper.quantizer_params
     omega = omega_for_bits(kind, bits, **params)
@@ -275,7 +275,7 @@ def test_omega_for_bits_is_the_finest_step_that_fits(paper, kind: str, bits: int
 
 
 def test_omega_for_bits_refuses_what_cannot_be(paper) -> None:
-    from canconsensus.quantizers import omega_for_bits
+    from canconsensus.consensus.quantizers import omega_for_bits
 
     with pytest.raises(CanConsensusError, match="needs at least 6"):  # 17 log levels + sign
         omega_for_bits("adaptive", 5, **paper.quantizer_params)
@@ -287,7 +287,7 @@ def test_omega_for_bits_refuses_what_cannot_be(paper) -> None:
 
 
 def test_input_bits_axis(paper, tmp_path: Path) -> None:
-    from canconsensus.dbc import build_database
+    from canconsensus.network.dbc import build_database
 
     grid = small_grid(paper, quantizers=("adaptive", FLOAT32), state_bits=(8,),
                       input_bits=(12, 14))

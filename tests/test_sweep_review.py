@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canconsensus import sweep
 from canconsensus.cli.main import main
 from canconsensus.errors import CanConsensusError, ScenarioError
-from canconsensus.pareto import dominates
-from canconsensus.scenario import load_scenario
-from canconsensus.sweep import (
+from canconsensus.scenario.model import load_scenario
+from canconsensus.studies import sweep
+from canconsensus.studies.pareto import dominates
+from canconsensus.studies.sweep import (
     FLOAT32,
     SweepPoint,
     build_grid,

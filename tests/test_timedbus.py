@@ -1,4 +1,4 @@
-"""Tests for canconsensus.timedbus: one classic CAN segment in virtual time.
+"""Tests for canconsensus.plugins.timedbus: one classic CAN segment in virtual time.
 
 No timed assertions here.  Speed, measured by hand: a lockstep loop of 1500
 periods in which each of N buses sends one 8-byte frame per period, the
@@ -39,15 +39,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canconsensus import timedbus
-from canconsensus.timedbus import (
+from canconsensus.network.wire import frame_bits, frame_bits_for_message
+from canconsensus.plugins import timedbus
+from canconsensus.plugins.timedbus import (
     BUS_OFF_RECOVERY_BITS,
     ErrorState,
     Segment,
     TimedBus,
     get_segment,
 )
-from canconsensus.wire import frame_bits, frame_bits_for_message
 
 FAST = settings(max_examples=60, deadline=None)
 
@@ -524,7 +524,9 @@ def test_bitrate_mismatch_is_an_error(make_bus: BusFactory) -> None:
 def test_can_bus_factory_creates_a_timed_bus(monkeypatch: pytest.MonkeyPatch) -> None:
     """``can.Bus(interface="timed")``: registered here at runtime if the entry point is missing."""
     if "timed" not in can.interfaces.BACKENDS:
-        monkeypatch.setitem(can.interfaces.BACKENDS, "timed", ("canconsensus.timedbus", "TimedBus"))
+        monkeypatch.setitem(
+            can.interfaces.BACKENDS, "timed", ("canconsensus.plugins.timedbus", "TimedBus")
+        )
     if "timed" not in can.util.VALID_INTERFACES:  # a frozenset computed at import
         monkeypatch.setattr(can.util, "VALID_INTERFACES", can.util.VALID_INTERFACES | {"timed"})
     channel = fresh_channel()

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.wire: exact CAN 2.0 frame lengths and bus load."""
+"""Tests for canconsensus.network.wire: exact CAN 2.0 frame lengths and bus load."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canconsensus.wire import (
+from canconsensus.network.wire import (
     EXTENDED_UNSTUFFED_OVERHEAD,
     STANDARD_UNSTUFFED_OVERHEAD,
     TAIL_BITS,
@@ -374,7 +374,7 @@ def test_bus_load_with_exact_frame_lengths() -> None:
 )
 def test_fast_path_equals_bitwise_definition(ident: int, data: bytes, extended: bool) -> None:
     """The table CRC and run-wise stuffing equal the bit-by-bit definitions."""
-    from canconsensus import wire
+    from canconsensus.network import wire
 
     if not extended:
         ident &= 0x7FF

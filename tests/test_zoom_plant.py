@@ -1,4 +1,4 @@
-"""Tests for canconsensus.zoom (the zoom schedule) and canconsensus.plant (the GWCF plant)."""
+"""Tests for the zoom schedule (consensus.zoom) and the GWCF plant (consensus.hanging_point)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from canconsensus.consensus.hanging_point import HangingPoint, zoh_step
+from canconsensus.consensus.zoom import HOLD, ZOOM_IN, ZOOM_OUT, ZoomSchedule
 from canconsensus.errors import ParameterError
-from canconsensus.plant import HangingPoint, zoh_step
-from canconsensus.zoom import HOLD, ZOOM_IN, ZOOM_OUT, ZoomSchedule
 
 PROPS = settings(max_examples=200, deadline=None)
 

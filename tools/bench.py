@@ -27,10 +27,11 @@ from typing import Any
 import can
 import numpy as np
 
-from canconsensus.cosim import BusConfig, run_cosim
-from canconsensus.dbc import message_class
-from canconsensus.reference import run_reference
-from canconsensus.scenario import Scenario, load_scenario, with_followers
+from canconsensus.network.ids import message_class
+from canconsensus.scenario.model import Scenario, load_scenario, with_followers
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import run_cosim
+from canconsensus.sim.reference import run_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,7 +134,7 @@ def raw_virtual_exact(schedule: list[tuple[int, can.Message]], n_buses: int) -> 
 
 def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: int) -> None:
     """:func:`raw_virtual` on our timed bus: each frame sent, carried to every bus, taken."""
-    from canconsensus.timedbus import get_segment
+    from canconsensus.plugins.timedbus import get_segment
 
     channel = "bench-raw-timed"
     buses = [can.Bus(interface="timed", channel=channel, bitrate=bitrate)
@@ -151,7 +152,8 @@ def codec_floor(schedule: list[tuple[int, can.Message]], scenario: Scenario) -> 
     """Each frame of the schedule decoded once through the DBC codec and built again from
     its values (signals packed, E2E CRC, a ``can.Message``): the frame work no node design on
     python-can and the DBC can skip. No control, no plant, no metering, no lockstep."""
-    from canconsensus.dbc import FrameCodec, build_database
+    from canconsensus.network.codec import FrameCodec
+    from canconsensus.network.dbc import build_database
 
     codec = FrameCodec(build_database(scenario), scenario)
     for _, msg in schedule:
@@ -219,7 +221,7 @@ def bench_scaling(repeats: int) -> dict[str, Any]:
 
 
 def bench_sweep(repeats: int) -> dict[str, Any]:
-    from canconsensus.sweep import SweepGrid, run_sweep
+    from canconsensus.studies.sweep import SweepGrid, run_sweep
 
     base = load_scenario("paper")
     # 16 points of the paper example (30 s each): the adaptive quantizer at 8 state
@@ -291,7 +293,7 @@ def _cosims_in_processes(processes: int) -> float:
 
 
 def bench_replay(frames: int, repeats: int) -> dict[str, Any]:
-    from canconsensus.replay import replay
+    from canconsensus.studies.replay import replay
 
     paper = load_scenario("paper")
     with tempfile.TemporaryDirectory() as tmp:

@@ -7,9 +7,9 @@ import argparse
 import can
 import can.cli
 
-from ..cosim import BusConfig
-from ..errors import CanConsensusError
-from ..scenario import Scenario
+from canconsensus.errors import CanConsensusError
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.buses import BusConfig
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

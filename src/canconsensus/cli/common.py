@@ -7,9 +7,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ..errors import CanConsensusError, ScenarioError
-from ..quantizers import QUANTIZER_NAMES
-from ..scenario import STATE_CODINGS, Scenario, load_scenario
+from canconsensus.consensus.quantizers import QUANTIZER_NAMES
+from canconsensus.errors import CanConsensusError, ScenarioError
+from canconsensus.scenario.model import STATE_CODINGS, Scenario, load_scenario
 
 #: The log formats a run writes (``run --log-format``, ``node logger --log``): python-can's
 #: writers chosen by suffix, and our MCAP writer.

@@ -6,10 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..dbc import dbc_text
-from ..errors import CanConsensusError
-from ..outputs import replace_text
-from .common import add_scenario_argument, add_scenario_overrides, scenario_from_args
+from canconsensus.cli.common import (
+    add_scenario_argument,
+    add_scenario_overrides,
+    scenario_from_args,
+)
+from canconsensus.errors import CanConsensusError
+from canconsensus.files import replace_text
+from canconsensus.network.dbc import dbc_text
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 
-from .common import add_scenario_argument, scenario_from_args
+from canconsensus.cli.common import add_scenario_argument, scenario_from_args
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -10,9 +10,9 @@ from typing import NoReturn
 
 import can
 
-from .. import __version__
-from ..errors import CanConsensusError
-from . import dbc_cmd, design_cmd, node_cmd, replay_cmd, run_cmd, sweep_cmd
+from canconsensus import __version__
+from canconsensus.cli import dbc_cmd, design_cmd, node_cmd, replay_cmd, run_cmd, sweep_cmd
+from canconsensus.errors import CanConsensusError
 
 LOG = logging.getLogger("canconsensus")
 

@@ -9,13 +9,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..cosim import make_node, run_node, write_node_result
-from ..dbc import FrameCodec, build_database
-from ..errors import CanConsensusError, NodeTimeoutError
-from ..nodes.logger import LoggerNode
-from ..scenario import Scenario, load_scenario
-from .bus_args import add_bus_arguments, bus_config, open_buses
-from .common import LOG_FORMATS, positive_float
+from canconsensus.cli.bus_args import add_bus_arguments, bus_config, open_buses
+from canconsensus.cli.common import LOG_FORMATS, positive_float
+from canconsensus.consensus.roles import Role, node_name
+from canconsensus.errors import CanConsensusError, NodeTimeoutError
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.dbc import build_database
+from canconsensus.scenario.model import Scenario, load_scenario
+from canconsensus.sim.lockstep import make_node
+from canconsensus.sim.node_runner import run_node, write_node_result
+from canconsensus.sim.nodes.logger import LoggerNode
 
 LOG = logging.getLogger(__name__)
 
@@ -42,7 +45,8 @@ def collect_fault_events(
 
     Read after the run, from files: no node reads another's objects while it runs.
     """
-    names = ["plant", "leader", *[f"follower_{i}" for i in range(1, scenario.n_followers + 1)]]
+    names = [Role.PLANT, Role.LEADER,
+             *[node_name(Role.FOLLOWER, i) for i in range(1, scenario.n_followers + 1)]]
     deadline = time.monotonic() + timeout
     events: list[dict[str, Any]] = []
     for name in names:

@@ -10,10 +10,10 @@ from typing import Any
 import can
 import can.cli
 
-from ..outputs import write_json
-from ..replay import LOG_SUFFIXES, play, replay
-from .bus_args import bus_config, open_bus
-from .common import positive_float
+from canconsensus.cli.bus_args import bus_config, open_bus
+from canconsensus.cli.common import positive_float
+from canconsensus.files import write_json
+from canconsensus.studies.replay import LOG_SUFFIXES, play, replay
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

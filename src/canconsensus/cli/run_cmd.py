@@ -3,19 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
-import time
 from pathlib import Path
 from typing import Any
 
-from ..cosim import BusConfig, jitter_summary, run_cosim
-from ..errors import CanConsensusError
-from ..outputs import previous_run_files, remove_stale_outputs, write_run_outputs
-from ..processes import run_processes
-from ..reference import run_reference
-from ..scenario import Scenario
-from .bus_args import add_bus_arguments, bus_config, open_buses
-from .common import (
+from canconsensus.api import write_run
+from canconsensus.cli.bus_args import add_bus_arguments, bus_config, open_buses
+from canconsensus.cli.common import (
     FAULT_FLAGS,
     LOG_FORMATS,
     add_scenario_argument,
@@ -24,6 +17,10 @@ from .common import (
     positive_float,
     scenario_from_args,
 )
+from canconsensus.errors import CanConsensusError
+from canconsensus.files import first_missing, remove_empty_tree
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.buses import BusConfig
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -78,109 +75,31 @@ def run(args: argparse.Namespace) -> int:
                 f"--reference runs the bus-free loop, which has no bus, logs or faults: "
                 f"drop {', '.join(given)}"
             )
-    scenario = scenario_from_args(args)
-    out: Path = args.out or Path("canconsensus-out") / scenario.name
-    created = _first_missing(out)  # the top folder this run makes, if it makes one
-    make_out_dir(out)
-    started = time.perf_counter()
-    partials: list[Path] = []
-    done = False
-    try:
-        code = _run(args, scenario, out, started, partials)
-        done = True
-        return code
-    finally:
-        # Logs are written under a partial name and renamed when the run is done; a run
-        # that fails leaves the previous run's logs alone and takes its partial ones away.
-        for partial in partials:
-            with contextlib.suppress(OSError):
-                partial.unlink(missing_ok=True)
-        if created is not None and not done:  # folders this run made and never filled
-            _remove_empty_tree(created)
-
-
-def _first_missing(path: Path) -> Path | None:
-    """The outermost folder of ``path`` that does not exist yet (None: it exists)."""
-    missing = None
-    for folder in (path, *path.parents):
-        if folder.exists():
-            break
-        missing = folder
-    return missing
-
-
-def _remove_empty_tree(top: Path) -> None:
-    """Remove ``top`` and the folders under it, deepest first, as far as they are empty."""
-    folders = sorted((p for p in top.rglob("*") if p.is_dir() and not p.is_symlink()),
-                     key=lambda p: len(p.parts), reverse=True)
-    for folder in [*folders, top]:
-        with contextlib.suppress(OSError):
-            folder.rmdir()  # only if empty
-
-
-def partial_name(path: Path) -> Path:
-    """Where a log is written until the run is done (the suffix picks the format)."""
-    return path.with_name(f"{path.stem}.partial{path.suffix}")
-
-
-def _run(
-    args: argparse.Namespace, scenario: Scenario, out: Path, started: float,
-    partials: list[Path],
-) -> int:
-    extra: dict[str, Any] = {}
-    log_paths: list[Path] = []
-    traffic_plots: list[Path] = []
-    if args.reference:
         if args.realtime:
             raise CanConsensusError("--realtime paces the bus; the reference loop has none")
-        result = run_reference(scenario)
-        headline_traffic = None
-    else:
-        formats = args.log_formats or ["log", "mcap"]
-        log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
-        for path in log_paths:
-            if path.is_dir():
-                raise CanConsensusError(f"{path}: is a folder; the run writes its log there")
-        partials.extend(partial_name(path) for path in log_paths)
-        config = bus_config(args)
-        if args.processes and config.interface == "timed":
-            raise CanConsensusError("the timed bus lives in one process; drop --processes")
-        check_bus(config, scenario)
-        if args.processes:
-            result, nodes = run_processes(
-                scenario, out, bus=config, realtime=args.realtime, log_paths=partials,
-                step_timeout=args.step_timeout,
-            )
-        else:
-            result, nodes = run_cosim(
-                scenario, bus=config, realtime=args.realtime, log_paths=partials
-            )
-        traffic = nodes["logger"]["traffic"]
-        headline_traffic = traffic
-        extra.update(traffic)
-        extra["logs"] = [p.name for p in log_paths]
-        if args.realtime and "sync_wall" in nodes["plant"]:
-            extra["period_jitter_s"] = jitter_summary(
-                nodes["plant"]["sync_wall"], scenario.control_period_s
-            )
-        if not args.no_plots:
-            from ..plots import plot_bus_traffic
-
-            traffic_plots = plot_bus_traffic(
-                0.1, nodes["logger"]["windowed_bits"], traffic["bitrate"], out
-            )
-    extra["wall_time_s"] = time.perf_counter() - started
-    previous = previous_run_files(out)
-    written: list[Path] = list(traffic_plots)
-    summary = write_run_outputs(
-        result, out, extra, plots=not args.no_plots, written=written,
-        also=[p.name for p in [*traffic_plots, *log_paths]],
-    )
-    for final, partial in zip(log_paths, partials, strict=True):
-        if partial.exists():
-            written.append(partial.replace(final))
-    remove_stale_outputs(out, previous, written)
-    print(headline(summary, headline_traffic, out))
+    scenario = scenario_from_args(args)
+    out: Path = args.out or Path("canconsensus-out") / scenario.name
+    created = first_missing(out)  # the top folder this run makes, if it makes one
+    make_out_dir(out)
+    done = False
+    try:
+        config = None
+        if not args.reference:
+            config = bus_config(args)
+            if args.processes and config.interface == "timed":
+                raise CanConsensusError("the timed bus lives in one process; drop --processes")
+            check_bus(config, scenario)
+        result = write_run(
+            scenario, out, config, processes=args.processes, realtime=args.realtime,
+            step_timeout=args.step_timeout, log_formats=args.log_formats,
+            plots=not args.no_plots, reference_loop=args.reference,
+        )
+        done = True
+    finally:
+        if created is not None and not done:  # a bad bus or an interrupt: no empty folders
+            remove_empty_tree(created)
+    summary = result.summary()
+    print(headline(summary, None if args.reference else summary, out))
     return 0
 
 

@@ -8,7 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ..sweep import (
+from canconsensus.cli.common import check_out_dir, positive_float, probability
+from canconsensus.studies.sweep import (
     DEFAULT_TARGET_ERROR,
     SWEEP_KINDS,
     build_grid,
@@ -17,7 +18,6 @@ from ..sweep import (
     load_study,
     run_sweep,
 )
-from .common import check_out_dir, positive_float, probability
 
 T = TypeVar("T")
 

@@ -1,0 +1,238 @@
+"""The public API: what a notebook or a script calls, and what the CLI is a thin layer over.
+
+    import canconsensus
+    result = canconsensus.run("paper", duration_s=5.0)
+    result.accuracy.final_position_error, result.traffic.bits_per_second
+
+Every function takes a scenario as a :class:`~canconsensus.scenario.model.Scenario`, a
+built-in name (``paper``, ``single``) or a TOML path, and scenario overrides as keyword
+arguments (those of :meth:`Scenario.with_overrides`: ``duration_s``, ``quantizer``,
+``zoom``, ``state_coding``, ``event_triggered``, and ``extra``, a mapping of TOML
+sections, e.g. ``extra={"faults": {"loss_state": 0.1}, "seed": 1}``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from canconsensus.consensus.design import ZoomDesign
+from canconsensus.errors import CanConsensusError
+from canconsensus.files import first_missing, remove_empty_tree
+from canconsensus.report.run_folder import (
+    previous_run_files,
+    remove_stale_outputs,
+    write_run_outputs,
+)
+from canconsensus.report.summary import RunResult, summarize
+from canconsensus.scenario.model import Scenario
+from canconsensus.scenario.model import load_scenario as _load
+from canconsensus.sim.assemble import jitter_summary
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.lockstep import run_cosim
+from canconsensus.sim.processes import run_processes
+from canconsensus.sim.reference import run_reference
+
+__all__ = ["DEFAULT_LOG_FORMATS", "design", "load_scenario", "reference", "replay", "run",
+           "sweep"]
+
+#: The logs a run writes unless told otherwise: run.log (candump) and run.mcap.
+DEFAULT_LOG_FORMATS = ("log", "mcap")
+
+
+def load_scenario(scenario: Scenario | str | Path, **overrides: Any) -> Scenario:
+    """A scenario from a built-in name or a TOML path, with overrides applied."""
+    sc = scenario if isinstance(scenario, Scenario) else _load(str(scenario))
+    return sc.with_overrides(**overrides) if overrides else sc
+
+
+def design(scenario: Scenario | str | Path = "paper", **overrides: Any) -> ZoomDesign:
+    """The Lyapunov zoom design (eta, eigenvalues, psi, pi) of a scenario."""
+    return load_scenario(scenario, **overrides).zoom_design
+
+
+def reference(scenario: Scenario | str | Path = "paper", **overrides: Any) -> RunResult:
+    """The bus-free reference loop: the trajectory any run over CAN must reproduce."""
+    sim = run_reference(load_scenario(scenario, **overrides))
+    return RunResult(sim.scenario, sim.mode, sim.trajectory, summarize(sim))
+
+
+def run(
+    scenario: Scenario | str | Path = "paper",
+    *,
+    bus: str = "virtual",
+    bitrate: int | None = None,
+    channel: str | None = None,
+    plant_channel: str | None = None,
+    bus_kwargs: Mapping[str, Any] | None = None,
+    processes: bool = False,
+    realtime: bool = False,
+    step_timeout: float | None = None,
+    out: str | Path | None = None,
+    log_formats: Sequence[str] | None = None,
+    plots: bool = True,
+    **overrides: Any,
+) -> RunResult:
+    """Co-simulate a scenario over CAN; with ``out``, also write its run folder.
+
+    ``bus`` is a python-can interface (``virtual``, ``timed``, ``socketcan``, ...) with
+    ``channel`` (and ``plant_channel`` for ``plant_io = "separate"``); ``bitrate`` is the
+    one bitrate of the run: the bus runs at it and the wire figures are measured against
+    it (default: the scenario's ``can.bitrate``). ``processes`` runs every node as its own
+    OS process. ``out`` writes summary.json, trajectory.csv, the logs
+    (``log_formats``, default log and mcap) and, with ``plots``, the PNGs, exactly as
+    ``canconsensus run`` does; without ``out`` nothing is written.
+    """
+    sc = load_scenario(scenario, **overrides)
+    config = BusConfig(bus, channel, plant_channel, bitrate, dict(bus_kwargs or {}))
+    if out is None:
+        return _simulate(sc, config, processes, realtime, step_timeout, None, (), None)
+    return write_run(sc, Path(out), config, processes=processes, realtime=realtime,
+                     step_timeout=step_timeout, log_formats=log_formats, plots=plots)
+
+
+def _simulate(
+    scenario: Scenario, config: BusConfig, processes: bool, realtime: bool,
+    step_timeout: float | None, work_dir: Path | None, log_paths: Sequence[Path],
+    log_names: list[str] | None,
+) -> RunResult:
+    started = time.perf_counter()
+    if processes:
+        if config.interface == "timed":
+            raise CanConsensusError("the timed bus lives in one process; drop --processes")
+        if work_dir is None:
+            import tempfile
+
+            with tempfile.TemporaryDirectory(prefix="canconsensus-") as tmp:
+                sim, nodes = run_processes(scenario, Path(tmp), bus=config, realtime=realtime,
+                                           log_paths=log_paths, step_timeout=step_timeout)
+        else:
+            sim, nodes = run_processes(scenario, work_dir, bus=config, realtime=realtime,
+                                       log_paths=log_paths, step_timeout=step_timeout)
+    else:
+        sim, nodes = run_cosim(scenario, bus=config, realtime=realtime, log_paths=log_paths)
+    summary = summarize(sim)
+    traffic = nodes["logger"]["traffic"]
+    summary.update(traffic)
+    if log_names is not None:
+        summary["logs"] = log_names
+    if realtime and "sync_wall" in nodes["plant"]:
+        summary["period_jitter_s"] = jitter_summary(
+            nodes["plant"]["sync_wall"], sim.scenario.control_period_s
+        )
+    summary["wall_time_s"] = time.perf_counter() - started
+    return RunResult(sim.scenario, sim.mode, sim.trajectory, summary,
+                     nodes["logger"]["windowed_bits"])
+
+
+def partial_name(path: Path) -> Path:
+    """Where a log is written until the run is done (the suffix picks the format)."""
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def write_run(
+    scenario: Scenario,
+    out: Path,
+    config: BusConfig | None = None,
+    *,
+    processes: bool = False,
+    realtime: bool = False,
+    step_timeout: float | None = None,
+    log_formats: Sequence[str] | None = None,
+    plots: bool = True,
+    reference_loop: bool = False,
+) -> RunResult:
+    """Run and write the run folder ``out`` as ``canconsensus run`` does.
+
+    Logs are written under a partial name and renamed when the run is done: a run that
+    fails leaves the previous run's logs alone and takes its partial ones away, and the
+    folders it made, if they stayed empty. A later run into the same folder takes away
+    the files of the earlier run that it does not write again, and nothing else.
+    """
+    created = first_missing(out)  # the top folder this run makes, if it makes one
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CanConsensusError(f"{out}: cannot create output folder: {exc}") from None
+    started = time.perf_counter()
+    log_paths: list[Path] = []
+    partials: list[Path] = []
+    done = False
+    try:
+        traffic_plots: list[Path] = []
+        if reference_loop:
+            result = reference(scenario)
+        else:
+            formats = DEFAULT_LOG_FORMATS if log_formats is None else log_formats
+            log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
+            for path in log_paths:
+                if path.is_dir():
+                    raise CanConsensusError(f"{path}: is a folder; the run writes its log there")
+            partials.extend(partial_name(path) for path in log_paths)
+            result = _simulate(scenario, config or BusConfig(), processes, realtime,
+                               step_timeout, out, partials, [p.name for p in log_paths])
+            if plots and result.windowed_bits is not None:
+                from canconsensus.report.plots import plot_bus_traffic
+
+                traffic_plots = plot_bus_traffic(
+                    0.1, dict(result.windowed_bits), result._summary["bitrate"], out
+                )
+        result._summary["wall_time_s"] = time.perf_counter() - started
+        previous = previous_run_files(out)
+        written: list[Path] = list(traffic_plots)
+        write_run_outputs(result, out, plots=plots, written=written,
+                          also=[p.name for p in [*traffic_plots, *log_paths]])
+        for final, partial in zip(log_paths, partials, strict=True):
+            if partial.exists():
+                written.append(partial.replace(final))
+        remove_stale_outputs(out, previous, written)
+        done = True
+        return result
+    finally:
+        for partial in partials:
+            with contextlib.suppress(OSError):
+                partial.unlink(missing_ok=True)
+        if created is not None and not done:  # folders this run made and never filled
+            remove_empty_tree(created)
+
+
+def replay(
+    path: str | Path,
+    dbc: str | Path | None = None,
+    *,
+    scenario: Scenario | str | Path | None = None,
+    out: str | Path | None = None,
+    plots: bool = False,
+) -> dict[str, Any]:
+    """Decode and measure a traffic log (``.mcap``, ``.log``, ``.asc``, ``.blf``, ...).
+
+    Returns the summary ``canconsensus replay`` writes: the live run's wire and accuracy
+    figures, the damage of a damaged log, and more (docs/summary.md).
+    """
+    from canconsensus.studies.replay import replay as _replay
+
+    return _replay(path, dbc=dbc, scenario=scenario, out_dir=out, plots=plots)
+
+
+def sweep(
+    scenario: Scenario | str | Path = "paper",
+    out: str | Path = "canconsensus-out/sweep",
+    *,
+    jobs: int = 1,
+    plots: bool = False,
+    axes: Mapping[str, Sequence[Any]] | None = None,
+    **overrides: Any,
+) -> Any:
+    """A bandwidth-versus-accuracy sweep; the outcome's ``rows`` are results.csv's rows.
+
+    ``axes`` are the grid's axes by the names of :class:`~canconsensus.studies.sweep.
+    SweepGrid` (``quantizers``, ``state_bits``, ``periods``, ...); without any, the
+    default grid runs.
+    """
+    from canconsensus.studies.sweep import build_grid, run_sweep
+
+    sc = load_scenario(scenario, **overrides)
+    return run_sweep(sc, build_grid(sc, dict(axes or {})), Path(out), jobs=jobs, plots=plots)

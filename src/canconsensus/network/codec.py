@@ -1,0 +1,271 @@
+"""Frames in and out: a node's quantities encoded into CAN frames through the DBC and back.
+
+For messages of plain little-endian integer signals (all of ours) :class:`SignalPacking`
+reads each signal's start bit, length and sign off the cantools message and packs the
+frame as one integer, held byte for byte equal to cantools by the tests; any other layout
+goes through cantools itself. Written by hand because cantools' general code path is
+several times slower per frame, and every node encodes or decodes every frame it handles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, NamedTuple, cast
+
+import can
+from cantools.database.can import Database, Message
+
+from canconsensus.network.e2e import e2e_crc, e2e_crc_for
+from canconsensus.network.ids import (
+    CMD_BASE,
+    COUNTER_BITS,
+    COUNTER_MOD,
+    REFRESH_BASE,
+    SENSOR_BASE,
+    STATE_BASE,
+    SYNC_COUNTER_BITS,
+    SYNC_ID,
+)
+from canconsensus.scenario.model import Scenario
+
+__all__ = ["Decoded", "FrameCodec", "SignalPacking"]
+
+
+class Decoded(NamedTuple):
+    """One frame read through the DBC (a tuple: cheap to make for every frame received)."""
+
+    kind: str  # SYNC, STATE, REFRESH, CMD, SENSOR
+    agent: int  # agent index (0 for SYNC)
+    values: dict[str, Any]  # raw signal values by short name (COUNTER, BETA, POS, ...)
+    crc_ok: bool | None = None  # E2E check of a protected frame (None: unprotected)
+
+
+class SignalPacking:
+    """Where one message's integer signals sit in its bytes, read off the cantools Message.
+
+    Written by hand because cantools' encode and decode are general (scaling,
+    choices, multiplexing, containers, big-endian bit numbering) and cost
+    several microseconds a frame, on the path every frame of every node takes.
+    Plain little-endian integer signals pack as shifts of one little-endian
+    integer; the layout comes from the same cantools Message, so the DBC stays
+    the source of truth, and tests hold both byte for byte equal to cantools.
+    """
+
+    __slots__ = ("fields", "length")
+
+    def __init__(self, message: Message, short: Mapping[str, str] | None = None) -> None:
+        """``short`` maps signal names to the keys of :meth:`pack` and :meth:`unpack`
+        (default: the signal names themselves)."""
+        short = short if short is not None else {sig.name: sig.name for sig in message.signals}
+        self.length: int = message.length
+        #: (short name, shift, mask, sign bit or 0, 2 ** length) per signal
+        self.fields: tuple[tuple[str, int, int, int, int], ...] = tuple(
+            (short[sig.name], sig.start, (1 << sig.length) - 1,
+             (1 << (sig.length - 1)) if sig.is_signed else 0, 1 << sig.length)
+            for sig in message.signals
+        )
+
+    @staticmethod
+    def fits(message: Message) -> bool:
+        return (
+            not message.is_multiplexed()
+            and not message.is_container
+            and all(sig.byte_order == "little_endian" and not sig.is_float
+                    and sig.start + sig.length <= 8 * message.length
+                    for sig in message.signals)
+        )
+
+    def pack(self, values: dict[str, Any]) -> bytes:
+        raw = 0
+        for name, shift, mask, _, _ in self.fields:
+            raw |= (values[name] & mask) << shift
+        return raw.to_bytes(self.length, "little")
+
+    def unpack(self, data: bytes) -> dict[str, int]:
+        raw = int.from_bytes(data[: self.length], "little")
+        values = {}
+        for name, shift, mask, sign, span in self.fields:
+            value = (raw >> shift) & mask
+            values[name] = value - span if value & sign else value
+        return values
+
+
+class FrameCodec:
+    """Encode a node's quantities into frames and decode frames back, through the DBC.
+
+    Values are raw integers (``scaling=False``); the physical meaning (k,
+    steps, resolutions) is applied by the pure-math layer, identically in
+    the reference loop. Every value is range-checked before it gets here
+    (codebooks and clamps), so encoding does not check again (cantools'
+    ``strict=False``). Messages of plain little-endian integer signals go
+    through :class:`SignalPacking`; anything else (float32 signals, a loaded DBC
+    laid out otherwise) through cantools itself.
+    """
+
+    def __init__(self, db: Database, scenario: Scenario) -> None:
+        self.db = db
+        self.scenario = scenario
+        self._by_id: dict[int, tuple[Message, str, int, dict[str, str]]] = {}
+        self._full: dict[int, dict[str, str]] = {}
+        self._packing: dict[int, SignalPacking] = {}
+        self._protected: set[int] = set()
+        self._crc: dict[int, Any] = {}  # frame ID -> CRC of bytes 1.. (counter in byte 1)
+        self._crc_in_byte0: set[int] = set()
+        for m in db.messages:
+            kind, _, number = m.name.partition("_")
+            if kind not in ("SYNC", "STATE", "REFRESH", "CMD", "SENSOR"):
+                continue
+            agent = int(number) if number.isdigit() else 0
+            prefix = f"{m.name}_"
+            short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
+            self._by_id[m.frame_id] = (m, kind, agent, short)
+            self._full[m.frame_id] = {v: k for k, v in short.items()}
+            if SignalPacking.fits(m):
+                self._packing[m.frame_id] = SignalPacking(m, short)
+            if "CRC" in short.values():
+                self._protected.add(m.frame_id)
+                crc = m.get_signal_by_name(f"{m.name}_CRC")
+                if (crc.start, crc.length, crc.byte_order, crc.is_signed) == (
+                    0, 8, "little_endian", False
+                ):
+                    self._crc_in_byte0.add(m.frame_id)
+                cnt = m.get_signal_by_name(f"{m.name}_CNT")
+                if (cnt.start, cnt.length, cnt.byte_order) == (8, COUNTER_BITS, "little_endian"):
+                    self._crc[m.frame_id] = e2e_crc_for(m.frame_id)
+        self._float_states = scenario.state_coding == "float32"
+        self._recent: dict[tuple[int, bytes], Decoded] = {}
+
+    def _crc_of(self, frame_id: int, data: bytes, counter: int) -> int:
+        fast = self._crc.get(frame_id)
+        if fast is not None:
+            return int(fast(data[1:]))
+        return e2e_crc(frame_id, data[1:], counter)
+
+    def _encode(self, frame_id: int, values: dict[str, Any]) -> bytes:
+        packing = self._packing.get(frame_id)
+        if packing is not None:
+            return packing.pack(values)
+        m = self._by_id[frame_id][0]
+        full = self._full[frame_id]
+        return bytes(m.encode({full[k]: v for k, v in values.items()}, scaling=False,
+                              padding=False, strict=False))
+
+    def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float) -> can.Message:
+        """A frame of raw values by short signal name (the CRC, if any, is filled in)."""
+        if frame_id in self._protected:
+            values["CRC"] = 0
+            data = self._encode(frame_id, values)
+            crc = self._crc_of(frame_id, data, values["CNT"])
+            if frame_id in self._crc_in_byte0:
+                # The DBC puts the CRC in byte 0 (bits 0-7, little endian): writing the
+                # byte is what a second encode would do, at half the cost.
+                data = bytes((crc,)) + data[1:]
+            else:
+                values["CRC"] = crc
+                data = self._encode(frame_id, values)
+        else:
+            data = self._encode(frame_id, values)
+        return can.Message(
+            arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
+        )
+
+    def sync(self, step: int, beta: int, timestamp: float) -> can.Message:
+        return self._frame(
+            SYNC_ID, {"COUNTER": step % (1 << SYNC_COUNTER_BITS), "BETA": beta}, timestamp
+        )
+
+    def state(
+        self, agent: int, step: int, beta: int, c1: float, c2: float, saturated: bool,
+        timestamp: float,
+    ) -> can.Message:
+        if self._float_states:
+            values: dict[str, Any] = {"POS": c1, "VEL": c2}
+        else:
+            values = {"BETA": beta, "SAT": int(saturated), "CNT": step % COUNTER_MOD,
+                      "POS": int(c1), "VEL": int(c2)}
+        return self._frame(STATE_BASE + agent, values, timestamp)
+
+    def refresh(
+        self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
+    ) -> can.Message:
+        return self._absolute(REFRESH_BASE + agent, step, raw_position, raw_velocity, timestamp)
+
+    def _absolute(
+        self, frame_id: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
+    ) -> can.Message:
+        """A REFRESH or SENSOR frame: counter and absolute position and velocity (raw)."""
+        return self._frame(
+            frame_id, {"CNT": step % COUNTER_MOD, "POS": raw_position, "VEL": raw_velocity},
+            timestamp,
+        )
+
+    def cmd(
+        self, agent: int, step: int, beta: int, index: int, saturated: bool, timestamp: float
+    ) -> can.Message:
+        return self._frame(
+            CMD_BASE + agent,
+            {"BETA": beta, "SAT": int(saturated), "CNT": step % COUNTER_MOD, "Q": index},
+            timestamp,
+        )
+
+    def sensor(
+        self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
+    ) -> can.Message:
+        return self._absolute(SENSOR_BASE + agent, step, raw_position, raw_velocity, timestamp)
+
+    def decode(self, msg: can.Message) -> Decoded | None:
+        """Raw values of a known frame by short signal name; None for unknown or malformed.
+
+        Every receiver of a frame decodes the same bytes, so results are kept
+        for the most recent frames (the values are shared: read them, do not
+        change them).
+        """
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return None
+        return self.decode_data(msg.arbitration_id, bytes(msg.data))
+
+    def decode_data(self, arbitration_id: int, data: bytes) -> Decoded | None:
+        """:meth:`decode` of a standard data frame given by its ID and bytes."""
+        key = (arbitration_id, data)
+        cached = self._recent.get(key)
+        if cached is not None:
+            return cached
+        entry = self._by_id.get(arbitration_id)
+        if entry is None:
+            return None
+        decoded = self._decode(entry, arbitration_id, data)
+        if decoded is not None:
+            if len(self._recent) >= 1024:
+                self._recent.clear()
+            self._recent[key] = decoded
+        return decoded
+
+    def _decode(
+        self, entry: tuple[Message, str, int, dict[str, str]], arbitration_id: int, data: bytes
+    ) -> Decoded | None:
+        m, kind, agent, short = entry
+        if len(data) < m.length:
+            return None
+        packing = self._packing.get(arbitration_id)
+        if packing is not None:
+            values: dict[str, Any] = packing.unpack(data)
+        else:
+            try:
+                # Not a container message and no choices or scaling: raw numbers by name.
+                raw = cast(
+                    "dict[str, int | float]", m.decode(data, decode_choices=False, scaling=False)
+                )
+            except Exception:  # a frame off the bus that the DBC cannot read
+                return None
+            values = {short[name]: value for name, value in raw.items()}
+        crc_ok = None
+        if arbitration_id in self._protected:
+            crc_ok = self._crc_of(arbitration_id, data, int(values["CNT"])) == values["CRC"]
+        return Decoded(kind, agent, values, crc_ok)
+
+    def knows(self, arbitration_id: int) -> bool:
+        return arbitration_id in self._by_id
+
+    def catalogue(self) -> list[tuple[int, str, int]]:
+        """(ID, kind, agent) of every message the codec reads."""
+        return [(i, kind, agent) for i, (_, kind, agent, _) in self._by_id.items()]

@@ -1,0 +1,410 @@
+"""Measuring a run from its frames: bits on the wire and the consensus accuracy.
+
+The logger node feeds every frame it sees into a :class:`TrafficMeter`; a
+replay feeds it the frames of a log. Both therefore report the same figures
+for the same frames. Accuracy comes from the SENSOR frames of every hanging
+point (the leader's included), filed under their step by the SYNC frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import can
+import numpy as np
+from can.typechecking import Channel
+
+from canconsensus.consensus.metrics import consensus_metrics
+from canconsensus.network.codec import FrameCodec
+from canconsensus.network.ids import COUNTER_MOD, message_class
+from canconsensus.network.wire import data_frame_bits, frame_bits_for_message, windowed_bits
+from canconsensus.scenario.model import Scenario
+
+__all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter"]
+
+BACKBONE_CLASSES = ("SYNC", "STATE")
+PEAK_WINDOW_S = 0.1
+#: SYNC frames whose median spacing is within this fraction of the control period are paced
+PACED_TOLERANCE = 0.02
+
+
+class Clock(StrEnum):
+    """How a meter times frames: by their timestamps, or by the control step they follow."""
+
+    TIMESTAMPS = "timestamps"
+    STEPS = "steps"
+
+
+@dataclass(frozen=True)
+class _Known:
+    """What the codec knows of one DBC message, for the fast path."""
+
+    cls: str  # traffic class by ID range (message_class)
+    kind: str  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
+    agent: int
+    length: int
+    info_bits: int
+    decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
+
+
+@dataclass
+class TrafficMeter:
+    scenario: Scenario
+    codec: FrameCodec
+    frames: int = 0
+    wire_bits: int = 0
+    payload_bits: int = 0
+    information_bits: int = 0
+    unknown_frames: int = 0  # IDs the DBC does not name
+    #: frames no CAN controller would send (9 data bytes, ...: not in the wire figures), and
+    #: frames whose ID names a DBC message they do not fit (too short: in the wire figures)
+    malformed_frames: int = 0
+    by_class: dict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
+    by_channel: dict[str, Counter[str]] = field(default_factory=lambda: defaultdict(Counter))
+    _times: list[float] = field(default_factory=list)
+    _bits: list[int] = field(default_factory=list)
+    _classes: list[str] = field(default_factory=list)
+    _sync_step: int | None = None
+    _sensor: dict[int, dict[int, tuple[float, float]]] = field(default_factory=dict)
+    _info_bits_by_id: dict[int, int] = field(default_factory=dict)
+    #: When the run began, if the meter's clock knows it (a live run in virtual time: 0);
+    #: None for a log, whose first frames may be anyone's.
+    run_start_s: float | None = None
+    #: How frames are timed (:class:`Clock`); None: inferred from the SYNC frames (a log).
+    clock: Clock | None = None
+    #: frames stamped earlier than the frame before them on the same channel
+    timestamps_backwards: int = 0
+    _last_by_channel: dict[str, float] = field(default_factory=dict)
+    #: per frame, the step of the SYNC it follows (-1: before the first SYNC)
+    _steps: list[int] = field(default_factory=list)
+    _sync_times: list[float] = field(default_factory=list)
+    _first_ts: float | None = None
+    _last_ts: float | None = None
+    closed: bool = False
+
+    def __post_init__(self) -> None:
+        for m in self.codec.db.messages:
+            self._info_bits_by_id[m.frame_id] = sum(sig.length for sig in m.signals)
+        self._acc: dict[tuple[str, Any], list[int]] = {}
+        # the last windowed() result, keyed on (frames counted, window)
+        self._windowed: tuple[tuple[int, float], dict[str, list[int]]] | None = None
+        self._known: dict[int, _Known] = {}
+        messages = {m.frame_id: m for m in self.codec.db.messages}
+        for frame_id, kind, agent in self.codec.catalogue():
+            m = messages[frame_id]
+            plain = not m.is_multiplexed() and not m.is_container
+            self._known[frame_id] = _Known(
+                cls=message_class(frame_id), kind=kind, agent=agent,
+                length=m.length, info_bits=self._info_bits_by_id.get(frame_id, 0),
+                decode_always=kind in ("SYNC", "SENSOR") or not plain,
+            )
+
+    def add(self, msg: can.Message, channel: str | int | None = None) -> None:
+        """Account for one frame; never raises on a frame it cannot read."""
+        ch = channel if channel is not None else msg.channel
+        if (
+            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
+            or msg.dlc != len(msg.data)
+        ):
+            self.add_generic(msg, ch)
+            return
+        self.add_standard(
+            float(msg.timestamp), ch if isinstance(ch, str | int) else str(ch or ""),
+            msg.arbitration_id, bytes(msg.data),
+        )
+
+    def add_standard(
+        self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes
+    ) -> None:
+        """A standard data frame given by its fields (``dlc == len(data)``): the fast path.
+
+        It changes the meter exactly as :meth:`add_generic` would (tests hold the
+        two equal), but needs no :class:`can.Message`, memoises wire lengths, and
+        decodes only the SYNC and SENSOR frames whose values it uses: a plain
+        cantools message of enough bytes always decodes, so its length alone
+        proves a STATE or CMD frame known. Counters are summed per (class,
+        channel) and folded in by :meth:`flush`.
+        """
+        try:
+            bits = data_frame_bits(arbitration_id, data, False)  # memoised, as the timed bus
+        except ValueError:
+            self.frames += 1
+            self.malformed_frames += 1
+            return
+        known = self._known.get(arbitration_id)
+        decoded = None
+        misfit = False  # a DBC message's ID on a frame that does not fit the message
+        if known is not None:
+            if len(data) < known.length:
+                known, misfit = None, True
+            elif known.decode_always:
+                decoded = self.codec.decode_data(arbitration_id, data)  # cached per frame
+                if decoded is None:  # a frame the DBC cannot read
+                    known, misfit = None, True
+        if known is None:
+            if misfit:
+                self.malformed_frames += 1
+            else:
+                self.unknown_frames += 1
+            cls = "OTHER"
+        else:
+            cls = known.cls
+        acc = self._acc.get((cls, channel))
+        if acc is None:
+            acc = self._acc[(cls, channel)] = [0, 0, 0, 0]
+        acc[0] += 1
+        acc[1] += bits
+        acc[2] += len(data)
+        if known is not None:
+            acc[3] += known.info_bits
+        self._in_order("" if channel is None else str(channel), timestamp)
+        self._times.append(timestamp)
+        self._bits.append(bits)
+        self._classes.append(cls)
+        if decoded is not None:
+            self._note(decoded.kind, decoded.agent, decoded.values, timestamp)
+        step = self._sync_step
+        self._steps.append(-1 if step is None else step)
+
+    def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
+        """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""
+        self.flush()
+        self.frames += 1
+        try:
+            bits = frame_bits_for_message(msg)
+        except ValueError:
+            self.malformed_frames += 1
+            return
+        kind = message_class(msg.arbitration_id) if not msg.is_extended_id else "OTHER"
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            if not msg.is_extended_id and self.codec.knows(msg.arbitration_id):
+                self.malformed_frames += 1  # its ID names a message it does not fit
+            else:
+                self.unknown_frames += 1
+            kind = "OTHER"
+        self.wire_bits += bits
+        self.payload_bits += 8 * len(msg.data)
+        self.information_bits += self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
+        c = self.by_class[kind]
+        c["frames"] += 1
+        c["wire_bits"] += bits
+        ch_key = str(channel if channel is not None else msg.channel or "")
+        ch = self.by_channel[ch_key]
+        ch["frames"] += 1
+        ch["wire_bits"] += bits
+        ts = float(msg.timestamp)
+        if self._first_ts is None:
+            self._first_ts = ts
+        self._last_ts = ts
+        self._in_order(ch_key, ts)
+        self._times.append(ts)
+        self._bits.append(bits)
+        self._classes.append(kind)
+        if decoded is not None:
+            self._note(decoded.kind, decoded.agent, decoded.values, ts)
+        step = self._sync_step
+        self._steps.append(-1 if step is None else step)
+
+    def _in_order(self, channel: str, timestamp: float) -> None:
+        """Count a frame stamped earlier than the one before it on its channel (a logger
+        that drains two buses in turn interleaves them; that is no disorder)."""
+        last = self._last_by_channel.get(channel)
+        if last is not None and timestamp < last:
+            self.timestamps_backwards += 1
+        self._last_by_channel[channel] = timestamp
+
+    def _note(self, kind: str, agent: int, values: dict[str, Any], timestamp: float) -> None:
+        """SYNC frames set the step; SENSOR frames give the accuracy figures."""
+        if kind == "SYNC":
+            self._sync_times.append(timestamp)
+            counter = int(values["COUNTER"])
+            if self._sync_step is None:
+                self._sync_step = counter
+            else:
+                self._sync_step += (counter - self._sync_step) % 65536
+            if self._sync_step > self.scenario.n_steps:
+                self.closed = True
+        elif kind == "SENSOR" and self._sync_step is not None:
+            s = self.scenario
+            step = self._sync_step
+            cnt = values.get("CNT")
+            if cnt is not None and int(cnt) != step % COUNTER_MOD:
+                # A SENSOR frame delivered ahead of its SYNC, or behind the next one on
+                # a saturated bus: file it by its counter, at the nearest step it names.
+                delta = (int(cnt) - step) % COUNTER_MOD
+                step += delta - COUNTER_MOD if delta >= COUNTER_MOD // 2 else delta
+            self._sensor.setdefault(step, {})[agent] = (
+                int(values["POS"]) * s.sensor_position_resolution,
+                int(values["VEL"]) * s.sensor_velocity_resolution,
+            )
+
+    def flush(self) -> None:
+        """Fold the per-(class, channel) sums of :meth:`add_standard` into the totals."""
+        for (cls, channel), (n, bits, nbytes, info) in self._acc.items():
+            self.frames += n
+            self.wire_bits += bits
+            self.payload_bits += 8 * nbytes
+            self.information_bits += info
+            c = self.by_class[cls]
+            c["frames"] += n
+            c["wire_bits"] += bits
+            ch = self.by_channel["" if channel is None else str(channel)]
+            ch["frames"] += n
+            ch["wire_bits"] += bits
+        self._acc.clear()
+        if self._times:
+            self._first_ts = self._times[0]
+            self._last_ts = self._times[-1]
+
+    # -- figures --------------------------------------------------------------
+    def clock_used(self) -> Clock:
+        """The clock the figures use: as set, else inferred from the SYNC frames.
+
+        A run paced by its SYNC master (virtual time, the timed bus, ``--realtime``) has
+        its SYNC frames one control period apart, and its frames' timestamps are the run's
+        time. A run that is not paced, on a bus that stamps frames with the wall clock
+        (SocketCAN), has not: its timestamps say how fast the host was, not when the
+        frames were due. Such frames are timed by the step they belong to instead.
+        """
+        if self.clock is not None:
+            return self.clock
+        syncs = self._sync_times
+        if len(syncs) < 3:
+            return Clock.TIMESTAMPS
+        h = self.scenario.control_period_s
+        median = float(np.median(np.diff(np.asarray(syncs, dtype=float))))
+        return Clock.TIMESTAMPS if abs(median - h) <= PACED_TOLERANCE * h else Clock.STEPS
+
+    def frame_times(self) -> np.ndarray:
+        """Every frame's time on the figures' clock (:meth:`clock_used`), seconds."""
+        self.flush()
+        if self.clock_used() is Clock.TIMESTAMPS:
+            return np.asarray(self._times, dtype=float)
+        steps = np.asarray(self._steps, dtype=np.int64)
+        if steps.size and steps[0] < 0:  # frames before the first SYNC: the step before it
+            known = steps[steps >= 0]
+            steps = np.where(steps < 0, (known[0] - 1) if known.size else 0, steps)
+        # As a sender on the virtual bus stamps its frames: the start of its step.
+        return steps * self.scenario.control_period_s
+
+    def duration_s(self) -> float:
+        """The run's length in simulated time: the control periods its frames fill.
+
+        Steps 0..n each send their frames at the start of a period, so the traffic
+        of a run of n steps fills n + 1 periods (a 30 s run at 100 Hz: 3001 periods,
+        30.01 s); dividing by n periods would overstate every rate by 1/n.
+        """
+        self.flush()
+        if self._sensor:
+            h = self.scenario.control_period_s
+            steps = sorted(self._sensor)
+            periods = (steps[-1] - steps[0] + 1) * h
+            # Unless the SENSOR frames came late or stopped while the run went on (a node
+            # flooding the bus delays them all): then the run lasted from its start to its
+            # last frame. Frames the DBC does not know (another device; a capture started
+            # early or stopped late) do not make a run longer.
+            known = self._known_span()
+            return known if known > periods + h else periods
+        if self._first_ts is None or self._last_ts is None:
+            return 0.0
+        times = self.frame_times()
+        return float(times[-1] - times[0])
+
+    def _known_span(self) -> float:
+        """From the run's start (or the start of the first frame the DBC knows) to the end
+        of the last frame it knows."""
+        classes = self._classes
+        first = next((i for i, c in enumerate(classes) if c != "OTHER"), None)
+        if first is None:
+            return 0.0
+        last = len(classes) - 1 - next(i for i, c in enumerate(reversed(classes)) if c != "OTHER")
+        times = self.frame_times()
+        start = float(times[first]) - self._bits[first] / self.scenario.bitrate  # ends stamped
+        if self.run_start_s is not None:
+            start = min(start, self.run_start_s)
+        return float(times[last]) - start
+
+    def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t, x1, x2) over steps at which every hanging point reported."""
+        n_agents = self.scenario.graph.n_agents
+        agents = range(n_agents)
+        steps = [n for n in sorted(self._sensor) if len(self._sensor[n]) == n_agents]
+        # One flat row of (x1, x2) pairs per step, agent by agent, then split.
+        flat = np.array([[v for i in agents for v in self._sensor[n][i]] for n in steps],
+                        dtype=float).reshape(len(steps), n_agents, 2)
+        t = np.array(steps, dtype=float) * self.scenario.control_period_s
+        return t, flat[:, :, 0], flat[:, :, 1]
+
+    def windowed(self, window_s: float = PEAK_WINDOW_S) -> dict[str, list[int]]:
+        """Wire bits per ``window_s`` window and traffic class, from the first frame on."""
+        self.flush()
+        key = (len(self._times), window_s)
+        if self._windowed is None or self._windowed[0] != key:
+            self._windowed = (key, self._bin_windows(window_s))
+        return {kind: list(series) for kind, series in self._windowed[1].items()}
+
+    def _bin_windows(self, window_s: float) -> dict[str, list[int]]:
+        times = self.frame_times()
+        start = float(times[0]) if times.size else 0.0
+        out: dict[str, list[int]] = {}
+        bits = np.asarray(self._bits, dtype=np.int64)
+        # Classes as small integers: comparing a 36k-element array of strings per
+        # class cost more than the binning itself.
+        codes: dict[str, int] = {}
+        index = np.fromiter((codes.setdefault(c, len(codes)) for c in self._classes),
+                            dtype=np.int64, count=len(self._classes))
+        n_windows = 0
+        for kind in sorted(codes):
+            mask = index == codes[kind]
+            series = windowed_bits(times[mask], bits[mask], window_s, start)
+            n_windows = max(n_windows, len(series))
+            out[kind] = series
+        for series in out.values():
+            series.extend([0] * (n_windows - len(series)))
+        return out
+
+    def summary(self, bitrate: int | None = None) -> dict[str, Any]:
+        self.flush()
+        s = self.scenario
+        bitrate = bitrate or s.bitrate
+        duration = self.duration_s()
+        per_s = (lambda x: x / duration) if duration > 0 else (lambda x: math.nan)
+        windows = self.windowed(PEAK_WINDOW_S)
+        totals = np.sum(np.array(list(windows.values())), axis=0) if windows else np.zeros(1)
+        peak = float(np.max(totals)) / (bitrate * PEAK_WINDOW_S) if totals.size else 0.0
+        backbone = sum(self.by_class[k]["wire_bits"] for k in BACKBONE_CLASSES)
+        out: dict[str, Any] = {
+            "frames": self.frames,
+            "wire_bits": self.wire_bits,
+            "bits_per_second": per_s(self.wire_bits),
+            "payload_bits_per_second": per_s(self.payload_bits),
+            "information_bits_per_second": per_s(self.information_bits),
+            "backbone_bits_per_second": per_s(backbone),
+            "plant_io_bits_per_second": per_s(self.wire_bits - backbone),
+            "bitrate": bitrate,
+            "bus_load": per_s(self.wire_bits) / bitrate,
+            "peak_bus_load": peak,
+            "clock": self.clock_used().value,
+            "unknown_frames": self.unknown_frames,
+            "malformed_frames": self.malformed_frames,
+            "by_class": {
+                k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
+                    "bits_per_second": per_s(v["wire_bits"])}
+                for k, v in sorted(self.by_class.items())
+            },
+            "by_channel": {
+                k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
+                    "bits_per_second": per_s(v["wire_bits"]),
+                    "bus_load": per_s(v["wire_bits"]) / bitrate}
+                for k, v in sorted(self.by_channel.items())
+            },
+        }
+        t, x1, x2 = self.sensor_arrays()
+        if len(t):
+            out.update(consensus_metrics(t, x1, x2, tolerance=s.settling_tolerance))
+        return out

@@ -1,0 +1,100 @@
+"""How a node's buses are opened: a python-can interface and one or two channels.
+
+:class:`BusConfig` is the one place where a run's bus is chosen; it also says how the
+logger must time the frames that bus delivers (:meth:`BusConfig.clock`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from canconsensus.network import socketcan
+from canconsensus.network.traffic import Clock
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS
+
+__all__ = ["BusConfig"]
+
+_run_ids = itertools.count()
+
+
+@dataclass
+class BusConfig:
+    """How to open a node's buses: a python-can interface and one or two channels."""
+
+    interface: str = "virtual"
+    channel: str | None = None
+    plant_channel: str | None = None
+    bitrate: int | None = None
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def agreed(self, scenario: Scenario) -> tuple[BusConfig, Scenario]:
+        """The bus and the scenario with one bitrate: the bus's if it names one (the
+        scenario's ``can.bitrate`` follows it, so the meter measures against it), else
+        the scenario's (the timed bus runs at it). Hardware and OS buses get a bitrate
+        only where one is named: a site's wiring sets its own."""
+        if self.bitrate is not None and self.bitrate != scenario.bitrate:
+            scenario = scenario.with_overrides(extra={"can": {"bitrate": self.bitrate}})
+        elif self.bitrate is None and self.interface == "timed":
+            return BusConfig(self.interface, self.channel, self.plant_channel,
+                             scenario.bitrate, dict(self.kwargs)), scenario
+        return self, scenario
+
+    def resolved(self, scenario: Scenario) -> BusConfig:
+        """Fill in channel names (unique per run for the in-process virtual bus)."""
+        channel = self.channel
+        if channel is None:
+            channel = f"canconsensus-{os.getpid()}-{next(_run_ids)}"
+        plant_channel = self.plant_channel
+        if scenario.plant_io == "separate" and plant_channel is None:
+            plant_channel = f"{channel}-plant"
+        return BusConfig(self.interface, channel, plant_channel, self.bitrate, dict(self.kwargs))
+
+    def open(self, channel: str | None, *, virtual_time: bool = True) -> can.BusABC:
+        """A python-can bus on ``channel`` (None: the interface's default channel).
+
+        ``virtual_time``: frames on the virtual bus keep the timestamps their senders
+        gave them (a node's step time) instead of the time of sending.
+        """
+        kwargs: dict[str, Any] = dict(self.kwargs)
+        if virtual_time and self.interface in ("virtual", "remote"):
+            # Virtual time: frames keep the step time their sender stamped
+            # (a remote server hands this on to its virtual bus).
+            kwargs.setdefault("preserve_timestamps", True)
+        if self.bitrate is not None:
+            kwargs["bitrate"] = self.bitrate
+        if self.interface != "socketcan":
+            return can.Bus(interface=self.interface, channel=channel, **kwargs)
+        socketcan.check_interface(channel or "")
+        try:
+            bus = can.Bus(interface=self.interface, channel=channel, **kwargs)
+        except OSError as exc:
+            socketcan.close_half_open(exc)
+            raise
+        # A node that falls behind a burst must not lose frames in the kernel.
+        socketcan.enlarge_receive_buffer(bus)
+        return bus
+
+    def clock(self, realtime: bool) -> Clock:
+        """How the logger times frames on these buses.
+
+        The virtual bus (and a python-can-remote server hosting one) keeps the step time
+        each sender stamped, and the timed bus stamps its own virtual time; a bus that
+        stamps the wall clock (SocketCAN and every hardware interface) tells the run's
+        time only when SYNC is paced by the wall clock (``realtime``). Otherwise each
+        frame is timed by the step it follows, as the virtual bus would have stamped it.
+        """
+        if realtime or self.interface in ("virtual", "remote", "timed"):
+            return Clock.TIMESTAMPS
+        return Clock.STEPS
+
+    def open_for(self, scenario: Scenario) -> dict[str, can.BusABC]:
+        buses = {BACKBONE: self.open(str(self.channel))}
+        if scenario.plant_io == "separate":
+            buses[PLANT_BUS] = self.open(str(self.plant_channel))
+        return buses

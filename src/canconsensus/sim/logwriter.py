@@ -1,0 +1,195 @@
+"""Log files written by a process of their own, off the co-simulation's core.
+
+The logger node of an in-process co-simulation hands every frame, in small
+batches over a pipe, to a writer process that owns the ``can.Logger``
+writers (candump, ASC, BLF, our MCAP, ...). Encoding a frame for MCAP (JSON,
+decoded signals, chunking in pure Python) costs about as much as simulating
+it; on a second core it no longer adds to the run's wall time. The child
+keeps writing whatever reaches it if the parent dies, and the MCAP writer
+still flushes its chunks at least once a second.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing as mp
+import queue
+import signal
+import threading
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import can
+
+from canconsensus.errors import CanConsensusError
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["LogWriterProcess", "open_writers"]
+
+BATCH = 64  # frames per message over the pipe (a few control steps)
+Frame = tuple[float, int, bool, bool, bool, int, bytes, str]
+
+
+def open_writers(
+    paths: Sequence[str | Path], scenario_toml: str, dbc_text: str | None, database: Any
+) -> list[can.Listener]:
+    """``can.Logger`` writers chosen by suffix; MCAP gets the scenario and DBC attached."""
+    writers: list[can.Listener] = []
+    for path in paths:
+        extra: dict[str, Any] = {}
+        if Path(path).suffix.lower() == ".mcap":
+            attachments = {"scenario.toml": scenario_toml}
+            if dbc_text is not None:
+                attachments["network.dbc"] = dbc_text
+            extra = {"database": database, "attachments": attachments}
+        writers.append(can.Logger(str(path), **extra))
+    return writers
+
+
+def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str | None) -> None:
+    """The writer process: frames and fault events in, log files out."""
+    # Ctrl-C reaches the whole process group. The parent decides what an interrupt
+    # means and closes the pipe; the writer finishes writing what reached it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import cantools
+
+    from canconsensus.plugins.mcap_log import McapWriter
+
+    writers: list[can.Listener] = []
+    error: str | None = None
+    try:
+        database = (
+            cantools.database.load_string(dbc_text, database_format="dbc") if dbc_text else None
+        )
+        writers = open_writers(paths, scenario_toml, dbc_text, database)
+        while True:
+            try:
+                item = conn.recv()
+            except EOFError:  # the parent is gone: keep what came
+                break
+            if item is None:
+                break
+            kind, payload = item
+            if kind == "frames":
+                for ts, aid, ext, rtr, err, dlc, data, channel in payload:
+                    msg = can.Message(
+                        timestamp=ts, arbitration_id=aid, is_extended_id=ext,
+                        is_remote_frame=rtr, is_error_frame=err, dlc=dlc, data=data,
+                        channel=channel, is_rx=True,
+                    )
+                    for writer in writers:
+                        writer.on_message_received(msg)
+            elif kind == "faults":
+                for writer in writers:
+                    if isinstance(writer, McapWriter):
+                        writer.write_events("/faults", payload)
+    except Exception as exc:  # reported to the parent as one line
+        error = f"{type(exc).__name__}: {exc}"
+    finally:
+        for writer in writers:
+            try:
+                writer.stop()
+            except Exception as exc:
+                error = error or f"{type(exc).__name__}: {exc}"
+    with contextlib.suppress(BrokenPipeError, OSError):  # a parent that is gone
+        conn.send(("done", error))
+
+
+class LogWriterProcess:
+    """The parent's end: :meth:`add` frames, :meth:`faults`, then :meth:`close`.
+
+    Batches go to the pipe from a thread of their own: a pipe holds some 64 KiB,
+    and while the writer process starts (a fresh interpreter importing cantools
+    and mcap, most of a second) or catches up, a blocking send would stall the
+    co-simulation. The thread waits instead (a blocked write releases the GIL).
+    """
+
+    def __init__(
+        self, paths: Sequence[Path], scenario_toml: str, dbc_text: str | None
+    ) -> None:
+        ctx = mp.get_context("spawn")  # no fork of a process that may hold threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve, args=(child, [str(p) for p in paths], scenario_toml, dbc_text),
+            name="canconsensus-log-writer",
+        )
+        # The child ignores SIGINT from its first instruction: it inherits the ignored
+        # disposition (and Python keeps it), so a Ctrl-C while it still imports cannot
+        # kill it with a traceback of its own either. Only the main thread may set it.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            self._proc.start()
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        child.close()
+        self._batch: list[Frame] = []
+        self._closed = False
+        self._lost = False
+        self._outbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._pump = threading.Thread(target=self._send_all, name="canconsensus-log-pipe",
+                                      daemon=True)
+        self._pump.start()
+
+    def add(self, msg: can.Message, channel: str) -> None:
+        self._batch.append((
+            float(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+            msg.is_error_frame, msg.dlc, bytes(msg.data), channel,
+        ))
+        if len(self._batch) >= BATCH:
+            self.flush()
+
+    def _send_all(self) -> None:
+        """The pump thread: everything queued, in order, to the pipe; None ends it."""
+        while True:
+            item = self._outbox.get()
+            if not self._lost:
+                try:
+                    self._conn.send(item)
+                except (BrokenPipeError, OSError):  # the writer failed; close() says why
+                    self._lost = True
+            if item is None:
+                return
+
+    def _send(self, item: Any) -> None:
+        self._outbox.put(item)
+
+    def flush(self) -> None:
+        if self._batch:
+            self._send(("frames", self._batch))
+            self._batch = []
+
+    def faults(self, events: list[dict[str, Any]]) -> None:
+        self.flush()
+        self._send(("faults", events))
+
+    def close(self, timeout: float = 300.0) -> None:
+        """Wait until every frame is written and the files are closed."""
+        if self._closed:
+            return
+        self._closed = True
+        error: str | None = None
+        try:
+            self.flush()
+            self._send(None)
+            self._pump.join(timeout)
+            if self._pump.is_alive():
+                raise CanConsensusError(f"log writer did not take the frames within {timeout:g} s")
+            if not self._conn.poll(timeout):
+                raise CanConsensusError(f"log writer did not finish within {timeout:g} s")
+            _, error = self._conn.recv()
+        except (BrokenPipeError, EOFError, OSError) as exc:
+            error = f"log writer process lost: {exc}"
+        finally:
+            self._conn.close()
+            self._proc.join(10)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
+        if error is not None:
+            raise CanConsensusError(f"writing the logs failed: {error}")

@@ -1,0 +1,136 @@
+"""One node on its own buses, blocking on them (one OS process per node).
+
+See :mod:`canconsensus.sim.processes` for the launcher and ``canconsensus node`` for the
+command.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import can
+
+from canconsensus.errors import NodeTimeoutError
+from canconsensus.files import replace_text
+from canconsensus.sim.nodes.base import Node
+from canconsensus.sim.nodes.logger import LoggerNode
+
+__all__ = ["run_node", "write_node_result"]
+
+
+def run_node(
+    node: Node,
+    *,
+    step_timeout: float = 2.0,
+    idle_timeout: float = 30.0,
+    start_timeout: float = 300.0,
+) -> dict[str, Any]:
+    """Run one node on its own buses until done (one OS process per node).
+
+    Until its first frame a node waits up to ``start_timeout`` (the other nodes may
+    still be starting: a launcher, or a person, starts them one after another); after
+    it, a bus silent for ``idle_timeout`` means the run is gone.
+    """
+    buses = node.unique_buses()
+    if isinstance(node, LoggerNode) and len(buses) > 1:
+        return _run_logger(node, buses, idle_timeout, max(start_timeout, idle_timeout))
+    is_logger = isinstance(node, LoggerNode)
+    node.start()
+    last_frame = time.monotonic()
+    silence_limit = max(start_timeout, idle_timeout)
+    # With two buses, alternate short waits; with one, block up to the deadline.
+    slice_s = step_timeout if len(buses) == 1 else 0.002
+    waited = 0.0
+    while not node.done:
+        got = False
+        for bus in buses:
+            msg = bus.recv(slice_s)
+            if msg is None:
+                continue
+            got = True
+            if is_logger:
+                node.receive(msg, bus)  # type: ignore[attr-defined]
+            else:
+                node.handle(msg)
+        now = time.monotonic()
+        if got:
+            last_frame = now
+            waited = 0.0
+            silence_limit = idle_timeout
+            continue
+        waited += slice_s * len(buses)
+        if now - last_frame > silence_limit:
+            what = "no frame" if silence_limit == idle_timeout else "no first frame"
+            raise NodeTimeoutError(f"{node.name}: {what} for {silence_limit:g} s")
+        if waited >= step_timeout * (1 + node.deadline_rank) and node.waiting():
+            waited = 0.0
+            node.on_deadline()
+    return node.result()
+
+
+def _run_logger(
+    node: LoggerNode, buses: Sequence[can.BusABC], idle_timeout: float, start_timeout: float,
+    grace_s: float = 0.2,
+) -> dict[str, Any]:
+    """The logger on the backbone and the plant bus: one capture of both, in time order.
+
+    Read bus by bus, the two interleave wrongly: the closing SYNC on the backbone can be
+    read while the last CMD still waits on the plant bus, and in an unpaced run (timed by
+    step) a CMD read after the next SYNC would count in the next step. So the backbone
+    is drained first, then the plant bus, and a plant frame is taken only once a
+    backbone frame stamped at or after it has been read: by then every plant frame
+    stamped before that had been queued (the frames that open and close each step are the
+    backbone's). At the end both are drained for ``grace_s`` more.
+    """
+    backbone, *others = buses
+    held: list[tuple[float, int, can.Message, can.BusABC]] = []
+    order = itertools.count()  # ties keep the order of reading (backbone first)
+    watermark = -math.inf
+
+    def read(bus: can.BusABC, timeout: float) -> int:
+        nonlocal watermark
+        n = 0
+        while (msg := bus.recv(timeout if n == 0 else 0)) is not None:
+            ts = float(msg.timestamp)
+            if bus is backbone:
+                watermark = max(watermark, ts)
+            held.append((ts, next(order), msg, bus))
+            n += 1
+        return n
+
+    def emit(final: bool) -> None:
+        held.sort(key=lambda item: (item[0], item[1]))
+        cut = len(held) if final else next(
+            (i for i, item in enumerate(held) if item[0] > watermark), len(held))
+        for _, _, msg, bus in held[:cut]:
+            node.receive(msg, bus)
+        del held[:cut]
+
+    last_frame = time.monotonic()
+    silence_limit = start_timeout
+    while not node.done:
+        got = read(backbone, 0.002) + sum(read(bus, 0) for bus in others)
+        emit(final=False)
+        now = time.monotonic()
+        if got:
+            last_frame, silence_limit = now, idle_timeout
+        elif now - last_frame > silence_limit:
+            what = "no frame" if silence_limit == idle_timeout else "no first frame"
+            raise NodeTimeoutError(f"{node.name}: {what} for {silence_limit:g} s")
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline:
+        for bus in buses:
+            read(bus, 0.01)
+    emit(final=True)
+    return node.result()
+
+
+def write_node_result(path: Path, result: Mapping[str, Any]) -> None:
+    """A node's result as JSON (floats round-trip exactly through repr)."""
+    replace_text(path, json.dumps(result))

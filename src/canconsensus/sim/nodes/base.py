@@ -1,0 +1,288 @@
+"""What every node shares: its buses, its frame codec and step bookkeeping.
+
+A node sees only frames. It owns one python-can bus (two when the plant I/O
+runs on its own channel), decodes every frame through the DBC and files it
+under the control step its counter names, whatever order the bus delivers
+frames in. ``handle()`` reacts to one frame; ``on_deadline()`` is called
+when the frames a node waits for have not come (virtual time: nothing left
+in flight; real time: the deadline passed).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Mapping
+from typing import Any
+
+import can
+
+from canconsensus.consensus.roles import node_name
+from canconsensus.network.codec import Decoded, FrameCodec
+from canconsensus.network.e2e import E2EReceiver, E2EStatus
+from canconsensus.network.faults import FaultInjector
+from canconsensus.network.ids import COUNTER_MOD, SYNC_COUNTER_BITS, message_class
+from canconsensus.scenario.model import Scenario
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
+
+BACKBONE = "backbone"
+PLANT_BUS = "plant"
+_REPEATED = E2EStatus.REPEATED
+
+
+def bus_for_class(kind: str) -> str:
+    """SYNC and STATE cross the backbone; SENSOR and CMD are plant I/O."""
+    return BACKBONE if kind in ("SYNC", "STATE") else PLANT_BUS
+
+
+class Node:
+    """Base of the plant, leader, follower and logger nodes."""
+
+    role = "node"
+    #: Nodes of lower rank get their deadline first (controllers before the plant).
+    deadline_rank = 0
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        self.scenario = scenario
+        self.codec = codec
+        self.buses = dict(buses)
+        if PLANT_BUS not in self.buses:
+            self.buses[PLANT_BUS] = self.buses[BACKBONE]
+        self.realtime = realtime
+        #: On the timed bus nodes act at virtual times the driver hands them.
+        self.clocked = clocked
+        self.done = False
+        self.step = 0  # the step this node is assembling
+        self.last_step = scenario.n_steps
+        self.period = scenario.control_period_s
+        self._pending: dict[tuple[str, int, int], dict[str, Any]] = {}
+        plan = scenario.faults
+        self.faults = FaultInjector(plan, scenario.seed, self.name) if plan.active else None
+        self.crc_rejected: list[tuple[int, float]] = []
+        self._crc_errors = 0
+        self._wanted: frozenset[int] | None = None
+        self._e2e: dict[int, E2EReceiver] = {}
+        self.frames_sent = 0
+        self.frames_bus_off = 0
+        self.outbox: list[tuple[float, can.Message]] = []
+        self._bus_of: dict[int, can.BusABC] = {}  # the bus each frame ID goes out on
+        self._now = 0.0  # virtual time, as the timed-bus driver last told it
+        self.frames_late = 0
+        self.frames_missing = 0
+        self.frames_unknown = 0
+
+    # -- bus side ---------------------------------------------------------
+    def unique_buses(self) -> list[can.BusABC]:
+        seen: list[can.BusABC] = []
+        for bus in self.buses.values():
+            if all(bus is not b for b in seen):
+                seen.append(bus)
+        return seen
+
+    def send(self, msg: can.Message) -> None:
+        if self.faults is not None:
+            kind = message_class(msg.arbitration_id)
+            data = self.faults.transmit(self.step * self.period, kind, msg.arbitration_id,
+                                        bytes(msg.data))
+            if data is None:
+                return
+            msg.data = bytearray(data)
+            if self.clocked and self.role in ("leader", "follower"):
+                latency = self.faults.latency()
+                if latency > 0:  # the driver puts it on the bus when its time comes
+                    self.outbox.append((self._now + latency, msg))
+                    return
+        self._transmit(msg)
+
+    def outbox_wakeup(self) -> float | None:
+        """Timed bus: when the next delayed frame reaches the bus."""
+        return min((t for t, _ in self.outbox), default=None)
+
+    def release(self, t: float) -> None:
+        """Timed bus: put every delayed frame due by ``t`` on the bus."""
+        due = [m for when, m in self.outbox if when <= t]
+        self.outbox = [(when, m) for when, m in self.outbox if when > t]
+        for msg in due:
+            self._transmit(msg)
+
+    def _transmit(self, msg: can.Message) -> None:
+        bus = self._bus_of.get(msg.arbitration_id)
+        if bus is None:
+            bus = self._bus_of[msg.arbitration_id] = self.buses[
+                bus_for_class(message_class(msg.arbitration_id))
+            ]
+        try:
+            bus.send(msg)
+        except can.CanOperationError:  # bus-off (timed bus): the frame never leaves
+            self.frames_bus_off += 1
+            return
+        self.frames_sent += 1
+
+    def timestamp(self, step: int) -> float:
+        """Virtual time of a step; wall time in real-time mode."""
+        if self.realtime:
+            import time
+
+            return time.time()
+        return step * self.period
+
+    # -- frames -----------------------------------------------------------
+    @property
+    def wanted_ids(self) -> frozenset[int]:
+        """IDs this node listens to, so other frames are dropped before decoding."""
+        wanted = self._wanted
+        if wanted is None:
+            wanted = self._wanted = frozenset(
+                i for i, kind, agent in self.codec.catalogue()
+                if self.accepts(Decoded(kind, agent, {}))
+            )
+        return wanted
+
+    def install_filters(self) -> None:
+        """Give the wanted IDs to every bus that filters in hardware or in the kernel.
+
+        python-can buses that do (SocketCAN, our timed bus, ...) implement the
+        ``_apply_filters`` hook; frames this node ignores then never reach it.
+        Where python-can would filter in Python (virtual), the node's own ID
+        check is cheaper, so nothing is installed.
+        """
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                   for i in sorted(self.wanted_ids)]
+        for bus in self.unique_buses():
+            if type(bus)._apply_filters is not can.BusABC._apply_filters:
+                bus.set_filters(filters)  # type: ignore[arg-type]
+
+    @property
+    def e2e_status(self) -> Counter[str]:
+        """How the E2E checks of this node's receptions came out, by status name."""
+        out: Counter[str] = Counter()
+        for receiver in self._e2e.values():
+            out.update({status.name: n for status, n in receiver.stats.items()})
+        if self._crc_errors:
+            out["ERROR"] += self._crc_errors
+        return out
+
+    def handle(self, msg: can.Message) -> None:
+        aid = msg.arbitration_id
+        wanted = self._wanted
+        if wanted is None:
+            wanted = self.wanted_ids
+        if aid not in wanted:  # on a bus without acceptance filters: most frames
+            if not self.codec.knows(aid):
+                self.frames_unknown += 1
+            return
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            self.frames_unknown += 1
+            return
+        kind, agent, values, crc_ok = decoded
+        if crc_ok is not None:
+            if not crc_ok:  # never apply a corrupted value
+                self.crc_rejected.append((aid, round(float(msg.timestamp), 9)))
+                self._crc_errors += 1
+                return
+            receiver = self._e2e.get(aid)
+            if receiver is None:
+                # Up to 2 lost frames in a row are OK (with the loss counted); a longer gap
+                # is WRONG_SEQUENCE. Either way the frame is current by its counter.
+                receiver = self._e2e[aid] = E2EReceiver(3, 16)
+            if receiver.check(int(values["CNT"]), True) is _REPEATED:
+                return  # never apply a repeated value
+        step: int | None
+        if kind == "SYNC":
+            mod = 1 << SYNC_COUNTER_BITS
+            delta = (int(values["COUNTER"]) - self.step) % mod
+            step = self.step + delta if delta < mod // 2 else None
+        elif "CNT" in values:
+            # Within half the counter's cycle ahead it is a current or coming step;
+            # otherwise a past one (late).
+            delta = (int(values["CNT"]) - self.step) % COUNTER_MOD
+            if delta >= COUNTER_MOD // 2:
+                delta -= COUNTER_MOD
+            step = self.step + delta
+        else:  # no counter (float32 baseline): the first step this source has not filled
+            step = self.step
+            while (kind, agent, step) in self._pending:
+                step += 1
+        if step is None or step < self.step:
+            self.frames_late += 1
+            self.late(decoded, None if step is None else step)
+            return
+        self._pending[(kind, agent, step)] = values
+        self.advance()
+
+    def take(self, kind: str, agent: int, step: int | None = None) -> dict[str, Any] | None:
+        return self._pending.pop((kind, agent, self.step if step is None else step), None)
+
+    def has(self, kind: str, agent: int, step: int | None = None) -> bool:
+        return (kind, agent, self.step if step is None else step) in self._pending
+
+    def drop_step(self, step: int) -> None:
+        for key in [key for key in self._pending if key[2] <= step]:
+            del self._pending[key]
+
+    # -- to override --------------------------------------------------------
+    def late(self, decoded: Decoded, step: int | None) -> None:
+        """A frame of a step already closed (``step`` None: too old to place)."""
+
+    def next_wakeup(self) -> float | None:
+        """Timed bus: the virtual time at which this node acts on its own (None: never)."""
+        return None
+
+    def wakeup(self, t: float) -> None:
+        """Timed bus: virtual time reached :meth:`next_wakeup`."""
+
+    def accepts(self, decoded: Decoded) -> bool:
+        """Whether this node listens to a decoded frame."""
+        return False
+
+    def start(self) -> None:
+        """Send whatever opens the run (only the plant sends anything)."""
+
+    def advance(self) -> None:
+        """Make every step of progress that the filed frames allow."""
+
+    def waiting(self) -> bool:
+        """True when the node waits for frames of its current step."""
+        return not self.done
+
+    def on_deadline(self) -> bool:
+        """The awaited frames did not come; proceed without them. True if it progressed."""
+        return False
+
+    @property
+    def name(self) -> str:
+        agent = getattr(self, "agent", None)
+        return node_name(self.role, agent)
+
+    def result(self) -> dict[str, Any]:
+        events = self.faults.events if self.faults is not None else []
+        return {
+            "role": self.role,
+            "fault_events": [
+                {"t": e.t, "node": e.node, "kind": e.kind, "id": e.arbitration_id,
+                 "detail": e.detail} for e in events
+            ],
+            "crc_rejected": self.crc_rejected,
+            "e2e_status": dict(self.e2e_status),
+            "frames_sent": self.frames_sent,
+            "frames_bus_off": self.frames_bus_off,
+            "frames_late": self.frames_late,
+            "frames_missing": self.frames_missing,
+            "frames_unknown": self.frames_unknown,
+        }
+
+    def shutdown(self) -> None:
+        for bus in self.unique_buses():
+            bus.shutdown()

@@ -1,0 +1,274 @@
+"""The agent controller nodes: the leader (agent 0) and the followers (1..N).
+
+Each step n, once SYNC(n) and its own SENSOR_i(n) have arrived, an agent
+encodes its measured state into STATE_i(n). A follower then waits for the
+STATE_j(n) of every neighbour it listens to, decodes them into its
+estimates, applies eq. 13 and sends CMD_i(n), the codeword of
+``k q(u_i/k)``. A STATE frame that does not come leaves the follower
+holding its last estimate of that neighbour (and is counted).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from canconsensus.network.codec import Decoded
+from canconsensus.sim.nodes.base import Node
+from canconsensus.sim.roles import AgentController, StateWord, measured
+
+__all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
+
+
+class _AgentNode(Node):
+    role = "agent"
+    deadline_rank = 0
+
+    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+        self.agent = agent
+        super().__init__(*args, **kwargs)
+        self.ctrl = AgentController(self.scenario, agent)
+        self.zoom = self.scenario.make_zoom()  # only to turn beta into k
+        self.listens = tuple(self.ctrl.neighbours)
+        self._float_states = self.scenario.state_coding == "float32"
+        self.state_sent = False
+        self.measurement = (0.0, 0.0)
+        self.measured_step = -1
+        self.late_used = 0
+        self.steps_skipped = 0
+        self.beta = 0
+
+    def accepts(self, decoded: Decoded) -> bool:
+        if decoded.kind == "SYNC":
+            return True
+        if decoded.kind == "SENSOR":
+            return decoded.agent == self.agent
+        return decoded.kind in ("STATE", "REFRESH") and decoded.agent in self.listens
+
+    def advance(self) -> None:
+        while not self.done and self._try_step():
+            pass
+
+    def _try_step(self) -> bool:
+        """Progress on the current step; True when the step closed."""
+        if not self.state_sent:
+            pending = self._pending
+            sync = pending.get(("SYNC", 0, self.step))
+            if sync is None:
+                if not self._skip_to_latest_sync():
+                    return False
+                sync = pending[("SYNC", 0, self.step)]
+            if self.step > self.last_step:  # the closing SYNC
+                self.done = True
+                return False
+            sensor = pending.pop(("SENSOR", self.agent, self.step), None)
+            if sensor is None:
+                return False
+            self.beta = int(sync["BETA"])
+            self.measurement = measured(self.scenario, int(sensor["POS"]), int(sensor["VEL"]))
+            self.measured_step = self.step
+            self._send_state()
+        return self._after_state()
+
+    def _skip_to_latest_sync(self) -> bool:
+        """SYNC frames of later steps came while this step's never did (a flooded or
+        bus-off bus): go on from the latest of them, counting the steps skipped."""
+        later = [key[2] for key in self._pending if key[0] == "SYNC" and key[2] > self.step]
+        if not later:
+            return False
+        target = max(later)
+        self.steps_skipped += target - self.step
+        self.frames_missing += target - self.step
+        self.on_skip(target - self.step)
+        self.drop_step(target - 1)
+        self.step = target
+        return True
+
+    def on_skip(self, steps: int) -> None:
+        """Steps passed by without this node (see :meth:`_skip_to_latest_sync`)."""
+
+    def _send_state(self) -> None:
+        k = self.zoom.k(self.beta)
+        word = self.ctrl.encode_state(*self.measurement, k, self.step)
+        ts = self.timestamp(self.step)
+        if word.kind == "STATE":
+            self.send(self.codec.state(self.agent, self.step, self.beta, word.c1, word.c2,
+                                       word.saturated, ts))
+        elif word.kind == "REFRESH":
+            self.send(self.codec.refresh(self.agent, self.step, int(word.c1), int(word.c2), ts))
+        self.state_sent = True
+
+    def _after_state(self) -> bool:
+        self._next_step()
+        return True
+
+    def _next_step(self) -> None:
+        self.drop_step(self.step)
+        self.state_sent = False
+        self.step += 1
+
+    #: Fraction of the period after SYNC at which a controller stops waiting.
+    DEADLINE = 0.5
+
+    def next_wakeup(self) -> float | None:
+        if self.done or ("SYNC", 0, self.step) not in self._pending:
+            return None
+        return (self.step + self.DEADLINE) * self.period
+
+    def wakeup(self, t: float) -> None:
+        self.on_deadline()
+
+    def on_deadline(self) -> bool:
+        # Without SYNC nothing starts; a missing SENSOR keeps the last measurement.
+        if self.done or not self.has("SYNC", 0):
+            return False
+        if not self.state_sent:
+            if self.step > self.last_step:
+                self.done = True
+                return True
+            sync = self._pending[("SYNC", 0, self.step)]
+            self.beta = int(sync["BETA"])
+            self.frames_missing += 1
+            self._send_state()
+        return self._deadline_after_state()
+
+    def _deadline_after_state(self) -> bool:
+        self._next_step()
+        self.advance()
+        return True
+
+    def result(self) -> dict[str, Any]:
+        out = super().result()
+        out.update(
+            agent=self.agent,
+            state_saturations=self.ctrl.state_saturations,
+            states_suppressed=self.ctrl.states_suppressed,
+            late_frames_used=self.late_used,
+            steps_skipped=self.steps_skipped,
+        )
+        return out
+
+
+class LeaderNode(_AgentNode):
+    role = "leader"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(0, *args, **kwargs)
+
+
+class FollowerNode(_AgentNode):
+    role = "follower"
+
+    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+        super().__init__(agent, *args, **kwargs)
+        self.u: list[float] = []
+        self.qu: list[float] = []
+        self.event_triggered = self.scenario.event_triggered
+        self.heartbeat = self.scenario.heartbeat_steps
+        self.last_heard = dict.fromkeys(self.listens, 0)
+        self.states_silent = 0
+        self.heartbeats_missed = 0
+        self.first_miss_t: float | None = None
+
+    def _after_state(self) -> bool:
+        pending = self._pending
+        step = self.step
+        for j in self.listens:
+            if ("STATE", j, step) not in pending and ("REFRESH", j, step) not in pending:
+                return False
+        self._command()
+        return True
+
+    def _command(self) -> None:
+        for j in self.listens:
+            word = self._word(j)
+            if word is None:
+                if self.event_triggered:
+                    # Silence is a zero innovation; a whole heartbeat period of it is loss.
+                    self.states_silent += 1
+                    if self.step - self.last_heard[j] > self.heartbeat:
+                        self.heartbeats_missed += 1
+                else:
+                    self.frames_missing += 1  # hold the last estimate of j
+                    if self.first_miss_t is None:
+                        self.first_miss_t = self.step * self.period
+                k_j = 1.0
+            else:
+                self.last_heard[j] = self.step
+                k_j = self.zoom.k(word[1])
+            self.ctrl.receive(j, None if word is None else word[0], k_j, self.step)
+        k = self.zoom.k(self.beta)
+        u, index, qu, sat = self.ctrl.compute_input(*self.measurement, k)
+        self.u.append(u)
+        self.qu.append(qu)
+        self.send(self.codec.cmd(self.agent, self.step, self.beta, index, sat,
+                                 self.timestamp(self.step)))
+        self._next_step()
+
+    def late(self, decoded: Decoded, step: int | None) -> None:
+        """A frame of the step just closed, used in this one.
+
+        A late SENSOR is still the freshest measurement; a late STATE's
+        innovation corrects the estimate of its sender before this step's
+        prediction, which puts both estimates level again.
+        """
+        if decoded.kind == "SENSOR" and step is not None and decoded.agent == self.agent:
+            if not self.state_sent and step >= self.measured_step:
+                self.measurement = measured(
+                    self.scenario, int(decoded.values["POS"]), int(decoded.values["VEL"])
+                )
+                self.measured_step = step
+                self.late_used += 1
+            return
+        if (decoded.kind == "REFRESH" and step == self.step - 1
+                and decoded.agent in self.listens):
+            self.ctrl.receive(decoded.agent, StateWord("REFRESH", int(decoded.values["POS"]),
+                                                       int(decoded.values["VEL"]), False),
+                              1.0, step)
+            self.late_used += 1
+            return
+        if (decoded.kind == "STATE" and step == self.step - 1 and not self._float_states
+                and decoded.agent in self.listens):
+            k = self.zoom.k(int(decoded.values["BETA"]))
+            self.ctrl.receive_late(decoded.agent, int(decoded.values["POS"]),
+                                   int(decoded.values["VEL"]), k)
+            self.late_used += 1
+
+    def _word(self, j: int) -> tuple[StateWord, int] | None:
+        """Neighbour j's word of the current step and its beta, if it arrived."""
+        values = self.take("REFRESH", j)
+        if values is not None:
+            return StateWord("REFRESH", int(values["POS"]), int(values["VEL"]), False), 0
+        values = self.take("STATE", j)
+        if values is None:
+            return None
+        if self._float_states:
+            return StateWord("STATE", float(values["POS"]), float(values["VEL"]), False), 0
+        return (StateWord("STATE", int(values["POS"]), int(values["VEL"]), bool(values["SAT"])),
+                int(values["BETA"]))
+
+    def _deadline_after_state(self) -> bool:
+        self._command()
+        self.advance()
+        return True
+
+    def on_skip(self, steps: int) -> None:
+        # No input was computed for the skipped steps: the motor held its last command.
+        last = (self.u[-1], self.qu[-1]) if self.u else (0.0, 0.0)
+        self.u.extend([last[0]] * steps)
+        self.qu.extend([last[1]] * steps)
+
+    def result(self) -> dict[str, Any]:
+        out = super().result()
+        out.update(
+            u=self.u, qu=self.qu, input_saturations=self.ctrl.input_saturations,
+            states_silent=self.states_silent, heartbeats_missed=self.heartbeats_missed,
+            safe_steps=self.ctrl.safe_steps, desync_steps=self.ctrl.desync_steps,
+            first_miss_t=self.first_miss_t,
+        )
+        return out
+
+
+def make_agent_node(agent: int, *args: Any, **kwargs: Any) -> _AgentNode:
+    if agent == 0:
+        return LeaderNode(*args, **kwargs)
+    return FollowerNode(agent, *args, **kwargs)

@@ -1,0 +1,210 @@
+"""One OS process per node: spawn ``canconsensus node ...`` for each and collect results.
+
+The nodes share nothing but the bus. On SocketCAN (``-i socketcan -c
+vcan0``) they meet on the kernel's bus; where the kernel has none, and by
+default, this module starts a python-can-remote server bound to 127.0.0.1
+that hosts a virtual bus, and every node connects to it over loopback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from canconsensus.errors import CanConsensusError, NodeTimeoutError
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.assemble import assemble
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.reference import SimResult
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["remote_server", "run_processes"]
+
+LOOPBACK = "127.0.0.1"
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((LOOPBACK, 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
+    """A python-can-remote server on 127.0.0.1 hosting virtual ``channel``; yields its URL."""
+    try:
+        import can_remote  # noqa: F401
+    except ImportError:
+        raise CanConsensusError(
+            "one process per node without SocketCAN needs python-can-remote: "
+            "pip install 'canconsensus[remote]'"
+        ) from None
+    port = _free_port()
+    cmd = [sys.executable, "-m", "can_remote", "-H", LOOPBACK, "-p", str(port),
+           "-i", "virtual", "-c", channel, "-v"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                if s.connect_ex((LOOPBACK, port)) == 0:
+                    break
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise CanConsensusError(f"python-can-remote server did not start on port {port}")
+            time.sleep(0.05)
+        yield f"ws://{LOOPBACK}:{port}/"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _node_command(
+    role: str, agent: int | None, scenario_file: Path, bus: BusConfig, out: Path,
+    realtime: bool, log_paths: Sequence[Path], step_timeout: float | None = None,
+    go: Path | None = None, start_timeout: float = 300.0,
+) -> tuple[list[str], Path, Path]:
+    name = f"{role}_{agent}" if agent is not None else role
+    result = out / f"{name}.json"
+    ready = out / f"{name}.ready"
+    cmd = [sys.executable, "-m", "canconsensus", "node", role]
+    if agent is not None:
+        cmd.append(str(agent))
+    cmd += [str(scenario_file), "--result", str(result), "--ready", str(ready),
+            "-i", bus.interface, "-c", str(bus.channel), "--start-timeout", repr(start_timeout)]
+    if go is not None:
+        cmd += ["--wait-for", str(go)]
+    if bus.plant_channel is not None:
+        cmd += ["--plant-channel", bus.plant_channel]
+    if bus.bitrate is not None:
+        cmd += ["-b", str(bus.bitrate)]
+    if realtime:
+        cmd.append("--realtime")
+    if step_timeout is not None:
+        cmd += ["--step-timeout", repr(step_timeout)]
+    for p in log_paths if role == "logger" else ():
+        cmd += ["--log", str(p)]
+    if role == "logger" and log_paths:
+        cmd += ["--collect-faults", str(out)]  # the other nodes' injected faults, into MCAP
+    return cmd, result, ready
+
+
+def run_processes(
+    scenario: Scenario,
+    work_dir: Path,
+    *,
+    bus: BusConfig | None = None,
+    realtime: bool = False,
+    log_paths: Sequence[Path] = (),
+    timeout: float = 600.0,
+    step_timeout: float | None = None,
+    start_timeout: float = 300.0,
+) -> tuple[SimResult, dict[str, Any]]:
+    """Run every node as its own OS process; (result, node results).
+
+    ``start_timeout`` bounds how long the nodes may take to open their buses; ``timeout``
+    how long the run may take after that.
+
+    In virtual time a node can only tell a lost frame from a slow one by waiting:
+    ``step_timeout`` (default 2 s; half a period with ``realtime``) is that wait, per
+    missing frame, so runs with injected losses want a short one.
+    """
+    work_dir.mkdir(parents=True, exist_ok=True)
+    nodes_dir = work_dir / "nodes"
+    nodes_dir.mkdir(exist_ok=True)
+    scenario_file = nodes_dir / "scenario.toml"
+    scenario_file.write_text(scenario.to_toml(), encoding="utf-8")
+    config, scenario = (bus or BusConfig()).agreed(scenario)
+    with contextlib.ExitStack() as stack:
+        if config.interface == "virtual":
+            # The virtual bus lives in one process; host it in a loopback server.
+            url = stack.enter_context(remote_server("canconsensus"))
+            plant_url = (
+                stack.enter_context(remote_server("canconsensus-plant"))
+                if scenario.plant_io == "separate" else None
+            )
+            config = BusConfig("remote", url, plant_url, config.bitrate, dict(config.kwargs))
+        elif scenario.plant_io == "separate" and config.plant_channel is None:
+            raise CanConsensusError("plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
+        roles: list[tuple[str, int | None]] = [
+            ("plant", None), ("leader", None),
+            *[("follower", i) for i in range(1, scenario.n_followers + 1)], ("logger", None),
+        ]
+        procs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
+        readies: dict[str, Path] = {}
+        logs = nodes_dir / "stderr"
+        logs.mkdir(exist_ok=True)
+        # Every node starts at once and says when its bus is open; the plant, the SYNC
+        # master, opens the run only when all have (a node's start-up may take seconds on
+        # a slow machine, and must not race the run).
+        go = nodes_dir / "go"
+        go.unlink(missing_ok=True)
+
+        def spawn(role: str, agent: int | None) -> None:
+            cmd, result, ready = _node_command(
+                role, agent, scenario_file, config, nodes_dir, realtime, log_paths,
+                step_timeout, go if role == "plant" else None, start_timeout,
+            )
+            name = result.stem
+            for stale in (result, ready):
+                stale.unlink(missing_ok=True)
+            err = stack.enter_context((logs / f"{name}.txt").open("wb"))
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+            procs[name] = (proc, result)
+            readies[name] = ready
+
+        try:
+            for role, agent in roles:
+                spawn(role, agent)
+            deadline = time.monotonic() + start_timeout
+            while not all(ready.exists() for ready in readies.values()):
+                for name, (proc, _) in procs.items():
+                    if proc.poll() is not None and not readies[name].exists():
+                        raise CanConsensusError(
+                            f"node {name} exited early: {_tail(logs / f'{name}.txt')}"
+                        )
+                if time.monotonic() > deadline:
+                    late = ", ".join(n for n, r in readies.items() if not r.exists())
+                    raise NodeTimeoutError(
+                        f"node(s) {late} did not open their bus within {start_timeout:g} s"
+                    )
+                time.sleep(0.02)
+            go.touch()
+            deadline = time.monotonic() + timeout
+            for name, (proc, _) in procs.items():
+                remaining = max(0.1, deadline - time.monotonic())
+                try:
+                    code = proc.wait(remaining)
+                except subprocess.TimeoutExpired:
+                    raise NodeTimeoutError(
+                        f"node {name} still running after {timeout:g} s"
+                    ) from None
+                if code != 0:
+                    raise CanConsensusError(f"node {name} failed: {_tail(logs / f'{name}.txt')}")
+        finally:
+            for proc, _ in procs.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        results = {name: json.loads(path.read_text("utf-8")) for name, (_, path) in procs.items()}
+    return assemble(scenario, results, f"processes/{config.interface}"), results
+
+
+def _tail(path: Path) -> str:
+    try:
+        lines = [ln for ln in path.read_text("utf-8", "replace").splitlines() if ln.strip()]
+    except OSError:
+        return "no output"
+    return lines[-1] if lines else "no output"

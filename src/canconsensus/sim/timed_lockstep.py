@@ -1,0 +1,248 @@
+"""The lockstep on the timed bus: frames take their wire time, nodes act at their deadlines.
+
+Also the faults of the bus itself (babbling, bus-off) and the timing figures of a timed
+run (queue delays per message class, utilisation).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import can
+
+from canconsensus.errors import NodeTimeoutError
+from canconsensus.network.ids import message_class
+from canconsensus.scenario.model import Scenario
+from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.nodes.base import BACKBONE, Node
+from canconsensus.sim.nodes.logger import LoggerNode
+from canconsensus.sim.nodes.plant import PlantNode
+
+__all__ = ["BusFaults", "timing_summary"]
+
+
+def segments_of(config: BusConfig) -> list[Any]:
+    from canconsensus.plugins.timedbus import get_segment
+
+    channels = [config.channel] + ([config.plant_channel] if config.plant_channel else [])
+    return [get_segment(str(c)) for c in channels]
+
+
+class _Release:
+    """A node's delayed frames as a wake-up of their own."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+
+    def next_wakeup(self) -> float | None:
+        return self.node.outbox_wakeup()
+
+    def wakeup(self, t: float) -> None:
+        self.node._now = t
+        self.node.release(t)
+
+
+class BusFaults:
+    """Faults of the bus itself on the timed bus: babbling and bus-off, at their times."""
+
+    def __init__(self, scenario: Scenario, nodes: Sequence[Node], channel: str) -> None:
+        self.pending = sorted(scenario.faults.bus, key=lambda f: f.start_s)
+        self.nodes = {n.name: n for n in nodes}
+        self.channel = channel
+        self.events: list[dict[str, Any]] = []
+        self.babbler: can.BusABC | None = None
+        self.done = not self.pending
+        self.deadline_rank = 0
+
+    def next_wakeup(self) -> float | None:
+        return self.pending[0].start_s if self.pending else None
+
+    def wakeup(self, t: float) -> None:
+        from canconsensus.network.faults import BABBLE_ID, BUS_OFF_ERRORS
+        from canconsensus.network.wire import data_frame_bits
+
+        while self.pending and self.pending[0].start_s <= t:
+            fault = self.pending.pop(0)
+            if fault.kind == "babble":
+                if self.babbler is None:
+                    self.babbler = BusConfig("timed", self.channel).open(self.channel)
+                data = bytes([0x55] * 8)
+                bits = data_frame_bits(BABBLE_ID, data)
+                bitrate = self.babbler.segment.bitrate  # type: ignore[attr-defined]
+                count = math.ceil(fault.duration_s * bitrate / bits)
+                for _ in range(count):  # queued at once: they win arbitration for the interval
+                    self.babbler.send(can.Message(arbitration_id=BABBLE_ID, data=data,
+                                                  is_extended_id=False))
+                self.events.append({"t": t, "node": "babbler", "kind": "babble", "id": BABBLE_ID,
+                                    "detail": f"{count} frames over {fault.duration_s:g} s"})
+            else:
+                node = self.nodes[fault.node]
+                bus = node.buses[BACKBONE]
+                for _ in range(BUS_OFF_ERRORS):
+                    bus.segment.inject_error(bus, transmit=True)  # type: ignore[attr-defined]
+                recovery = bus.segment.recovery_time(bus)  # type: ignore[attr-defined]
+                self.events.append({"t": t, "node": fault.node, "kind": "bus_off", "id": -1,
+                                    "detail": f"TEC > 255, recovers at {recovery:.6f} s"})
+        self.done = not self.pending
+
+    def shutdown(self) -> None:
+        if self.babbler is not None:
+            self.babbler.shutdown()
+
+
+def drive_timed(
+    nodes: Sequence[Node], segments: Sequence[Any], bus_faults: BusFaults | None = None
+) -> None:
+    """Lockstep on the timed bus: frames take their wire time, nodes act at their deadlines.
+
+    Between events every node drains what has been delivered; then virtual time
+    moves to the earliest of the next delivery on any segment and the next node
+    wake-up (the plant opens each step at t = n h and closes it at the period's
+    end; a controller stops waiting half a period after SYNC). A node's next
+    wake-up depends on its own state only, so it is asked again only after the
+    node took a frame or woke.
+    """
+    workers = [n for n in nodes if not isinstance(n, LoggerNode)]
+    delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
+                  for n in workers)
+    # Everything that acts on its own at a virtual time, and the node whose state sets it.
+    sources: list[tuple[Node | None, Any]] = [(n, n) for n in workers]
+    if bus_faults is not None:
+        sources.append((None, bus_faults))
+    if delayed:
+        sources += [(n, _Release(n)) for n in workers]
+    owned: dict[int, list[int]] = {}
+    for index, (owner, _) in enumerate(sources):
+        if owner is not None:
+            owned.setdefault(id(owner), []).append(index)
+    inf = float("inf")
+
+    def next_wakeup(index: int) -> float:
+        t = sources[index][1].next_wakeup()
+        return inf if t is None else float(t)
+
+    plant = workers[0]
+    single = segments[0] if len(segments) == 1 else None
+    # Per bus: its node and the wake-up slots the node's state sets (None: the logger,
+    # which never sends or wakes on its own).
+    polls: list[tuple[Node, Any, list[int] | None]] = [
+        (node, bus, None if isinstance(node, LoggerNode) else owned[id(node)])
+        for node in nodes for bus in node.unique_buses()
+    ]
+    polled = {id(bus): (node, bus, slots) for node, bus, slots in polls}
+
+    # The logger takes what waits on all its buses at once, in delivery order: drained bus
+    # by bus, a run with its plant I/O on a second segment would log the two interleaved.
+    logger_buses = {id(n): n.unique_buses() for n in nodes if isinstance(n, LoggerNode)}
+
+    def drain(node: Any, bus: Any, slots: list[int] | None, now: float) -> None:
+        node._now = now
+        if slots is None:
+            node.receive_all_in_order(logger_buses[id(node)])
+            return
+        inbox = bus.inbox
+        while inbox:
+            node.handle(bus.recv(0))
+        for index in slots:
+            wake[index] = next_wakeup(index)
+
+    plant.start()
+    wake = [next_wakeup(index) for index in range(len(sources))]
+    poll_all = True
+    while True:
+        if poll_all:
+            now = segments[0].now
+            for node, bus, slots in polls:
+                if bus.inbox:
+                    drain(node, bus, slots, now)
+            poll_all = False
+        if plant.done and all(n.done for n in workers):
+            if any(seg.pending() for seg in segments):  # let the closing SYNC reach the logger
+                for seg in segments:
+                    while seg.advance():
+                        pass
+                poll_all = True
+                continue
+            if any(bus.inbox for _, bus, _ in polls):  # the logger's frames since its last poll
+                poll_all = True
+                continue
+            return
+        t_wake = min(wake, default=inf)
+        if single is not None:
+            if single.advance_through(t_wake):
+                # Only the buses the frame reached can have anything new. The logger
+                # never sends and nobody waits on it: its frames wait in its inbox (in
+                # order, with their delivery times) until the next full poll.
+                now = single.now
+                for receiver in single.last_receivers:
+                    entry = polled.get(id(receiver))  # None: a bus of no node (babbler)
+                    if entry is not None and entry[2] is not None:
+                        drain(*entry, now)
+                continue
+        else:
+            t_delivery = inf
+            first = None
+            for seg in segments:
+                t = seg.next_delivery_time()
+                if t is not None and t < t_delivery:
+                    t_delivery, first = t, seg
+            if first is not None and t_delivery <= t_wake:
+                first.advance()
+                # One virtual time for every segment: a frame that a node sends on another
+                # segment in reaction to this one is queued now, not at that segment's last
+                # delivery (its clock stood still while this one ran on).
+                for seg in segments:
+                    if seg is not first:
+                        seg.advance_until(first.now)
+                poll_all = True
+                continue
+        if t_wake == inf:
+            waiting = ", ".join(n.name for n in workers if not n.done)
+            raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
+        for seg in segments:
+            seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock
+        poll_all = True
+        due = [index for index, t in enumerate(wake) if t == t_wake]
+        for index in due:
+            owner, src = sources[index]
+            if isinstance(src, PlantNode) and src.closing_due and any(
+                seg.pending() for seg in segments
+            ):
+                src.overruns += 1  # the step's frames did not fit in its period
+            if isinstance(src, Node):
+                src._now = t_wake
+            src.wakeup(t_wake)
+            for i in owned[id(owner)] if owner is not None else (index,):
+                wake[i] = next_wakeup(i)
+
+
+def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any]:
+    """Per message class: frames and queue delays on the timed bus (seconds)."""
+    by_class: dict[str, dict[str, float]] = {}
+    busy = 0.0
+    for seg in segments:
+        stats = seg.stats()
+        busy += stats["busy_time"]
+        for aid, row in stats["per_id"].items():
+            c = by_class.setdefault(message_class(int(aid)),
+                                    {"frames": 0, "delay_total": 0.0, "delay_max": 0.0})
+            c["frames"] += row["frames"]
+            c["delay_total"] += row["queue_delay_total"]
+            c["delay_max"] = max(c["delay_max"], row["queue_delay_max"])
+    return {
+        "bus": "timed",
+        "bitrate": segments[0].bitrate,
+        "delay_s": {
+            kind: {"frames": int(c["frames"]),
+                   "mean": c["delay_total"] / c["frames"] if c["frames"] else 0.0,
+                   "max": c["delay_max"]}
+            for kind, c in sorted(by_class.items())
+        },
+        # over the periods the run's frames fill, as the meter's bus_load (n_steps + 1),
+        # or until the bus fell idle if a backlog outlasted them (a bus too slow)
+        "utilisation": busy / (len(segments) * max(
+            (scenario.n_steps + 1) * scenario.control_period_s,
+            *(seg.idle_since for seg in segments))),
+    }
