@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -11,9 +12,12 @@ import numpy as np
 import pytest
 
 from canconsensus.errors import ScenarioError
+from canconsensus.scenario import sections
 from canconsensus.scenario.model import BUILTIN_SCENARIOS, Scenario, load_scenario
 
-PAPER_TEXT = resources.files("canconsensus.scenario.builtin").joinpath("paper.toml").read_text("utf-8")
+PAPER_TEXT = (
+    resources.files("canconsensus.scenario.builtin").joinpath("paper.toml").read_text("utf-8")
+)
 
 
 @pytest.fixture(scope="module")
@@ -164,6 +168,140 @@ def test_from_dict_minimal_uses_defaults() -> None:
     assert s.quantizer_kind == "adaptive"
     assert s.quantizer_params["omega"] == 0.84
     assert s.duration_s == 30.0
+
+
+MINIMAL = {
+    "graph": {"followers": 1, "edges": [[0, 1]]},
+    "initial": {"leader_position": 0.0, "leader_velocity": 1.0, "positions": [0.5],
+                "velocities": [0.0]},
+}
+
+# What the minimal scenario wrote when the defaults were a hand-kept dict: the defaults
+# derived from the sections' dataclasses must write the same, byte for byte.
+MINIMAL_TOML = """\
+name = "unnamed"
+description = ""
+duration_s = 30.0
+control_period_s = 0.01
+seed = 0
+
+[quantizer]
+kind = "adaptive"
+d = 0.02
+delta = 0.2
+u_th = 14.0
+omega = 0.84
+M = 1600.0
+
+[zoom]
+enabled = true
+k0 = 1.0
+eps = 2.0
+theta = 3.0
+zoom_out_steps = 1
+
+[states]
+coding = "differential"
+position_bits = 12
+velocity_bits = 12
+position_step = 0.001
+velocity_step = 0.001
+event_triggered = false
+heartbeat_steps = 10
+
+[sensor]
+position_resolution = 1e-06
+velocity_resolution = 1e-06
+position_bits = 32
+velocity_bits = 24
+
+[plant]
+mass = 3000.0
+friction = 0.15
+normal_force = 2000.0
+g = 9.81
+force_max = 75000.0
+
+[can]
+bitrate = 500000
+plant_io = "shared"
+
+[metrics]
+settling_tolerance = 0.01
+
+[protection]
+e2e = false
+refresh_steps = 0
+timeout_steps = 3
+
+[faults]
+loss = 0.0
+loss_sync = 0.0
+loss_state = 0.0
+loss_cmd = 0.0
+loss_sensor = 0.0
+burst_length = 1
+corrupt = 0.0
+corrupt_bits = 1
+silent = []
+babble = []
+bus_off = []
+delay_s = 0.0
+jitter_s = 0.0
+
+[graph]
+followers = 1
+edges = [[0, 1]]
+
+[initial]
+leader_position = 0.0
+leader_velocity = 1.0
+positions = [0.5]
+velocities = [0.0]
+"""
+
+
+def test_minimal_scenario_writes_the_defaults_in_field_order() -> None:
+    assert Scenario.from_dict(MINIMAL, "mini.toml").to_toml() == MINIMAL_TOML
+
+
+@pytest.mark.parametrize(
+    ("section", "allowed"),
+    [
+        ("", "name, description, duration_s, control_period_s, seed, graph, initial, quantizer, "
+             "zoom, states, sensor, plant, can, metrics, protection, faults"),
+        ("quantizer", "kind, d, delta, rho, u_th, omega, M"),
+        ("zoom", "enabled, k0, eps, theta, psi, pi, zoom_out_steps"),
+        ("plant", "mass, friction, normal_force, g, force_max, points"),
+    ],
+)
+def test_unknown_key_lists_the_fields_in_order(section: str, allowed: str) -> None:
+    raw = copy.deepcopy(MINIMAL)
+    if section:
+        raw[section] = {"foo": 1}
+    else:
+        raw["foo"] = 1  # type: ignore[assignment]
+    where = f"{section}.foo" if section else "foo"
+    with pytest.raises(ScenarioError) as info:
+        Scenario.from_dict(raw, "x.toml")
+    assert str(info.value) == f"x.toml: {where}: unknown key (expected one of: {allowed})"
+
+
+def test_key_tables_are_derived_from_the_section_dataclasses() -> None:
+    assert list(sections.KEYS) == ["", *(f.name for f in dataclasses.fields(sections.ScenarioFile)
+                                         if f.name in sections.SECTIONS)]
+    for name, cls in sections.SECTIONS.items():
+        assert dataclasses.fields(cls)  # a dataclass, frozen
+        assert cls.__dataclass_params__.frozen  # type: ignore[attr-defined]
+        assert sections.KEYS[name] == tuple(f.name for f in dataclasses.fields(cls))
+    # a section's defaults are its default instance's values (optional fields left out)
+    can = sections.defaults(sections.CanSection)
+    assert can == {"bitrate": 500000, "plant_io": "shared"}
+    assert sections.CanSection(**can) == sections.CanSection()
+    assert "rho" not in sections.defaults(sections.QuantizerSection)
+    assert "graph" not in sections.defaults()  # required: no default
+    # fresh lists each time: a scenario's data never shares the defaults' lists
+    assert sections.defaults()["faults"]["silent"] is not sections.defaults()["faults"]["silent"]
 
 
 def test_from_dict_does_not_mutate_input() -> None:

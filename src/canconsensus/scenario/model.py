@@ -25,6 +25,7 @@ from canconsensus.consensus.statecodec import DifferentialCoding
 from canconsensus.consensus.zoom import ZoomSchedule
 from canconsensus.errors import CanConsensusError, ScenarioError
 from canconsensus.scenario.faults import BusFault, FaultPlan, SilentInterval
+from canconsensus.scenario.sections import KEYS, defaults
 
 __all__ = ["BUILTIN_SCENARIOS", "STATE_CODINGS", "Scenario", "load_scenario"]
 
@@ -35,57 +36,10 @@ STATE_CODINGS = ("differential", "float32", "exact")
 # (times k) resolution: about 2.4e-7 m, with a range of 4 m per period at k = 1.
 EXACT_CODING = DifferentialCoding(25, 25, 2.0**-22, 2.0**-22)
 
-_DEFAULTS: dict[str, Any] = {
-    "name": "unnamed",
-    "description": "",
-    "duration_s": 30.0,
-    "control_period_s": 0.01,
-    "seed": 0,
-    "quantizer": {
-        "kind": "adaptive", "d": 0.02, "delta": 0.2, "u_th": 14.0, "omega": 0.84, "M": 1600.0,
-    },
-    "zoom": {"enabled": True, "k0": 1.0, "eps": 2.0, "theta": 3.0, "zoom_out_steps": 1},
-    "states": {
-        "coding": "differential", "position_bits": 12, "velocity_bits": 12,
-        "position_step": 0.001, "velocity_step": 0.001,
-        "event_triggered": False, "heartbeat_steps": 10,
-    },
-    "sensor": {
-        "position_resolution": 1e-6, "velocity_resolution": 1e-6,
-        "position_bits": 32, "velocity_bits": 24,
-    },
-    "plant": {
-        "mass": 3000.0, "friction": 0.15, "normal_force": 2000.0, "g": 9.81, "force_max": 75000.0,
-    },
-    "can": {"bitrate": 500000, "plant_io": "shared"},
-    "metrics": {"settling_tolerance": 0.01},
-    "protection": {"e2e": False, "refresh_steps": 0, "timeout_steps": 3},
-    "faults": {
-        "loss": 0.0, "loss_sync": 0.0, "loss_state": 0.0, "loss_cmd": 0.0, "loss_sensor": 0.0,
-        "burst_length": 1, "corrupt": 0.0, "corrupt_bits": 1, "silent": [],
-        "babble": [], "bus_off": [], "delay_s": 0.0, "jitter_s": 0.0,
-    },
-}
-
-_SECTIONS: dict[str, tuple[str, ...]] = {
-    "": ("name", "description", "duration_s", "control_period_s", "seed", "graph", "initial",
-         "quantizer", "zoom", "states", "sensor", "plant", "can", "metrics", "protection",
-         "faults"),
-    "graph": ("followers", "edges"),
-    "initial": ("leader_position", "leader_velocity", "positions", "velocities"),
-    "quantizer": ("kind", "d", "delta", "rho", "u_th", "omega", "M"),
-    "zoom": ("enabled", "k0", "eps", "theta", "psi", "pi", "zoom_out_steps"),
-    "states": ("coding", "position_bits", "velocity_bits", "position_step", "velocity_step",
-               "event_triggered", "heartbeat_steps"),
-    "sensor": ("position_resolution", "velocity_resolution", "position_bits", "velocity_bits"),
-    "plant": ("mass", "friction", "normal_force", "g", "force_max", "points"),
-    "can": ("bitrate", "plant_io"),
-    "metrics": ("settling_tolerance",),
-    "protection": ("e2e", "refresh_steps", "timeout_steps"),
-    "faults": ("loss", "loss_sync", "loss_state", "loss_cmd", "loss_sensor", "burst_length",
-               "corrupt", "corrupt_bits", "silent", "babble", "bus_off", "delay_s",
-               "jitter_s"),
-}
+# The defaults a scenario is merged onto, and the allowed keys of each section (``""`` is
+# the top level): both derived from the sections' dataclasses (see scenario.sections).
+_DEFAULTS: dict[str, Any] = defaults()
+_SECTIONS: dict[str, tuple[str, ...]] = KEYS
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
