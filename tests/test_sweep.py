@@ -32,6 +32,7 @@ from canconsensus.studies.sweep import (
     SweepPoint,
     build_grid,
     default_grid,
+    executors,
     headline,
     load_study,
     point_id,
@@ -357,6 +358,23 @@ def test_study_file(paper, tmp_path: Path) -> None:
         load_study(bad)
 
 
+def test_unswept_state_bits_keep_the_scenarios_own_codewords(paper) -> None:
+    """--period alone must not rewrite a 12/10-bit scenario's velocity codeword to 12 bits."""
+    base = paper.with_overrides(extra={"states": {"velocity_bits": 10, "velocity_step": 0.004}})
+    points = build_grid(base, {"periods": (0.01, 0.02)}).points()
+    assert [p.state_bits for p in points] == [None, None]
+    for p in points:
+        s = point_scenario(base, p)
+        assert s.differential == base.differential  # 12 bits at 1 mm, 10 bits at 4 mm/s
+    assert "own-bits" in points[0].label()
+    # A symmetric scenario gives the same point (same id) whether the bits are swept or not.
+    own = point_scenario(paper, SweepPoint("adaptive", None, 0.01))
+    assert point_id(own) == point_id(point_scenario(paper, SweepPoint("adaptive", 12, 0.01)))
+    # Sweeping the bits still sets both codewords.
+    swept = point_scenario(base, build_grid(base, {"state_bits": (8,)}).points()[0])
+    assert (swept.differential.position_bits, swept.differential.velocity_bits) == (8, 8)
+
+
 # --------------------------------------------------------------------------- running sweeps
 
 
@@ -420,7 +438,7 @@ def test_parallel_jobs_match_serial(paper, tmp_path: Path) -> None:
 
 
 def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, capsys) -> None:
-    real = sweep.run_point
+    real = executors.run_point
     calls = []
 
     def flaky(data: Any, source: str) -> dict[str, Any]:
@@ -429,7 +447,7 @@ def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, cap
             raise KeyboardInterrupt
         return real(data, source)
 
-    monkeypatch.setattr(sweep, "run_point", flaky)
+    monkeypatch.setattr(executors, "run_point", flaky)
     out = tmp_path / "cut"
     code = cli(["sweep", "paper", "--out", str(out), "--jobs", "1", "--quantizers",
                 "adaptive,float32", "--state-bits", "6,10", "--period", "0.02",
@@ -440,7 +458,7 @@ def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, cap
     assert results["interrupted"] is True
     assert len(results["rows"]) == 1
     assert len(list((out / "points").glob("*.json"))) == 1
-    monkeypatch.setattr(sweep, "run_point", real)
+    monkeypatch.setattr(executors, "run_point", real)
     finish = run_sweep(paper, small_grid(paper), out, jobs=1, plots=False)
     assert (finish.ran, finish.skipped, finish.interrupted) == (2, 1, False)
 
@@ -530,7 +548,7 @@ def test_dask_local_cluster_matches_serial(paper, tmp_path: Path) -> None:
 def test_unreachable_scheduler_is_one_line(paper, tmp_path: Path, monkeypatch) -> None:
     if not HAVE_DASK:
         pytest.skip("dask.distributed not installed (pip install 'canconsensus[dask]')")
-    monkeypatch.setattr(sweep, "DASK_CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr(executors, "DASK_CONNECT_TIMEOUT", "1s")
     with pytest.raises(CanConsensusError, match="cannot connect") as info:
         run_sweep(paper, small_grid(paper, duration_s=0.1), tmp_path / "x",
                   scheduler="tcp://127.0.0.1:9")

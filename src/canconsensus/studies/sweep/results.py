@@ -1,0 +1,94 @@
+"""The results of a sweep: ``results.csv``, ``results.json``, ``pareto.txt`` and
+``pareto.png``, its rows in grid order."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from canconsensus.files import write_json
+from canconsensus.scenario.model import Scenario
+from canconsensus.studies.sweep.front import front_indices, front_table
+from canconsensus.studies.sweep.grid import SweepGrid
+from canconsensus.studies.sweep.plot import plot_pareto
+from canconsensus.studies.sweep.point import COST_KEY, ERROR_KEY, PARAM_COLUMNS
+
+
+@dataclass
+class SweepOutcome:
+    """What a sweep did: every row in grid order, and how each point got there."""
+
+    rows: list[dict[str, Any]]
+    total: int
+    ran: int
+    skipped: int
+    failed: list[dict[str, Any]] = field(default_factory=list)
+    interrupted: bool = False
+    headline: dict[str, Any] = field(default_factory=dict)
+    out_dir: Path | None = None
+    wall_time_s: float = 0.0
+
+
+def columns(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+    """Parameters first, then every other key in order of first appearance."""
+    cols = list(PARAM_COLUMNS)
+    seen = set(cols)
+    for row in rows:
+        for key in row:
+            if key not in seen:
+                seen.add(key)
+                cols.append(key)
+    return cols
+
+
+def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns(rows), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v)
+                         for k, v in row.items()})
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(buf.getvalue(), encoding="utf-8")
+    tmp.replace(path)
+
+
+def write_results(
+    out_dir: Path,
+    outcome: SweepOutcome,
+    *,
+    base: Scenario | None = None,
+    grid: SweepGrid | None = None,
+    plots: bool = True,
+) -> None:
+    """results.csv, results.json, pareto.txt and (with ``plots``) pareto.png."""
+    rows = outcome.rows
+    write_csv(out_dir / "results.csv", rows)
+    front = [rows[i]["point_id"] for i in front_indices(rows)]
+    table = front_table(rows, outcome.headline)
+    tmp = out_dir / "pareto.txt.tmp"
+    tmp.write_text(table, encoding="utf-8")
+    tmp.replace(out_dir / "pareto.txt")
+    write_json(out_dir / "results.json", {
+        "scenario": base.name if base else None,
+        "scenario_source": base.source if base else None,
+        "grid": grid.as_dict() if grid else None,
+        "points": outcome.total,
+        "ran": outcome.ran,
+        "skipped": outcome.skipped,
+        "failed": outcome.failed,
+        "interrupted": outcome.interrupted,
+        "wall_time_s": outcome.wall_time_s,
+        "cost": COST_KEY,
+        "error": ERROR_KEY,
+        "pareto_front": front,
+        "headline": outcome.headline,
+        "columns": columns(rows),
+        "rows": rows,
+    })
+    if plots and rows:
+        plot_pareto(rows, out_dir / "pareto.png", target_error=outcome.headline.get("target_error"))
