@@ -18,6 +18,7 @@ def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.slow
 def test_run_reference_outputs(tmp_path: Path) -> None:
     proc = cli("run", "single", "--reference", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr
@@ -38,6 +39,7 @@ def test_run_reference_outputs(tmp_path: Path) -> None:
         assert (tmp_path / f"{png}.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_run_cosim_outputs_and_overrides(tmp_path: Path) -> None:
     proc = cli("run", "paper", "--duration", "2", "--quantizer", "dynamic-uniform", "--no-zoom",
                "--no-plots", "--out", str(tmp_path))

@@ -193,7 +193,7 @@ def test_run_out_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
 def test_failed_run_keeps_the_previous_logs(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from canconsensus.cli import run_cmd
+    from canconsensus import api
     from canconsensus.errors import CanConsensusError
 
     out = tmp_path / "out"
@@ -208,7 +208,7 @@ def test_failed_run_keeps_the_previous_logs(
             Path(path).write_text("half a log")
         raise CanConsensusError("the bus went away")
 
-    monkeypatch.setattr(run_cmd, "run_cosim", failing_run)
+    monkeypatch.setattr(api, "run_cosim", failing_run)  # what `run` calls, via write_run
     code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
                       "--out", str(out))
     assert code == 1
@@ -220,6 +220,7 @@ def test_failed_run_keeps_the_previous_logs(
     assert sorted(p.name for p in out.iterdir()) == ["run.log", "run.mcap"]
 
 
+@pytest.mark.slow
 def test_a_rerun_leaves_one_runs_files(tmp_path: Path) -> None:
     """A run with plots and two logs, then one with --no-plots and a CSV log into the same
     folder: the folder then describes the second run only (the first one's PNGs and logs
@@ -298,6 +299,7 @@ def test_derived_omega_from_rho_for_a_uniform_quantizer(
     assert line.startswith(f"canconsensus design: error: {path}: zoom: M: range too small")
 
 
+@pytest.mark.slow
 def test_a_library_warning_does_not_add_a_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -523,6 +525,7 @@ def test_sweep_input_bits_beyond_any_codebook_is_one_line(
     assert not (tmp_path / "sw").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("earlier_run", [False, True])
 def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(tmp_path: Path,
                                                            earlier_run: bool) -> None:

@@ -32,6 +32,7 @@ def test_cosim_equals_reference(paper_short: Scenario, coding: str) -> None:
         assert traffic[key] == summary[key], key
 
 
+@pytest.mark.slow
 def test_full_paper_run_matches_reference_and_reaches_consensus(paper: Scenario) -> None:
     ref = run_reference(paper)
     co, nodes = run_cosim(paper)

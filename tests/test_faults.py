@@ -7,6 +7,7 @@ from pathlib import Path
 import can
 import pytest
 
+from canconsensus.errors import CanConsensusError
 from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database
 from canconsensus.report.summary import summarize
@@ -25,6 +26,7 @@ def faulty(paper: Scenario, **faults: object) -> Scenario:
     return paper.with_overrides(extra={"seed": 1, "faults": faults})
 
 
+@pytest.mark.slow
 def test_ten_percent_state_loss_still_reaches_consensus(paper: Scenario, lossless: float) -> None:
     result, _ = run_cosim(faulty(paper, loss_state=0.1))
     summary = summarize(result)
@@ -36,6 +38,7 @@ def test_ten_percent_state_loss_still_reaches_consensus(paper: Scenario, lossles
     assert desync["max"] <= 1.5
 
 
+@pytest.mark.slow
 def test_same_seed_same_faults(paper: Scenario) -> None:
     s = faulty(paper.with_overrides(duration_s=3.0), loss_state=0.2, corrupt=0.1)
     a, b = run_cosim(s)[0], run_cosim(s)[0]
@@ -45,6 +48,7 @@ def test_same_seed_same_faults(paper: Scenario) -> None:
     assert other.counters["frames_dropped"] != a.counters["frames_dropped"]
 
 
+@pytest.mark.slow
 def test_single_bit_corruption_is_always_detected(paper: Scenario, tmp_path: Path) -> None:
     log = tmp_path / "run.log"
     s = faulty(paper.with_overrides(duration_s=10.0), corrupt=0.05, corrupt_bits=1)
@@ -82,6 +86,7 @@ def test_unprotected_corruption_goes_undetected(paper: Scenario) -> None:
     assert summary["corruptions_undetected"] == summary["frames_corrupted"]
 
 
+@pytest.mark.slow
 def test_silent_follower_is_detected_falls_back_and_rejoins(
     paper: Scenario, lossless: float
 ) -> None:
@@ -122,6 +127,7 @@ def test_timed_bus_overruns_when_the_schedule_does_not_fit(paper: Scenario) -> N
     assert result.counters["frames_late"] > 0
 
 
+@pytest.mark.slow
 def test_timed_bus_cli_with_loss(tmp_path: Path) -> None:
     import json
     import subprocess
@@ -159,9 +165,7 @@ def test_injected_faults_are_logged_in_mcap(paper: Scenario, tmp_path: Path) -> 
     assert kinds.count("corrupted") == result.counters["frames_corrupted"]
 
 
-def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(
-    paper: Scenario, lossless: float
-) -> None:
+def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(paper: Scenario) -> None:
     s = faulty(paper.with_overrides(duration_s=15.0),
                babble=[{"start_s": 10.0, "duration_s": 0.5}])
     result, nodes = run_cosim(s, bus=BusConfig("timed", bitrate=500_000))
@@ -173,7 +177,7 @@ def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(
     babble = [e for e in nodes["plant"]["fault_events"] if e["kind"] == "babble"]
     assert babble
     assert babble[0]["id"] == 0x001
-    with pytest.raises(Exception, match="timed bus"):
+    with pytest.raises(CanConsensusError, match="need the timed bus"):
         run_cosim(s)  # python-can's virtual bus has no arbitration to flood
 
 
@@ -200,6 +204,7 @@ def test_bus_off_follower_recovers_after_128_times_11_bits(paper: Scenario) -> N
     assert len(result.trajectory.t) == s.n_steps + 1
 
 
+@pytest.mark.slow
 def test_delay_and_jitter_make_frames_late_on_the_timed_bus(
     paper: Scenario, lossless: float
 ) -> None:
@@ -216,5 +221,5 @@ def test_delay_and_jitter_make_frames_late_on_the_timed_bus(
     a = run_cosim(short, bus=BusConfig("timed", bitrate=500_000))[0]
     b = run_cosim(short, bus=BusConfig("timed", bitrate=500_000))[0]
     assert a.trajectory.equal(b.trajectory)  # seeded jitter: deterministic
-    with pytest.raises(Exception, match="timed bus"):
+    with pytest.raises(CanConsensusError, match="need the timed bus"):
         run_cosim(short)

@@ -12,17 +12,19 @@ from pathlib import Path
 
 import can
 import pytest
+from cantools.database.can import Database
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from canconsensus.errors import CanConsensusError, DbcError, LogFormatError, ScenarioError
 from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database, dbc_text, load_database
+from canconsensus.network.e2e import e2e_crc
 from canconsensus.scenario.model import Scenario, load_scenario
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.lockstep import make_node
-from canconsensus.sim.nodes.base import BACKBONE
-from canconsensus.studies.replay import replay
+from canconsensus.sim.nodes.base import BACKBONE, Node
+from canconsensus.studies.replay import read_log, replay
 
 FUZZ = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -95,6 +97,7 @@ def test_scenario_files_fail_with_one_named_error(tmp_path: Path, text: str) -> 
     tomllib.loads(scenario.to_toml())
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_dbc_files_fail_with_one_error(
@@ -121,7 +124,7 @@ def test_dbc_files_fail_with_one_error(
 
 
 @pytest.fixture(scope="module")
-def a_node(paper: Scenario) -> Iterator[object]:
+def a_node(paper: Scenario) -> Iterator[tuple[Node, Node]]:
     codec = FrameCodec(build_database(paper), paper)
     bus = can.Bus(interface="virtual", channel="fuzz-frames", preserve_timestamps=True)
     node = make_node("follower", 2, paper, codec, {BACKBONE: bus})
@@ -132,27 +135,88 @@ def a_node(paper: Scenario) -> Iterator[object]:
     plant.shutdown()
 
 
-frames = st.builds(
-    lambda ident, data, ext, remote, err: can.Message(
+def _frame(ident: int, data: bytes, ext: bool, remote: bool, err: bool) -> can.Message:
+    return can.Message(
         arbitration_id=ident & (0x1FFFFFFF if ext else 0x7FF), data=b"" if remote else data,
         is_extended_id=ext, is_remote_frame=remote, is_error_frame=err,
         dlc=len(data) if not remote else 0,
+    )
+
+
+def _signed(ident: int, data: bytes) -> can.Message:
+    """A standard data frame whose byte 0 is the E2E CRC its ID and bytes call for."""
+    body = bytes(data[1:])
+    return can.Message(arbitration_id=ident, data=bytes((e2e_crc(ident, body, body[0] & 0x0F),))
+                       + body, is_extended_id=False)
+
+
+frames = st.one_of(
+    st.builds(
+        _frame,
+        st.one_of(st.sampled_from([0x080, 0x100, 0x101, 0x103, 0x181, 0x202, 0x302, 0x7FF]),
+                  st.integers(0, 0x1FFFFFFF)),
+        st.binary(max_size=8), st.booleans(), st.booleans(), st.booleans(),
     ),
-    st.one_of(st.sampled_from([0x080, 0x100, 0x101, 0x103, 0x181, 0x202, 0x302, 0x7FF]),
-              st.integers(0, 0x1FFFFFFF)),
-    st.binary(max_size=8), st.booleans(), st.booleans(), st.booleans(),
+    # Frames that pass their CRC (random ones almost never do), any counter and values.
+    st.builds(_signed, st.sampled_from([0x100, 0x101, 0x103, 0x181, 0x183, 0x201, 0x202]),
+              st.binary(min_size=2, max_size=8)),
 )
+
+
+def _expected_counts(node: Node, db: Database, msgs: list[can.Message]) -> dict[str, int]:
+    """What ``node.handle`` must count for ``msgs``, worked out from the DBC alone.
+
+    A frame of an ID the node does not listen to is ignored (counted unknown if the
+    DBC does not name it); one it listens to is unknown if it cannot be decoded
+    (extended, remote or error frame, or shorter than its message), else, if
+    E2E-protected, its CRC is checked: a bad one is an E2E ERROR (and rejected), a
+    good one goes through the alive-counter check (OK, REPEATED or WRONG_SEQUENCE).
+    """
+    known = {m.frame_id: m for m in db.messages}
+    counts = {"unknown": 0, "error": 0, "checked": 0, "accepted": 0}
+    for msg in msgs:
+        aid = msg.arbitration_id
+        if aid not in node.wanted_ids:
+            counts["unknown"] += aid not in known
+            continue
+        m = known[aid]
+        data = bytes(msg.data)
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or len(data) < m.length:
+            counts["unknown"] += 1
+        elif any(sig.name.endswith("_CRC") for sig in m.signals):
+            if data[0] != e2e_crc(aid, data[1:], data[1] & 0x0F):
+                counts["error"] += 1
+            else:
+                counts["checked"] += 1
+                counts["accepted"] += 1
+        else:
+            counts["accepted"] += 1
+    return counts
 
 
 @FUZZ
 @given(msgs=st.lists(frames, max_size=40))
 def test_frames_off_the_bus_never_break_a_node(
-    a_node: tuple[object, object], msgs: list[can.Message]
+    a_node: tuple[Node, Node], paper: Scenario, msgs: list[can.Message]
 ) -> None:
     """Wrong DLC, unknown IDs, garbage: counted or ignored, never raised."""
+    db = build_database(paper)
     for node in a_node:
+        expected = _expected_counts(node, db, msgs)
+        unknown, late = node.frames_unknown, node.frames_late
+        rejected = len(node.crc_rejected)
+        status = node.e2e_status
         for msg in msgs:
-            node.handle(msg)  # type: ignore[attr-defined]
+            node.handle(msg)
+        after = node.e2e_status
+        assert node.frames_unknown - unknown == expected["unknown"], node.name
+        assert len(node.crc_rejected) - rejected == expected["error"], node.name
+        assert after["ERROR"] - status["ERROR"] == expected["error"], node.name
+        checked = sum(after[s] - status[s] for s in ("OK", "REPEATED", "WRONG_SEQUENCE"))
+        assert checked == expected["checked"], node.name
+        assert set(after) <= {"OK", "REPEATED", "WRONG_SEQUENCE", "ERROR"}, after
+        # Only a frame that decoded and passed its checks can be filed as late.
+        assert 0 <= node.frames_late - late <= expected["accepted"], node.name
 
 
 @FUZZ
@@ -169,9 +233,16 @@ def test_garbage_logs_end_in_a_clear_error_or_a_partial_result(
             message = str(exc)
             assert message
             return
-    assert summary["frames"] >= 0
+    # Accepted: the figures are those of every frame the reader gets out of the file
+    # (at least one, or replay raises), damaged or not.
+    stream = read_log(path)
+    read = sum(1 for _ in stream)
+    assert read >= 1
+    assert summary["frames"] == read
+    assert summary["damaged"] is (stream.damage is not None)
 
 
+@pytest.mark.slow
 def test_bad_inputs_through_the_cli_are_one_line(tmp_path: Path) -> None:
     garbage = tmp_path / "garbage.blf"
     garbage.write_bytes(b"LOGG" + bytes(200))

@@ -422,7 +422,7 @@ from pathlib import Path
 import can
 from canconsensus.plugins.mcap_log import McapWriter
 
-path, flag = sys.argv[1], Path(sys.argv[2])
+path, flag, more = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
 writer = McapWriter(path, attachments={"scenario.toml": "crash = true\\n"})
 
 def frame(i):
@@ -438,6 +438,8 @@ i = 2000
 while True:  # keep writing until SIGKILLed
     writer.on_message_received(frame(i))
     i += 1
+    if i == 2200:  # frames in an open chunk: the parent may kill now
+        more.write_text("200")
     time.sleep(0.0002)
 """
 
@@ -445,9 +447,10 @@ while True:  # keep writing until SIGKILLed
 def test_sigkill_keeps_frames_flushed_before_the_crash(tmp_path: Path) -> None:
     path = tmp_path / "crash.mcap"
     flag = tmp_path / "elapsed.txt"
+    more = tmp_path / "more.txt"
     with (tmp_path / "stderr.txt").open("wb") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-c", CRASH_CHILD, str(path), str(flag)],
+            [sys.executable, "-c", CRASH_CHILD, str(path), str(flag), str(more)],
             stdout=subprocess.DEVNULL,
             stderr=err,
         )
@@ -460,7 +463,12 @@ def test_sigkill_keeps_frames_flushed_before_the_crash(tmp_path: Path) -> None:
                     )
                 time.sleep(0.02)
             assert float(flag.read_text()) >= 1.2
-            time.sleep(0.1)  # let it write more frames into an open chunk
+            while not more.exists() or not more.read_text():  # frames into an open chunk
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(
+                        f"writer child ended early: {(tmp_path / 'stderr.txt').read_text()}"
+                    )
+                time.sleep(0.005)
             os.kill(proc.pid, signal.SIGKILL)
         finally:
             if proc.poll() is None:
@@ -498,6 +506,7 @@ def _read_with_timeout(data: bytes, timeout: float = 10.0) -> tuple[list[can.Mes
     return result["value"]
 
 
+@pytest.mark.slow
 def test_truncated_files_never_hang_or_raise(tmp_path: Path, database: Database) -> None:
     path = tmp_path / "x.mcap"
     frames = make_frames(3000)
@@ -629,6 +638,20 @@ def test_typescript_reader_counts_match(
     assert result["metadata"] == metadata
 
 
+#: An MCAP file begins and, once closed, ends with these bytes (the MCAP spec's magic).
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _ends_with_magic(path: Path) -> bool:
+    with path.open("rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        if fh.tell() < 2 * len(MCAP_MAGIC):
+            return False
+        fh.seek(-len(MCAP_MAGIC), os.SEEK_END)
+        return fh.read() == MCAP_MAGIC
+
+
+@pytest.mark.slow
 def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
     """An in-process run writes its logs from a writer process: killing the run with
     SIGKILL leaves that process to finish the file, which replay then reads."""
@@ -644,7 +667,7 @@ def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
         "import sys\n"
         "from pathlib import Path\n"
         "from canconsensus.sim.lockstep import run_cosim\n"
-        "from canconsensus.scenario import load_scenario\n"
+        "from canconsensus.scenario.model import load_scenario\n"
         "out = Path(sys.argv[1]); out.mkdir()\n"
         "run_cosim(load_scenario('paper').with_overrides(duration_s=600.0),"
         " log_paths=[out / 'run.mcap'])\n"
@@ -660,11 +683,10 @@ def test_run_killed_with_sigkill_leaves_a_readable_mcap(tmp_path: Path) -> None:
         proc.kill()  # SIGKILL
         proc.wait(10)
         deadline = time.monotonic() + 60
-        size = -1
-        while mcap.stat().st_size != size:  # the writer process drains and closes the file
-            size = mcap.stat().st_size
-            time.sleep(1.5)
-            assert time.monotonic() < deadline
+        # The writer process drains and closes the file: wait for the closing magic.
+        while not _ends_with_magic(mcap):
+            assert time.monotonic() < deadline, "the writer process never closed the MCAP"
+            time.sleep(0.05)
         summary = replay(mcap, plots=False)
         assert summary["frames"] > 1000
         assert summary["damage"] is None, summary["damage"]  # closed properly, not truncated

@@ -38,6 +38,7 @@ def _has_vcan0() -> str | None:
 VCAN_MISSING = _has_vcan0()
 
 
+@pytest.mark.slow
 def test_processes_over_loopback_equal_reference(tmp_path: Path, paper: Scenario) -> None:
     scenario = paper.with_overrides(duration_s=2.0)
     result, nodes = run_processes(scenario, tmp_path, log_paths=[tmp_path / "run.log"])
@@ -51,6 +52,7 @@ def test_processes_over_loopback_equal_reference(tmp_path: Path, paper: Scenario
     assert (tmp_path / "run.log").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_cli_processes_writes_outputs(tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = subprocess.run(
@@ -79,6 +81,7 @@ def test_vcan0_processes_equal_reference(tmp_path: Path, paper: Scenario) -> Non
     assert result.trajectory.equal(run_reference(scenario).trajectory)
 
 
+@pytest.mark.slow
 def test_processes_log_injected_faults_in_mcap(tmp_path: Path, paper: Scenario) -> None:
     from mcap.reader import make_reader
 
