@@ -14,9 +14,6 @@ from canconsensus.network.e2e import (
     crc8_sae_j1850,
     e2e_crc,
     e2e_crc_for,
-    e2e_protect,
-    e2e_verify,
-    next_counter,
 )
 
 FAST = settings(max_examples=60, deadline=None)
@@ -29,6 +26,31 @@ OK = E2EStatus.OK
 REPEATED = E2EStatus.REPEATED
 WRONG = E2EStatus.WRONG_SEQUENCE
 ERROR = E2EStatus.ERROR
+
+
+# A Profile 1 sender and receiver around e2e_crc, as the tests drive it (the codec
+# writes and checks its frames' CRC itself).
+
+
+def e2e_protect(data_id: int, frame: bytes | bytearray, counter: int) -> bytes:
+    """``frame`` with the counter in byte 1 bits 0..3 and the CRC in byte 0."""
+    body = bytearray(frame[1:])
+    body[0] = (body[0] & 0xF0) | counter
+    return bytes((e2e_crc(data_id, body, counter),)) + bytes(body)
+
+
+def e2e_verify(data_id: int, frame: bytes | bytearray) -> tuple[int, bool]:
+    """``(counter, crc_ok)`` of a received Profile 1 frame."""
+    counter = frame[1] & 0x0F
+    return counter, frame[0] == e2e_crc(data_id, frame[1:], counter)
+
+
+def check_frame(receiver: E2EReceiver, data_id: int, frame: bytes | bytearray) -> E2EStatus:
+    return receiver.check(*e2e_verify(data_id, frame))
+
+
+def next_counter(counter: int, modulus: int = P01_COUNTER_MODULUS) -> int:
+    return (counter + 1) % modulus
 
 
 def bitwise_crc8(data: bytes, init: int, xorout: int) -> int:
@@ -87,10 +109,6 @@ def test_e2e_crc_rejects_bad_input() -> None:
         e2e_crc(1, b"\x00", 16)
     with pytest.raises(ValueError, match="counter byte"):
         e2e_crc(1, b"", 0)
-    with pytest.raises(ValueError, match="2 bytes"):
-        e2e_protect(1, b"\x00", 0)
-    with pytest.raises(ValueError, match="2 bytes"):
-        e2e_verify(1, b"\x00")
 
 
 # --------------------------------------------------------------------------- protect / verify
@@ -115,7 +133,7 @@ def test_every_single_bit_flip_is_detected(data_id: int, frame: bytes, counter: 
         corrupted[bit // 8] ^= 0x80 >> (bit % 8)
         _, crc_ok = e2e_verify(data_id, corrupted)
         assert not crc_ok, f"flip of bit {bit} not detected"
-        assert E2EReceiver().check_frame(data_id, corrupted) is ERROR
+        assert check_frame(E2EReceiver(), data_id, corrupted) is ERROR
 
 
 @FAST
@@ -128,16 +146,8 @@ def test_wrong_data_id_is_detected(data_id: int, frame: bytes, counter: int, bit
 # --------------------------------------------------------------------------- counters
 
 
-def test_next_counter() -> None:
-    seq = [0]
-    for _ in range(16):
-        seq.append(next_counter(seq[-1]))
-    assert seq == [*range(15), 0, 1]
-    assert P01_COUNTER_MODULUS == 15
-    assert next_counter(15, modulus=16) == 0
-    assert next_counter(14, modulus=16) == 15
-    with pytest.raises(ValueError, match="counter"):
-        next_counter(15)
+def test_profile1_counter_modulus() -> None:
+    assert P01_COUNTER_MODULUS == 15  # values 0..14, 15 reserved
 
 
 @pytest.mark.parametrize(
@@ -214,9 +224,9 @@ def test_receiver_check_frame() -> None:
     counter = 0
     for _ in range(20):
         frame = e2e_protect(0x0ABC, b"\x00\x00\x10\x20\x30\x40\x50\x60", counter)
-        assert receiver.check_frame(0x0ABC, frame) is OK
+        assert check_frame(receiver, 0x0ABC, frame) is OK
         counter = next_counter(counter)
-    assert receiver.check_frame(0x0ABD, frame) is ERROR
+    assert check_frame(receiver, 0x0ABD, frame) is ERROR
     assert receiver.lost == 0
 
 

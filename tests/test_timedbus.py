@@ -23,8 +23,8 @@ delivered frame (one frame reaching one receiver), best of 5, on the shared
 here), the timed bus copies it once per frame and appends the same object to
 every inbox, so its cost is mostly per frame: about 3 us with a cached frame
 length, plus about 3 us to compute the exact length of a payload not seen
-before (``timedbus._fast_frame_bits``; ``wire.frame_bits`` uncached takes
-about 25 us).
+before (``wire._fast_frame_bits``, which ``wire.frame_bits`` uses too; the
+bit-by-bit construction it replaced took about 25 us).
 """
 
 from __future__ import annotations
@@ -808,31 +808,7 @@ def test_bus_off_recovery_by_the_clock_alone(make_bus: BusFactory) -> None:
 
 
 # ----------------------------------------------------- fast frame length vs wire
-
-
-@settings(max_examples=400, deadline=None)
-@given(
-    is_extended=st.booleans(),
-    is_remote=st.booleans(),
-    raw_id=st.integers(min_value=0, max_value=0x1FFF_FFFF),
-    data=st.one_of(
-        st.binary(max_size=8),
-        st.lists(st.sampled_from([0x00, 0xFF, 0x0F, 0xF0, 0x1F, 0xE0, 0x3E, 0x7C]), max_size=8).map(
-            bytes
-        ),
-    ),
-    dlc_code=st.integers(min_value=0, max_value=15),
-)
-def test_fast_frame_length_matches_wire(
-    is_extended: bool, is_remote: bool, raw_id: int, data: bytes, dlc_code: int
-) -> None:
-    arbitration_id = raw_id if is_extended else raw_id & 0x7FF
-    if is_remote:
-        data, dlc = b"", dlc_code
-    else:
-        dlc = dlc_code if len(data) == 8 and dlc_code >= 8 else len(data)
-    expected = frame_bits(arbitration_id, data, is_extended, is_remote, dlc=dlc)
-    assert timedbus._fast_frame_bits(arbitration_id, is_extended, is_remote, dlc, data) == expected
+# (tests/test_wire.py holds the fast length equal to the bit-by-bit definition)
 
 
 def test_fast_frame_length_hands_odd_frames_to_wire() -> None:

@@ -1,4 +1,4 @@
-"""Tests for canconsensus.network.wire: exact CAN 2.0 frame lengths and bus load."""
+"""Tests for canconsensus.network.wire: exact CAN 2.0 frame lengths and windowed bits."""
 
 from __future__ import annotations
 
@@ -13,12 +13,9 @@ from canconsensus.network.wire import (
     EXTENDED_UNSTUFFED_OVERHEAD,
     STANDARD_UNSTUFFED_OVERHEAD,
     TAIL_BITS,
-    bus_load,
-    crc15,
-    frame_bit_sequence,
+    _fast_frame_bits,
     frame_bits,
     frame_bits_for_message,
-    stuff_bits,
     windowed_bits,
 )
 
@@ -31,6 +28,72 @@ bit_lists = st.lists(st.integers(min_value=0, max_value=1), min_size=0, max_size
 
 
 # --------------------------------------------------------------------------- references
+# The frame built bit by bit, as ISO 11898-1 describes it (shift-register CRC,
+# explicit stuffing): what wire's table-driven frame length must agree with.
+
+
+def bits_msb_first(value: int, width: int) -> list[int]:
+    return [(value >> i) & 1 for i in range(width - 1, -1, -1)]
+
+
+def crc15(bits: list[int] | tuple[int, ...]) -> int:
+    """CAN CRC-15 (shift register, initial value 0): for each bit ``nxt = bit XOR
+    crc[14]``, shift the register left by one and, if ``nxt`` is set, XOR in 0x4599."""
+    crc = 0
+    for bit in bits:
+        nxt = (bit & 1) ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= 0x4599
+    return crc
+
+
+def frame_bit_sequence(
+    arbitration_id: int,
+    data: bytes = b"",
+    is_extended: bool = False,
+    is_remote: bool = False,
+    *,
+    dlc: int | None = None,
+) -> tuple[int, ...]:
+    """The unstuffed bits from SOF through the last CRC bit, in transmission order."""
+    code = dlc if dlc is not None else (0 if is_remote else len(data))
+    rtr = 1 if is_remote else 0
+    if is_extended:
+        bits = [0, *bits_msb_first(arbitration_id >> 18, 11), 1, 1,  # SOF, base ID, SRR, IDE
+                *bits_msb_first(arbitration_id & 0x3FFFF, 18), rtr, 0, 0]  # ext ID, RTR, r1, r0
+    else:
+        bits = [0, *bits_msb_first(arbitration_id, 11), rtr, 0, 0]  # SOF, ID, RTR, IDE, r0
+    bits += bits_msb_first(code, 4)
+    for byte in data:
+        bits += bits_msb_first(byte, 8)
+    bits += bits_msb_first(crc15(bits), 15)
+    return tuple(bits)
+
+
+def stuff_bits(
+    arbitration_id: int,
+    data: bytes = b"",
+    is_extended: bool = False,
+    is_remote: bool = False,
+    *,
+    dlc: int | None = None,
+) -> int:
+    """Stuff bits of the frame, by inserting them one by one (:func:`stuff`)."""
+    bits = list(frame_bit_sequence(arbitration_id, data, is_extended, is_remote, dlc=dlc))
+    return len(stuff(bits)) - len(bits)
+
+
+def reference_frame_bits(
+    arbitration_id: int,
+    data: bytes = b"",
+    is_extended: bool = False,
+    is_remote: bool = False,
+    *,
+    dlc: int | None = None,
+) -> int:
+    bits = list(frame_bit_sequence(arbitration_id, data, is_extended, is_remote, dlc=dlc))
+    return len(stuff(bits)) + TAIL_BITS
 
 
 def reference_crc15(bits: list[int]) -> int:
@@ -38,7 +101,7 @@ def reference_crc15(bits: list[int]) -> int:
 
     The message polynomial M(x) is multiplied by x^15 and divided by the full
     generator G(x) = x^15 + 0x4599 over GF(2); the remainder is the CRC.  No
-    shift register, no table: a different formulation from ``wire.crc15``.
+    shift register, no table: a different formulation from :func:`crc15`.
     """
     generator = (1 << 15) | 0x4599
     dividend = 0
@@ -211,7 +274,7 @@ def test_stuff_count_against_explicit_stuffing(
         arbitration_id &= 0x7FF
     bits = list(frame_bit_sequence(arbitration_id, data, is_extended))
     stream = stuff(bits)
-    assert len(stream) - len(bits) == stuff_bits(arbitration_id, data, is_extended)
+    assert len(stream) + TAIL_BITS == frame_bits(arbitration_id, data, is_extended)
     assert destuff(stream) == bits
     assert all(len(set(stream[i : i + 6])) == 2 for i in range(len(stream) - 5))
 
@@ -289,7 +352,7 @@ def test_invalid_frames(args: tuple[object, ...], kwargs: dict[str, int]) -> Non
         frame_bits(*args, **kwargs)  # type: ignore[arg-type]
 
 
-# --------------------------------------------------------------------------- bus load
+# --------------------------------------------------------------------------- windowed bits
 
 
 def test_windowed_bits_basic() -> None:
@@ -327,58 +390,41 @@ def test_windowed_bits_conserves_total(frames: list[tuple[float, int]], window: 
     assert sum(windowed_bits(times, bits, window, start=min(times))) == sum(bits)
 
 
-def test_bus_load_mean_and_peak() -> None:
-    bitrate = 1000.0
-    # 100-bit frames at 0, 0.25, 0.5: duration = 0.5 + 100/1000 = 0.6 s.
-    mean, peak = bus_load([(0.0, 100), (0.25, 100), (0.5, 100)], bitrate, window_s=0.5)
-    assert mean == pytest.approx(300 / 600)
-    assert peak == pytest.approx(200 / 500)
-
-
-def test_bus_load_periodic_traffic() -> None:
-    bitrate = 500_000.0
-    period = 1 / 1024  # exact in binary floating point
-    frames = [(k * period, 125) for k in range(1024)]
-    mean, peak = bus_load(frames, bitrate, window_s=0.125)
-    duration = 1023 * period + 125 / bitrate
-    assert mean == pytest.approx(1024 * 125 / (bitrate * duration))
-    assert peak == pytest.approx(128 * 125 / (bitrate * 0.125))
-
-
-def test_bus_load_order_independent_and_edge_cases() -> None:
-    frames = [(0.3, 111), (0.0, 126), (0.05, 51), (0.2, 126)]
-    assert bus_load(frames, 250_000) == bus_load(sorted(frames), 250_000)
-    assert bus_load([], 250_000) == (0.0, 0.0)
-    mean, _ = bus_load([(1.0, 126)], 250_000)
-    assert mean == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="bitrate"):
-        bus_load(frames, 0)
-    with pytest.raises(ValueError, match="window_s"):
-        bus_load(frames, 250_000, window_s=0)
-
-
-def test_bus_load_with_exact_frame_lengths() -> None:
-    bitrate = 500_000
-    msg_bits = frame_bits(0x100, bytes(8))
-    frames = [(k * 0.001, msg_bits) for k in range(100)]
-    mean, peak = bus_load(frames, bitrate, window_s=0.1)
-    assert mean == pytest.approx(100 * 126 / (bitrate * (0.099 + 126 / bitrate)))
-    assert peak == pytest.approx(100 * 126 / (bitrate * 0.1))
-
-
 @settings(max_examples=300, deadline=None)
 @given(
     ident=st.integers(min_value=0, max_value=(1 << 29) - 1),
     data=st.binary(max_size=8),
     extended=st.booleans(),
 )
-def test_fast_path_equals_bitwise_definition(ident: int, data: bytes, extended: bool) -> None:
-    """The table CRC and run-wise stuffing equal the bit-by-bit definitions."""
-    from canconsensus.network import wire
-
+def test_frame_bits_equals_bitwise_definition(ident: int, data: bytes, extended: bool) -> None:
+    """The table CRC and table stuffing equal the bit-by-bit definitions."""
     if not extended:
         ident &= 0x7FF
-    bits = wire._stuffable_bits(ident, data, extended, False, None)
-    stuffed = wire._count_stuff_bits(bits)
-    assert wire.stuff_bits(ident, data, extended) == stuffed
-    assert wire.frame_bits(ident, data, extended) == len(bits) + stuffed + wire.TAIL_BITS
+    assert frame_bits(ident, data, extended) == reference_frame_bits(ident, data, extended)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    is_extended=st.booleans(),
+    is_remote=st.booleans(),
+    raw_id=st.integers(min_value=0, max_value=0x1FFF_FFFF),
+    data=st.one_of(
+        st.binary(max_size=8),
+        st.lists(st.sampled_from([0x00, 0xFF, 0x0F, 0xF0, 0x1F, 0xE0, 0x3E, 0x7C]), max_size=8).map(
+            bytes
+        ),
+    ),
+    dlc_code=st.integers(min_value=0, max_value=15),
+)
+def test_fast_frame_length_matches_bitwise_definition(
+    is_extended: bool, is_remote: bool, raw_id: int, data: bytes, dlc_code: int
+) -> None:
+    """Remote frames and DLC codes 9..15 included (the timed bus sizes every frame so)."""
+    arbitration_id = raw_id if is_extended else raw_id & 0x7FF
+    if is_remote:
+        data, dlc = b"", dlc_code
+    else:
+        dlc = dlc_code if len(data) == 8 and dlc_code >= 8 else len(data)
+    expected = reference_frame_bits(arbitration_id, data, is_extended, is_remote, dlc=dlc)
+    assert _fast_frame_bits(arbitration_id, is_extended, is_remote, dlc, data) == expected
+    assert frame_bits(arbitration_id, data, is_extended, is_remote, dlc=dlc) == expected

@@ -25,19 +25,53 @@ from canconsensus.network.ids import (
     STATE_BASE,
     SYNC_COUNTER_BITS,
     SYNC_ID,
+    MessageClass,
 )
 from canconsensus.scenario.model import Scenario
 
-__all__ = ["Decoded", "FrameCodec", "SignalPacking"]
+__all__ = ["CatalogueEntry", "Decoded", "FrameCodec", "SignalField", "SignalPacking"]
+
+#: The message classes the codec reads (by the DBC message's name before ``_``).
+_KINDS = {kind.value: kind for kind in (
+    MessageClass.SYNC, MessageClass.STATE, MessageClass.REFRESH, MessageClass.CMD,
+    MessageClass.SENSOR,
+)}
 
 
 class Decoded(NamedTuple):
     """One frame read through the DBC (a tuple: cheap to make for every frame received)."""
 
-    kind: str  # SYNC, STATE, REFRESH, CMD, SENSOR
+    kind: MessageClass  # SYNC, STATE, REFRESH, CMD, SENSOR
     agent: int  # agent index (0 for SYNC)
     values: dict[str, Any]  # raw signal values by short name (COUNTER, BETA, POS, ...)
     crc_ok: bool | None = None  # E2E check of a protected frame (None: unprotected)
+
+
+class SignalField(NamedTuple):
+    """Where one integer signal sits in a frame read as one little-endian integer."""
+
+    name: str  # the key of pack() and unpack()
+    shift: int  # start bit
+    mask: int  # (1 << length) - 1
+    sign: int  # the sign bit's value (1 << (length - 1)), or 0 for an unsigned signal
+    span: int  # 1 << length, subtracted from a negative value
+
+
+class CatalogueEntry(NamedTuple):
+    """A message the codec reads: frame ID, kind and agent (0 for SYNC)."""
+
+    frame_id: int
+    kind: MessageClass
+    agent: int
+
+
+class _MessageEntry(NamedTuple):
+    """What the codec keeps of one DBC message."""
+
+    message: Message
+    kind: MessageClass
+    agent: int
+    short: dict[str, str]  # signal name -> short name (COUNTER, BETA, POS, ...)
 
 
 class SignalPacking:
@@ -58,10 +92,10 @@ class SignalPacking:
         (default: the signal names themselves)."""
         short = short if short is not None else {sig.name: sig.name for sig in message.signals}
         self.length: int = message.length
-        #: (short name, shift, mask, sign bit or 0, 2 ** length) per signal
-        self.fields: tuple[tuple[str, int, int, int, int], ...] = tuple(
-            (short[sig.name], sig.start, (1 << sig.length) - 1,
-             (1 << (sig.length - 1)) if sig.is_signed else 0, 1 << sig.length)
+        #: one :class:`SignalField` per signal
+        self.fields: tuple[SignalField, ...] = tuple(
+            SignalField(short[sig.name], sig.start, (1 << sig.length) - 1,
+                        (1 << (sig.length - 1)) if sig.is_signed else 0, 1 << sig.length)
             for sig in message.signals
         )
 
@@ -105,20 +139,21 @@ class FrameCodec:
     def __init__(self, db: Database, scenario: Scenario) -> None:
         self.db = db
         self.scenario = scenario
-        self._by_id: dict[int, tuple[Message, str, int, dict[str, str]]] = {}
+        self._by_id: dict[int, _MessageEntry] = {}
         self._full: dict[int, dict[str, str]] = {}
         self._packing: dict[int, SignalPacking] = {}
         self._protected: set[int] = set()
         self._crc: dict[int, Any] = {}  # frame ID -> CRC of bytes 1.. (counter in byte 1)
         self._crc_in_byte0: set[int] = set()
         for m in db.messages:
-            kind, _, number = m.name.partition("_")
-            if kind not in ("SYNC", "STATE", "REFRESH", "CMD", "SENSOR"):
+            prefix_name, _, number = m.name.partition("_")
+            kind = _KINDS.get(prefix_name)
+            if kind is None:
                 continue
             agent = int(number) if number.isdigit() else 0
             prefix = f"{m.name}_"
             short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
-            self._by_id[m.frame_id] = (m, kind, agent, short)
+            self._by_id[m.frame_id] = _MessageEntry(m, kind, agent, short)
             self._full[m.frame_id] = {v: k for k, v in short.items()}
             if SignalPacking.fits(m):
                 self._packing[m.frame_id] = SignalPacking(m, short)
@@ -145,7 +180,7 @@ class FrameCodec:
         packing = self._packing.get(frame_id)
         if packing is not None:
             return packing.pack(values)
-        m = self._by_id[frame_id][0]
+        m = self._by_id[frame_id].message
         full = self._full[frame_id]
         return bytes(m.encode({full[k]: v for k, v in values.items()}, scaling=False,
                               padding=False, strict=False))
@@ -175,7 +210,8 @@ class FrameCodec:
         )
 
     def state(
-        self, agent: int, step: int, beta: int, c1: float, c2: float, saturated: bool,
+        self, agent: int, step: int, beta: int, c1: int | float, c2: int | float,
+        saturated: bool,
         timestamp: float,
     ) -> can.Message:
         if self._float_states:
@@ -241,7 +277,7 @@ class FrameCodec:
         return decoded
 
     def _decode(
-        self, entry: tuple[Message, str, int, dict[str, str]], arbitration_id: int, data: bytes
+        self, entry: _MessageEntry, arbitration_id: int, data: bytes
     ) -> Decoded | None:
         m, kind, agent, short = entry
         if len(data) < m.length:
@@ -266,6 +302,6 @@ class FrameCodec:
     def knows(self, arbitration_id: int) -> bool:
         return arbitration_id in self._by_id
 
-    def catalogue(self) -> list[tuple[int, str, int]]:
+    def catalogue(self) -> list[CatalogueEntry]:
         """(ID, kind, agent) of every message the codec reads."""
-        return [(i, kind, agent) for i, (_, kind, agent, _) in self._by_id.items()]
+        return [CatalogueEntry(i, e.kind, e.agent) for i, e in self._by_id.items()]

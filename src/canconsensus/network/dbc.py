@@ -103,6 +103,20 @@ def _counter(lay: _Layout, prefix: str, receivers: list[str], e2e: bool = False)
             comment="Step counter modulo 16: the SYNC step this frame belongs to.")
 
 
+def _zoom_header(
+    lay: _Layout, prefix: str, receivers: list[str], e2e: bool, beta_comment: str,
+    sat_comment: str,
+) -> None:
+    """A STATE or CMD frame's first signals: the zoom epoch, the saturation flag and the
+    step counter (with E2E protection the CRC and counter come first)."""
+    if e2e:
+        _counter(lay, prefix, receivers, e2e=True)
+    lay.add(f"{prefix}_BETA", BETA_BITS, signed=True, receivers=receivers, comment=beta_comment)
+    lay.add(f"{prefix}_SAT", 1, signed=False, receivers=receivers, comment=sat_comment)
+    if not e2e:
+        _counter(lay, prefix, receivers)
+
+
 def build_database(scenario: Scenario) -> Database:
     """The DBC of a scenario, built with cantools' database objects."""
     s = scenario
@@ -141,14 +155,8 @@ def build_database(scenario: Scenario) -> Database:
                     comment=f"Velocity of agent {j}, IEEE single (float32 baseline).")
         else:
             c = s.differential
-            if s.e2e:
-                _counter(lay, p, rx, e2e=True)
-            lay.add(f"{p}_BETA", BETA_BITS, signed=True, receivers=rx,
-                    comment="Zoom epoch the codewords were encoded with.")
-            lay.add(f"{p}_SAT", 1, signed=False, receivers=rx,
-                    comment="1 when an innovation saturated its codeword (asks for zoom-out).")
-            if not s.e2e:
-                _counter(lay, p, rx)
+            _zoom_header(lay, p, rx, s.e2e, "Zoom epoch the codewords were encoded with.",
+                         "1 when an innovation saturated its codeword (asks for zoom-out).")
             lay.add(f"{p}_POS", c.position_bits, signed=True, receivers=rx,
                     comment=f"Position innovation codeword of agent {j}: (x1 - prediction) / "
                     f"(k * {c.position_step!r} m), differential coding.")
@@ -178,14 +186,8 @@ def build_database(scenario: Scenario) -> Database:
         lay = _Layout()
         rx = [PLANT, LOGGER]
         p = f"CMD_{i}"
-        if s.e2e:
-            _counter(lay, p, rx, e2e=True)
-        lay.add(f"{p}_BETA", BETA_BITS, signed=True, receivers=rx,
-                comment="Zoom epoch the command was quantized with.")
-        lay.add(f"{p}_SAT", 1, signed=False, receivers=rx,
-                comment="1 when u_i lay beyond the quantizer range k M (asks for zoom-out).")
-        if not s.e2e:
-            _counter(lay, p, rx)
+        _zoom_header(lay, p, rx, s.e2e, "Zoom epoch the command was quantized with.",
+                     "1 when u_i lay beyond the quantizer range k M (asks for zoom-out).")
         lay.add(f"{p}_Q", q.bits, signed=True, receivers=rx,
                 comment=f"Level index of k q(u_{i}/k), {s.quantizer_kind} quantizer "
                 f"({q.max_index} levels each side); the plant decodes it with k.")

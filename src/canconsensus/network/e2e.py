@@ -58,9 +58,7 @@ __all__ = [
     "E2EStatus",
     "crc8_sae_j1850",
     "e2e_crc",
-    "e2e_protect",
-    "e2e_verify",
-    "next_counter",
+    "e2e_crc_for",
 ]
 
 #: CRC-8-SAE-J1850 generator polynomial (x^8 + x^4 + x^3 + x^2 + 1, top bit implicit).
@@ -142,45 +140,6 @@ def e2e_crc_for(data_id: int) -> Callable[[bytes | bytearray], int]:
         return value
 
     return crc
-
-
-def e2e_protect(data_id: int, frame: bytes | bytearray, counter: int) -> bytes:
-    """Return ``frame`` with the counter written to byte 1 bits 0..3 and the CRC to byte 0.
-
-    ``frame`` is the whole data field (at least 2 bytes); its byte 0 and the
-    low nibble of byte 1 are overwritten, everything else is kept.
-    """
-    if len(frame) < 2:
-        raise ValueError("an E2E Profile 1 frame needs at least 2 bytes (CRC and counter)")
-    _check_counter_value(counter)
-    body = bytearray(frame[_COUNTER_BYTE:])
-    body[0] = (body[0] & 0xF0) | counter
-    crc = e2e_crc(data_id, body, counter)
-    return bytes((crc,)) + bytes(body)
-
-
-def e2e_verify(data_id: int, frame: bytes | bytearray) -> tuple[int, bool]:
-    """Return ``(counter, crc_ok)`` for a received Profile 1 frame.
-
-    ``counter`` is read from byte 1 bits 0..3; ``crc_ok`` tells whether byte 0
-    equals :func:`e2e_crc` over the rest under ``data_id``.  Feed both to
-    :meth:`E2EReceiver.check`.
-    """
-    if len(frame) < 2:
-        raise ValueError("an E2E Profile 1 frame needs at least 2 bytes (CRC and counter)")
-    counter = frame[_COUNTER_BYTE] & 0x0F
-    crc_ok = frame[_CRC_BYTE] == e2e_crc(data_id, frame[_COUNTER_BYTE:], counter)
-    return counter, crc_ok
-
-
-def next_counter(counter: int, modulus: int = P01_COUNTER_MODULUS) -> int:
-    """The alive counter value after ``counter``: ``(counter + 1) % modulus``.
-
-    With the Profile 1 default ``modulus=15`` the sequence is 0, 1, ..., 14, 0.
-    """
-    if not 0 <= counter < modulus:
-        raise ValueError(f"counter must be in 0..{modulus - 1}, got {counter}")
-    return (counter + 1) % modulus
 
 
 class E2EStatus(enum.Enum):
@@ -296,11 +255,6 @@ class E2EReceiver:
             return _OK
         counts[_AT_WRONG_SEQUENCE] += 1
         return _WRONG_SEQUENCE
-
-    def check_frame(self, data_id: int, frame: bytes | bytearray) -> E2EStatus:
-        """:meth:`check` applied to a whole received frame (see :func:`e2e_verify`)."""
-        counter, crc_ok = e2e_verify(data_id, frame)
-        return self.check(counter, crc_ok)
 
     def no_new_data(self) -> E2EStatus:
         """Report a cycle with no reception; widens the next accepted delta by one."""

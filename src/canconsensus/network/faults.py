@@ -31,12 +31,13 @@ import hashlib
 import random
 from dataclasses import dataclass
 
+from canconsensus.network.ids import MessageClass
 from canconsensus.scenario.faults import FaultPlan
 
-__all__ = ["BABBLE_ID", "BUS_OFF_ERRORS", "CLASSES", "FaultEvent", "FaultInjector"]
+__all__ = ["BABBLE_ID", "BUS_OFF_ERRORS", "FaultEvent", "FaultInjector"]
 
-CLASSES = ("SYNC", "STATE", "CMD", "SENSOR")
-
+_STATE = MessageClass.STATE  # per frame: a module global is cheaper than the enum's attribute
+_CORRUPTIBLE = (MessageClass.STATE, MessageClass.CMD)
 
 BABBLE_ID = 0x001
 BUS_OFF_ERRORS = 32  # 32 x 8 = 256 > 255: bus-off
@@ -67,7 +68,7 @@ class FaultInjector:
         self, t: float, kind: str, arbitration_id: int, data: bytes
     ) -> bytes | None:
         """The data that reaches the bus, or None if the frame is lost or withheld."""
-        if kind == "STATE" and any(s.covers(t) for s in self._silent):
+        if kind == _STATE and any(s.covers(t) for s in self._silent):
             self.events.append(FaultEvent(t, self.node, "silenced", arbitration_id))
             return None
         left = self._burst.get(arbitration_id, 0)
@@ -82,7 +83,7 @@ class FaultInjector:
             return None
         if (
             self.plan.corrupt > 0
-            and kind in ("STATE", "CMD")
+            and kind in _CORRUPTIBLE
             and data
             and self._rng.random() < self.plan.corrupt
         ):
@@ -103,11 +104,3 @@ class FaultInjector:
         if self.plan.jitter_s > 0:
             return self.plan.delay_s + self.plan.jitter_s * self._rng.random()
         return self.plan.delay_s
-
-    def counts(self) -> dict[str, int]:
-        out = {"frames_dropped": 0, "frames_corrupted": 0, "frames_silenced": 0}
-        for e in self.events:
-            key = {"lost": "frames_dropped", "corrupted": "frames_corrupted",
-                   "silenced": "frames_silenced"}[e.kind]
-            out[key] += 1
-        return out

@@ -22,10 +22,12 @@ delivers them in, and tells a late frame from a current one.
 
 from __future__ import annotations
 
+from enum import StrEnum
+
 __all__ = [
-    "BETA_BITS", "CMD_BASE", "COUNTER_BITS", "COUNTER_MOD", "LEADER", "LOGGER", "PLANT",
-    "REFRESH_BASE", "SENSOR_BASE", "STATE_BASE", "SYNC_COUNTER_BITS", "SYNC_ID", "agent_node",
-    "message_class",
+    "BACKBONE_CLASSES", "BETA_BITS", "CMD_BASE", "COUNTER_BITS", "COUNTER_MOD", "LEADER",
+    "LOGGER", "PLANT", "REFRESH_BASE", "SENSOR_BASE", "STATE_BASE", "SYNC_COUNTER_BITS",
+    "SYNC_ID", "MessageClass", "agent_node", "message_class",
 ]
 
 SYNC_ID = 0x080
@@ -43,15 +45,41 @@ LEADER = "LEADER"
 LOGGER = "LOGGER"
 
 
+
+class MessageClass(StrEnum):
+    """A message's class. Each member equals its name as a string (``MessageClass.SYNC ==
+    "SYNC"``, same hash), so dictionaries keyed by either and JSON written from them agree.
+
+    :func:`message_class` classifies by ID range (REFRESH frames count as STATE traffic);
+    the codec's kinds tell REFRESH apart by the DBC message name.
+    """
+
+    SYNC = "SYNC"
+    STATE = "STATE"
+    REFRESH = "REFRESH"
+    CMD = "CMD"
+    SENSOR = "SENSOR"
+    OTHER = "OTHER"
+
+
+#: The classes that cross the backbone (SENSOR and CMD are plant I/O).
+BACKBONE_CLASSES = (MessageClass.SYNC, MessageClass.STATE)
+
+_RANGES = (
+    (STATE_BASE, MessageClass.STATE), (CMD_BASE, MessageClass.CMD),
+    (SENSOR_BASE, MessageClass.SENSOR),
+)
+
+
 def agent_node(i: int) -> str:
     return LEADER if i == 0 else f"FOLLOWER_{i}"
 
 
-def message_class(arbitration_id: int) -> str:
+def message_class(arbitration_id: int) -> MessageClass:
     """SYNC, STATE (REFRESH included), CMD or SENSOR by ID range; OTHER for anything else."""
     if arbitration_id == SYNC_ID:
-        return "SYNC"
-    for base, name in ((STATE_BASE, "STATE"), (CMD_BASE, "CMD"), (SENSOR_BASE, "SENSOR")):
+        return MessageClass.SYNC
+    for base, name in _RANGES:
         if base <= arbitration_id < base + 0x100:
             return name
-    return "OTHER"
+    return MessageClass.OTHER

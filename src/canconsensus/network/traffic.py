@@ -19,14 +19,16 @@ import numpy as np
 from can.typechecking import Channel
 
 from canconsensus.consensus.metrics import consensus_metrics
-from canconsensus.network.codec import FrameCodec
-from canconsensus.network.ids import COUNTER_MOD, message_class
+from canconsensus.network.codec import Decoded, FrameCodec
+from canconsensus.network.ids import BACKBONE_CLASSES, COUNTER_MOD, MessageClass, message_class
 from canconsensus.network.wire import data_frame_bits, frame_bits_for_message, windowed_bits
 from canconsensus.scenario.model import Scenario
 
 __all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter"]
 
-BACKBONE_CLASSES = ("SYNC", "STATE")
+_OTHER = MessageClass.OTHER  # per frame: a module global is cheaper than the enum's attribute
+_SYNC = MessageClass.SYNC
+_SENSOR = MessageClass.SENSOR
 PEAK_WINDOW_S = 0.1
 #: SYNC frames whose median spacing is within this fraction of the control period are paced
 PACED_TOLERANCE = 0.02
@@ -43,8 +45,8 @@ class Clock(StrEnum):
 class _Known:
     """What the codec knows of one DBC message, for the fast path."""
 
-    cls: str  # traffic class by ID range (message_class)
-    kind: str  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
+    cls: MessageClass  # traffic class by ID range (message_class)
+    kind: MessageClass  # FrameCodec's kind (SYNC, STATE, REFRESH, CMD, SENSOR) and agent
     agent: int
     length: int
     info_bits: int
@@ -100,7 +102,7 @@ class TrafficMeter:
             self._known[frame_id] = _Known(
                 cls=message_class(frame_id), kind=kind, agent=agent,
                 length=m.length, info_bits=self._info_bits_by_id.get(frame_id, 0),
-                decode_always=kind in ("SYNC", "SENSOR") or not plain,
+                decode_always=kind in (MessageClass.SYNC, MessageClass.SENSOR) or not plain,
             )
 
     def add(self, msg: can.Message, channel: str | int | None = None) -> None:
@@ -145,14 +147,7 @@ class TrafficMeter:
                 decoded = self.codec.decode_data(arbitration_id, data)  # cached per frame
                 if decoded is None:  # a frame the DBC cannot read
                     known, misfit = None, True
-        if known is None:
-            if misfit:
-                self.malformed_frames += 1
-            else:
-                self.unknown_frames += 1
-            cls = "OTHER"
-        else:
-            cls = known.cls
+        cls = self._unreadable(misfit) if known is None else known.cls
         acc = self._acc.get((cls, channel))
         if acc is None:
             acc = self._acc[(cls, channel)] = [0, 0, 0, 0]
@@ -161,14 +156,7 @@ class TrafficMeter:
         acc[2] += len(data)
         if known is not None:
             acc[3] += known.info_bits
-        self._in_order("" if channel is None else str(channel), timestamp)
-        self._times.append(timestamp)
-        self._bits.append(bits)
-        self._classes.append(cls)
-        if decoded is not None:
-            self._note(decoded.kind, decoded.agent, decoded.values, timestamp)
-        step = self._sync_step
-        self._steps.append(-1 if step is None else step)
+        self._record("" if channel is None else str(channel), timestamp, bits, cls, decoded)
 
     def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
         """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""
@@ -179,34 +167,52 @@ class TrafficMeter:
         except ValueError:
             self.malformed_frames += 1
             return
-        kind = message_class(msg.arbitration_id) if not msg.is_extended_id else "OTHER"
+        kind = message_class(msg.arbitration_id) if not msg.is_extended_id else _OTHER
         decoded = self.codec.decode(msg)
         if decoded is None:
-            if not msg.is_extended_id and self.codec.knows(msg.arbitration_id):
-                self.malformed_frames += 1  # its ID names a message it does not fit
-            else:
-                self.unknown_frames += 1
-            kind = "OTHER"
+            # a misfit: its ID names a message it does not fit
+            kind = self._unreadable(
+                not msg.is_extended_id and self.codec.knows(msg.arbitration_id)
+            )
         self.wire_bits += bits
         self.payload_bits += 8 * len(msg.data)
         self.information_bits += self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
-        c = self.by_class[kind]
-        c["frames"] += 1
-        c["wire_bits"] += bits
         ch_key = str(channel if channel is not None else msg.channel or "")
-        ch = self.by_channel[ch_key]
-        ch["frames"] += 1
-        ch["wire_bits"] += bits
+        self._count(kind, ch_key, 1, bits)
         ts = float(msg.timestamp)
         if self._first_ts is None:
             self._first_ts = ts
         self._last_ts = ts
-        self._in_order(ch_key, ts)
-        self._times.append(ts)
+        self._record(ch_key, ts, bits, kind, decoded)
+
+    def _unreadable(self, misfit: bool) -> MessageClass:
+        """Count a frame the DBC cannot read (``misfit``: its ID names a message it does
+        not fit; else an ID the DBC does not name); its class is OTHER."""
+        if misfit:
+            self.malformed_frames += 1
+        else:
+            self.unknown_frames += 1
+        return _OTHER
+
+    def _count(self, cls: str, channel: str, frames: int, bits: int) -> None:
+        """Add frames and their wire bits to a class's and a channel's counters."""
+        c = self.by_class[cls]
+        c["frames"] += frames
+        c["wire_bits"] += bits
+        ch = self.by_channel[channel]
+        ch["frames"] += frames
+        ch["wire_bits"] += bits
+
+    def _record(
+        self, channel: str, timestamp: float, bits: int, cls: str, decoded: Decoded | None
+    ) -> None:
+        """One frame's time, bits, class and step, and what its values say (SYNC, SENSOR)."""
+        self._in_order(channel, timestamp)
+        self._times.append(timestamp)
         self._bits.append(bits)
-        self._classes.append(kind)
+        self._classes.append(cls)
         if decoded is not None:
-            self._note(decoded.kind, decoded.agent, decoded.values, ts)
+            self._note(decoded.kind, decoded.agent, decoded.values, timestamp)
         step = self._sync_step
         self._steps.append(-1 if step is None else step)
 
@@ -220,7 +226,7 @@ class TrafficMeter:
 
     def _note(self, kind: str, agent: int, values: dict[str, Any], timestamp: float) -> None:
         """SYNC frames set the step; SENSOR frames give the accuracy figures."""
-        if kind == "SYNC":
+        if kind == _SYNC:
             self._sync_times.append(timestamp)
             counter = int(values["COUNTER"])
             if self._sync_step is None:
@@ -229,7 +235,7 @@ class TrafficMeter:
                 self._sync_step += (counter - self._sync_step) % 65536
             if self._sync_step > self.scenario.n_steps:
                 self.closed = True
-        elif kind == "SENSOR" and self._sync_step is not None:
+        elif kind == _SENSOR and self._sync_step is not None:
             s = self.scenario
             step = self._sync_step
             cnt = values.get("CNT")
@@ -250,12 +256,7 @@ class TrafficMeter:
             self.wire_bits += bits
             self.payload_bits += 8 * nbytes
             self.information_bits += info
-            c = self.by_class[cls]
-            c["frames"] += n
-            c["wire_bits"] += bits
-            ch = self.by_channel["" if channel is None else str(channel)]
-            ch["frames"] += n
-            ch["wire_bits"] += bits
+            self._count(cls, "" if channel is None else str(channel), n, bits)
         self._acc.clear()
         if self._times:
             self._first_ts = self._times[0]
@@ -319,10 +320,10 @@ class TrafficMeter:
         """From the run's start (or the start of the first frame the DBC knows) to the end
         of the last frame it knows."""
         classes = self._classes
-        first = next((i for i, c in enumerate(classes) if c != "OTHER"), None)
+        first = next((i for i, c in enumerate(classes) if c != _OTHER), None)
         if first is None:
             return 0.0
-        last = len(classes) - 1 - next(i for i, c in enumerate(reversed(classes)) if c != "OTHER")
+        last = len(classes) - 1 - next(i for i, c in enumerate(reversed(classes)) if c != _OTHER)
         times = self.frame_times()
         start = float(times[first]) - self._bits[first] / self.scenario.bitrate  # ends stamped
         if self.run_start_s is not None:

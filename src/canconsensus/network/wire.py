@@ -1,4 +1,4 @@
-"""Exact on-the-wire length of classic CAN 2.0 frames, and bus load from it.
+"""Exact on-the-wire length of classic CAN 2.0 frames, and bits per time window.
 
 Why this is written by hand
 ---------------------------
@@ -9,8 +9,9 @@ however, depends on the *bit pattern* of the whole frame, because the CAN
 controller inserts a complementary *stuff bit* after every run of five equal
 bits from the start-of-frame bit to the end of the CRC sequence, and the CRC
 itself depends on identifier and payload.  A nominal "47 + 8n bits" estimate is
-therefore off by up to ~20 %.  This module rebuilds the real bit sequence and
-counts exactly, as can-utils ``canbusload -e`` ("exact") does.
+therefore off by up to ~20 %.  This module counts exactly, as can-utils
+``canbusload -e`` ("exact") does: it computes the frame's CRC and stuff bits on
+whole integers from tables (see "The frame length" below).
 
 Frame layout (dominant = 0, recessive = 1)
 ------------------------------------------
@@ -39,16 +40,15 @@ extended frame ``67 + 8n`` bits (interframe space included).
 Everything here is pure computation: no I/O and no python-can import; any
 object with the attributes of a :class:`can.Message` is accepted by
 :func:`frame_bits_for_message`.  numpy is imported only inside
-:func:`windowed_bits` and :func:`bus_load`, so the frame-length functions (all
+:func:`windowed_bits`, so the frame-length functions (all
 that :mod:`canconsensus.plugins.timedbus`, a python-can plugin loaded by every
 ``can.Bus(interface="timed")``, needs) import nothing heavy.
 """
 
 from __future__ import annotations
 
-import re
 from array import array
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import TYPE_CHECKING, Final, Protocol
 
@@ -61,13 +61,9 @@ __all__ = [
     "STANDARD_UNSTUFFED_OVERHEAD",
     "TAIL_BITS",
     "MessageLike",
-    "bus_load",
-    "crc15",
     "data_frame_bits",
-    "frame_bit_sequence",
     "frame_bits",
     "frame_bits_for_message",
-    "stuff_bits",
     "windowed_bits",
 ]
 
@@ -82,7 +78,6 @@ EXTENDED_UNSTUFFED_OVERHEAD = 54 + TAIL_BITS  # 67
 
 _MAX_STANDARD_ID = 0x7FF
 _MAX_EXTENDED_ID = 0x1FFF_FFFF
-_STUFF_RUN = 5
 
 
 class MessageLike(Protocol):
@@ -98,26 +93,6 @@ class MessageLike(Protocol):
     def is_remote_frame(self) -> bool: ...
     @property
     def dlc(self) -> int: ...
-
-
-def _bits_msb_first(value: int, width: int) -> list[int]:
-    return [(value >> i) & 1 for i in range(width - 1, -1, -1)]
-
-
-def crc15(bits: Iterable[int]) -> int:
-    """CAN CRC-15 of a bit sequence (shift register, initial value 0).
-
-    This is the algorithm of ISO 11898-1: for each bit, ``nxt = bit XOR crc[14]``,
-    shift the register left by one and, if ``nxt`` is set, XOR it with
-    :data:`CRC15_POLY`.
-    """
-    crc = 0
-    for bit in bits:
-        nxt = (bit & 1) ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if nxt:
-            crc ^= CRC15_POLY
-    return crc
 
 
 def _normalise_dlc(data: bytes, is_remote: bool, dlc: int | None) -> int:
@@ -138,176 +113,12 @@ def _normalise_dlc(data: bytes, is_remote: bool, dlc: int | None) -> int:
     raise ValueError(f"DLC {dlc} does not match a {n}-byte data field")
 
 
-def _header_bits(arbitration_id: int, is_extended: bool, is_remote: bool) -> list[int]:
-    rtr = 1 if is_remote else 0
+def _check_identifier(arbitration_id: int, is_extended: bool) -> None:
     if is_extended:
         if not 0 <= arbitration_id <= _MAX_EXTENDED_ID:
             raise ValueError(f"extended identifier out of range: {arbitration_id:#x}")
-        return [
-            0,  # SOF
-            *_bits_msb_first(arbitration_id >> 18, 11),  # base identifier
-            1,  # SRR (recessive)
-            1,  # IDE (recessive: extended)
-            *_bits_msb_first(arbitration_id & 0x3FFFF, 18),  # identifier extension
-            rtr,
-            0,  # r1
-            0,  # r0
-        ]
-    if not 0 <= arbitration_id <= _MAX_STANDARD_ID:
+    elif not 0 <= arbitration_id <= _MAX_STANDARD_ID:
         raise ValueError(f"standard identifier out of range: {arbitration_id:#x}")
-    return [
-        0,  # SOF
-        *_bits_msb_first(arbitration_id, 11),
-        rtr,
-        0,  # IDE (dominant: standard)
-        0,  # r0
-    ]
-
-
-def _count_stuff_bits(bits: Sequence[int]) -> int:
-    count = 0
-    previous = -1
-    run = 0
-    for bit in bits:
-        if bit == previous:
-            run += 1
-        else:
-            previous = bit
-            run = 1
-        if run == _STUFF_RUN:
-            count += 1
-            # The complementary stuff bit starts the next run.
-            previous = 1 - bit
-            run = 1
-    return count
-
-
-@lru_cache(maxsize=16384)
-def _stuffable_bits(
-    arbitration_id: int, data: bytes, is_extended: bool, is_remote: bool, dlc: int | None
-) -> tuple[int, ...]:
-    code = _normalise_dlc(data, is_remote, dlc)
-    bits = _header_bits(arbitration_id, is_extended, is_remote)
-    bits += _bits_msb_first(code, 4)
-    for byte in data:
-        bits += _bits_msb_first(byte, 8)
-    bits += _bits_msb_first(crc15(bits), 15)
-    return tuple(bits)
-
-
-def _crc15_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 7
-        for _ in range(8):
-            crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
-        table.append(crc & 0x7FFF)
-    return tuple(table)
-
-
-_CRC15_TABLE = _crc15_table()
-_RUNS = re.compile(r"0+|1+")
-
-
-def _crc15_int(value: int, width: int) -> int:
-    """CRC-15 of the ``width`` bits of ``value`` (MSB first), byte-wise from a table.
-
-    Equal to :func:`crc15` on the same bits (the tests check it); the leading
-    ``width % 8`` bits go one at a time, the rest a byte at a time.
-    """
-    crc = 0
-    head = width % 8
-    for i in range(width - 1, width - 1 - head, -1):
-        nxt = ((value >> i) & 1) ^ (crc >> 14)
-        crc = (crc << 1) & 0x7FFF
-        if nxt:
-            crc ^= CRC15_POLY
-    table = _CRC15_TABLE
-    for shift in range(width - head - 8, -8, -8):
-        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ (value >> shift)) & 0xFF]
-    return crc
-
-
-def _stuff_count_runs(bits: str) -> int:
-    """Stuff bits of a bit string, walking runs instead of bits.
-
-    A run of ``r`` equal bits that continues ``c`` equal bits already on the
-    line (a previous run or a stuff bit) gets ``(c + r) // 5`` stuff bits; when
-    it ends on one, that complementary stuff bit is the first bit of the next
-    run. Equal to :func:`_count_stuff_bits` (the tests check it).
-    """
-    count = 0
-    carry_value = ""
-    carry = 0
-    for match in _RUNS.finditer(bits):
-        run = match.group()
-        total = len(run) + (carry if run[0] == carry_value else 0)
-        count += total // 5
-        if total % 5 == 0:
-            carry_value, carry = ("1" if run[0] == "0" else "0"), 1
-        else:
-            carry_value, carry = run[0], total % 5
-    return count
-
-
-@lru_cache(maxsize=4096)
-def _header_value(arbitration_id: int, is_extended: bool, is_remote: bool) -> tuple[int, int]:
-    value = 0
-    header = _header_bits(arbitration_id, is_extended, is_remote)
-    for bit in header:
-        value = (value << 1) | bit
-    return value, len(header)
-
-
-@lru_cache(maxsize=16384)
-def _lengths(
-    arbitration_id: int, data: bytes, is_extended: bool, is_remote: bool, dlc: int | None
-) -> tuple[int, int]:
-    code = _normalise_dlc(data, is_remote, dlc)
-    value, width = _header_value(arbitration_id, is_extended, is_remote)
-    value = (value << 4) | code
-    width += 4 + 8 * len(data)
-    if data:
-        value = (value << (8 * len(data))) | int.from_bytes(data, "big")
-    crc = _crc15_int(value, width)
-    value = (value << 15) | crc
-    width += 15
-    stuffed = _stuff_count_runs(format(value, f"0{width}b"))
-    return stuffed, width + stuffed + TAIL_BITS
-
-
-def frame_bit_sequence(
-    arbitration_id: int,
-    data: bytes | bytearray = b"",
-    is_extended: bool = False,
-    is_remote: bool = False,
-    *,
-    dlc: int | None = None,
-) -> tuple[int, ...]:
-    """The unstuffed bits from SOF through the last CRC bit, in transmission order.
-
-    ``dlc`` defaults to ``len(data)`` (0 for remote frames); for remote frames
-    ``data`` must be empty and ``dlc`` is the requested length code.  For 8-byte
-    data frames a ``dlc`` of 9..15 is accepted and sent as is.
-    """
-    return _stuffable_bits(
-        int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc
-    )
-
-
-def stuff_bits(
-    arbitration_id: int,
-    data: bytes | bytearray = b"",
-    is_extended: bool = False,
-    is_remote: bool = False,
-    *,
-    dlc: int | None = None,
-) -> int:
-    """Number of stuff bits the controller inserts into this frame.
-
-    Arguments as for :func:`frame_bits`.
-    """
-    return _lengths(int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc)[0]
 
 
 def frame_bits(
@@ -322,22 +133,27 @@ def frame_bits(
 
     ``data`` is the data field (empty for remote frames); ``dlc`` defaults to
     ``len(data)`` and only needs to be given for remote frames (the DLC they
-    request) or for 8-byte data frames sent with a DLC code of 9..15.  Results
-    are cached on ``(arbitration_id, data, is_extended, is_remote, dlc)``.
+    request) or for 8-byte data frames sent with a DLC code of 9..15.
 
     Raises:
         ValueError: identifier out of range, more than 8 data bytes, data on a
             remote frame, or a DLC that does not match the data.
     """
-    return _lengths(int(arbitration_id), bytes(data), bool(is_extended), bool(is_remote), dlc)[1]
+    arbitration_id, data = int(arbitration_id), bytes(data)
+    is_extended, is_remote = bool(is_extended), bool(is_remote)
+    code = int(_normalise_dlc(data, is_remote, dlc))
+    _check_identifier(arbitration_id, is_extended)
+    bits = _fast_frame_bits(arbitration_id, is_extended, is_remote, code, data)
+    if bits < 0:  # cannot happen once the checks above passed
+        raise ValueError(f"not a classic CAN frame: ID {arbitration_id:#x}, DLC {code}")
+    return bits
 
 
 # --------------------------------------------------------------------------
-# Fast exact frame length.  frame_bits is the reference (bit by bit,
-# cached); a payload that changes every period misses any cache, and
-# rebuilding the bit list there costs more than the whole delivery.  This
-# computes the same number on whole integers, 16 bits at a time, with the
-# header's share precomputed once per (ID, IDE, RTR, DLC):
+# The frame length, computed on whole integers, 16 bits at a time, with the
+# header's share precomputed once per (ID, IDE, RTR, DLC) (a payload that
+# changes every period misses any cache, and rebuilding the frame's bit list
+# would cost more than the whole delivery on the timed bus):
 # - CRC-15 is linear with a zero start, so CRC(header, data) =
 #   CRC(header followed by zeros) ^ CRC(data), and CRC(data) is the XOR of one
 #   table look-up per 16-bit word of the data (a table per word position);
@@ -345,16 +161,28 @@ def frame_bits(
 #   run over 16-bit chunks; the stuffed region is padded in front with
 #   alternating bits (which never stuff) to a whole number of chunks, and the
 #   state after the chunks that hold only pad and header bits is cached.
-# The tests check it against frame_bits on random and edge-case frames; any
-# frame outside the plain valid cases returns -1 and goes the bit-wise way.
+# The tests check it against a bit-by-bit construction of the frame (CRC
+# register, explicit stuffing) on random and edge-case frames; any frame
+# outside the plain valid cases returns -1 (frame_bits says what is wrong).
 
 _FAST_CACHE_LIMIT: Final = 16384
 _WORD: Final = 0xFFFF
 
 
+def _crc15_table() -> tuple[int, ...]:
+    """``table[b]``: the CRC-15 register after feeding the byte ``b`` into a zero register."""
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ CRC15_POLY) if crc & 0x4000 else (crc << 1)
+        table.append(crc & 0x7FFF)
+    return tuple(table)
+
+
 def _crc15_word_tables() -> tuple[array[int], ...]:
     """``tables[j][w]``: CRC-15 contribution of the 16-bit word ``w`` followed by ``16 j`` zeros."""
-    byte_table = _CRC15_TABLE
+    byte_table = _crc15_table()
     # CRC of (hi, 0x00) and, by linearity, of (hi, lo) = that ^ CRC of (lo)
     high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
     word = array("H", [h ^ low for h in high for low in byte_table])
@@ -578,46 +406,3 @@ def windowed_bits(
     totals = np.zeros(int(index.max()) + 1, dtype=np.int64)
     np.add.at(totals, index, b)
     return [int(x) for x in totals]
-
-
-def bus_load(
-    bit_counts_and_times: Iterable[tuple[float, int]],
-    bitrate: float,
-    window_s: float = 0.1,
-) -> tuple[float, float]:
-    """Mean and peak bus load (fractions of capacity) from ``(timestamp_s, bits)`` pairs.
-
-    Timestamps are taken as frame *start* times.  The mean is
-    ``total_bits / (bitrate * duration)`` with ``duration`` running from the
-    earliest timestamp to the latest timestamp plus that frame's own
-    transmission time (``bits / bitrate``), so a single frame, or back-to-back
-    frames, give a mean of 1.0.  The peak is the maximum, over consecutive
-    non-overlapping windows of ``window_s`` starting at the earliest timestamp,
-    of ``bits_in_window / (bitrate * window_s)``, a frame's bits counting in
-    the window holding its timestamp (see :func:`windowed_bits`); because of
-    that attribution a peak can slightly exceed 1.0 on a saturated bus.
-    Returns ``(0.0, 0.0)`` for no frames.
-    """
-    if bitrate <= 0:
-        raise ValueError("bitrate must be positive")
-    if window_s <= 0:
-        raise ValueError("window_s must be positive")
-    pairs = list(bit_counts_and_times)
-    if not pairs:
-        return 0.0, 0.0
-    import numpy as np
-
-    times = np.fromiter((float(p[0]) for p in pairs), dtype=float, count=len(pairs))
-    bits = np.fromiter((int(p[1]) for p in pairs), dtype=np.int64, count=len(pairs))
-    if np.any(bits < 0):
-        raise ValueError("bit counts must be non-negative")
-    first = float(times.min())
-    last_index = int(np.argmax(times))  # first occurrence of the latest timestamp
-    latest = times == times[last_index]
-    end = float(times[last_index]) + float(bits[latest].max()) / bitrate
-    duration = end - first
-    total = int(bits.sum())
-    mean = total / (bitrate * duration) if duration > 0 else 0.0
-    per_window = windowed_bits(times, bits, window_s, start=first)
-    peak = max(per_window) / (bitrate * window_s)
-    return mean, peak

@@ -139,7 +139,7 @@ from collections.abc import Callable, Iterator
 from enum import Enum
 from fractions import Fraction
 from math import lcm
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 from can import BusABC, BusState, CanOperationError, Message
 from can.bus import CanProtocol
@@ -166,6 +166,7 @@ _CACHE_LIMIT: Final = 16384
 _heappush = heapq.heappush
 _heappop = heapq.heappop
 _new_message = Message.__new__
+_new_tuple = tuple.__new__  # a NamedTuple from a tuple, without its Python-level __new__
 
 #: Segments by channel; guarded by ``_segments_lock``.
 _segments: Final[dict[Any, Segment]] = {}
@@ -205,10 +206,36 @@ def _check_bitrate(bitrate: object) -> int:
     return int(bitrate)
 
 
-# A queued frame is the tuple (priority, queue time, seq, bits, sender, message);
-# as a tuple it orders itself for arbitration (seq is unique, so the comparison
-# never reaches the bus or the message).
-_Entry = tuple[int, int, int, int, "TimedBus", Message]
+class _Entry(NamedTuple):
+    """A queued frame. As a tuple it orders itself for arbitration (``seq`` is unique, so
+    the comparison never reaches the bus or the message)."""
+
+    priority: int  # the arbitration field (:func:`_priority`): lower wins
+    queued: int  # queue time, ticks
+    seq: int  # order of the send() calls
+    bits: int  # wire length, interframe space included
+    bus: TimedBus  # the sender
+    msg: Message  # the private copy every receiver shares
+
+
+class _Arrival(NamedTuple):
+    """A frame that cannot join the next arbitration round before ``ready`` (ticks)."""
+
+    ready: int
+    seq: int
+    entry: _Entry
+
+
+class _Route(NamedTuple):
+    """Where one sender's frames of one ID go."""
+
+    appends: tuple[Callable[[Message], None], ...]  # the receivers' inbox appends
+    receivers: tuple[TimedBus, ...]
+
+
+class _FrameInfo(NamedTuple):
+    bits: int
+    priority: int
 
 
 class Segment:
@@ -241,15 +268,15 @@ class Segment:
         self._arb: list[_Entry] = []
         self._arb_floor = 0
         # Frames that cannot join that round (queued while a frame is on the
-        # wire, or held by bus-off): a heap of (ready time, seq, entry).
-        self._arrivals: list[tuple[int, int, _Entry]] = []
+        # wire, or held by bus-off): a heap of arrivals.
+        self._arrivals: list[_Arrival] = []
         self._buses: list[TimedBus] = []
         self._off: set[TimedBus] = set()  # buses currently bus-off
         self._rec_nonzero: set[TimedBus] = set()
         #: The buses the last delivered frame reached (a lockstep driver's hint).
         self.last_receivers: tuple[TimedBus, ...] = ()
         # (arbitration_id, is_extended, is_remote, dlc, data) -> (bits, priority)
-        self._frame_cache: dict[tuple[int, bool, bool, int, bytes], tuple[int, int]] = {}
+        self._frame_cache: dict[tuple[int, bool, bool, int, bytes], _FrameInfo] = {}
         self.reset_stats()
 
     def __repr__(self) -> str:
@@ -319,26 +346,26 @@ class Segment:
                 floor = self._arb_floor
                 start = floor if floor > idle else idle
             elif arrivals:
-                ready = arrivals[0][0]
+                ready = arrivals[0].ready
                 start = ready if ready > idle else idle
             else:
                 return None
-            if arrivals and arrivals[0][0] <= start:
-                while arrivals and arrivals[0][0] <= start:
+            if arrivals and arrivals[0].ready <= start:
+                while arrivals and arrivals[0].ready <= start:
                     _, seq, entry = _heappop(arrivals)
-                    off_until = entry[4]._off_until
+                    off_until = entry.bus._off_until
                     if off_until > start:  # bus-off: wait for recovery
-                        _heappush(arrivals, (off_until, seq, entry))
+                        _heappush(arrivals, _Arrival(off_until, seq, entry))
                     else:
                         _heappush(arb, entry)
                 if not arb:
                     continue
             self._arb_floor = start
             entry = arb[0]
-            off_until = entry[4]._off_until
+            off_until = entry.bus._off_until
             if off_until > start:  # went bus-off after admission
                 _heappop(arb)
-                _heappush(arrivals, (off_until, entry[2], entry))
+                _heappush(arrivals, _Arrival(off_until, entry.seq, entry))
                 continue
             return entry, start
 
@@ -355,15 +382,15 @@ class Segment:
         route = bus._routes.get(aid if not msg.is_extended_id else ~aid)
         if route is None:
             route = self._route(bus, msg)
-        for append in route[0]:
+        for append in route.appends:
             append(msg)
-        self.last_receivers = route[1]
+        self.last_receivers = route.receivers
         if bus.receive_own_messages:
             echo = _copy_message(msg, msg.data, self.channel)
             echo.timestamp = msg.timestamp
             echo.is_rx = False
             bus.inbox.append(echo)
-            self.last_receivers = (*route[1], bus)
+            self.last_receivers = (*route.receivers, bus)
         # fault confinement: a successful transmission and receptions
         if bus._tec:
             bus._tec -= 1
@@ -391,11 +418,14 @@ class Segment:
         Returns ``False`` (and leaves time alone) if nothing is pending.
         """
         arb = self._arb
-        if arb and not self._arrivals and not self._off:  # fast path: one round, no bus-off
-            idle = self._idle
-            floor = self._arb_floor
-            self._deliver(_heappop(arb), floor if floor > idle else idle)
-            return True
+        if arb:
+            if not self._arrivals and not self._off:  # fast path: one round, no bus-off
+                idle = self._idle
+                floor = self._arb_floor
+                self._deliver(_heappop(arb), floor if floor > idle else idle)
+                return True
+        elif not self._arrivals:  # nothing pending (what _select would find)
+            return False
         selected = self._select()
         if selected is None:
             return False
@@ -412,7 +442,7 @@ class Segment:
             if selected is None:
                 break
             entry, start = selected
-            if start + entry[3] * tpb > limit:
+            if start + entry.bits * tpb > limit:
                 break
             _heappop(arb)
             self._deliver(entry, start)
@@ -450,7 +480,7 @@ class Segment:
         if selected is None:
             return None
         entry, start = selected
-        return start + entry[3] * self.ticks_per_bit
+        return start + entry.bits * self.ticks_per_bit
 
     def advance_through(self, t: float) -> bool:
         """:meth:`advance` if the next transmission ends at or before ``t`` seconds.
@@ -461,7 +491,7 @@ class Segment:
         if selected is None:
             return False
         entry, start = selected
-        if (start + entry[3] * self.ticks_per_bit) / self.ticks_per_second > t:
+        if (start + entry.bits * self.ticks_per_bit) / self.ticks_per_second > t:
             return False
         _heappop(self._arb)
         self._deliver(entry, start)
@@ -476,7 +506,7 @@ class Segment:
         ticks = self.next_delivery_ticks()
         return None if ticks is None else ticks / self.ticks_per_second
 
-    def _frame_info(self, msg: Message, data: bytes) -> tuple[int, int]:
+    def _frame_info(self, msg: Message, data: bytes) -> _FrameInfo:
         """(wire bits, arbitration priority) of a remote or unusual frame (memoised)."""
         key = (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, data)
         cache = self._frame_cache
@@ -487,7 +517,9 @@ class Segment:
             )
             if bits < 0:  # not a plain valid frame: the reference decides (or raises)
                 bits = frame_bits_for_message(msg)
-            info = (bits, _priority(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame))
+            info = _FrameInfo(
+                bits, _priority(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame)
+            )
             if len(cache) >= _CACHE_LIMIT:
                 cache.clear()
             cache[key] = info
@@ -501,15 +533,16 @@ class Segment:
             # A plain data frame: its length from wire's memo, where the logger's meter
             # finds it too (wire checks the identifier and the length).
             aid, ext = msg.arbitration_id, msg.is_extended_id
-            info = (data_frame_bits(aid, data, ext), _priority(aid, ext, False))
+            bits = data_frame_bits(aid, data, ext)
+            priority = _priority(aid, True, False) if ext else aid << 21  # as _priority
         else:
-            info = self._frame_info(msg, data)
+            bits, priority = self._frame_info(msg, data)
         seq = self._seq
         self._seq = seq + 1
         now = self._now
         # one private copy per frame, shared by all receivers
         copy = _copy_message(msg, data, self.channel)
-        entry = (info[1], now, seq, info[0], bus, copy)
+        entry: _Entry = _new_tuple(_Entry, (priority, now, seq, bits, bus, copy))
         arb = self._arb
         if arb:
             floor = self._arb_floor
@@ -522,14 +555,14 @@ class Segment:
             _heappush(arb, entry)  # the bus is idle: a round starts now
             self._arb_floor = now
             return
-        _heappush(self._arrivals, (now, seq, entry))
+        _heappush(self._arrivals, _Arrival(now, seq, entry))
 
     def _reopen_round(self) -> None:
         """Send the frames admitted to a round back to the arrivals (the round is undecided)."""
         arrivals = self._arrivals
         for entry in self._arb:
-            off_until = entry[4]._off_until
-            _heappush(arrivals, (max(entry[1], off_until), entry[2], entry))
+            off_until = entry.bus._off_until
+            _heappush(arrivals, _Arrival(max(entry.queued, off_until), entry.seq, entry))
         self._arb.clear()
 
     # ------------------------------------------------------------ membership
@@ -542,10 +575,10 @@ class Segment:
         self._buses.remove(bus)
         self._off.discard(bus)
         self._rec_nonzero.discard(bus)
-        self._drop(lambda entry: entry[4] is bus)
+        self._drop(lambda entry: entry.bus is bus)
 
     def _drop(self, condition: Callable[[_Entry], bool]) -> None:
-        self._arrivals = [e for e in self._arrivals if not condition(e[2])]
+        self._arrivals = [e for e in self._arrivals if not condition(e.entry)]
         heapq.heapify(self._arrivals)
         self._arb = [e for e in self._arb if not condition(e)]
         heapq.heapify(self._arb)
@@ -558,7 +591,7 @@ class Segment:
 
     def _route(
         self, sender: TimedBus, msg: Message
-    ) -> tuple[tuple[Any, ...], tuple[TimedBus, ...]]:
+    ) -> _Route:
         """The buses a frame of ``msg``'s ID reaches (and their inboxes' appends): every
         other listening bus whose acceptance filters let it in (a CAN controller
         filters in hardware, so a rejected frame never reaches its receive queue)."""
@@ -567,7 +600,7 @@ class Segment:
             b for b in self._buses
             if b is not sender and b not in self._off and b._matches_filters(msg)
         )
-        route = (tuple(b.inbox.append for b in receivers), receivers)
+        route = _Route(tuple(b.inbox.append for b in receivers), receivers)
         sender._routes[aid if not msg.is_extended_id else ~aid] = route
         return route
 
@@ -757,7 +790,7 @@ class TimedBus(BusABC):
         self.inbox: deque[Message] = deque()
         # delivery routes of this bus's frames: arbitration ID (~ID if extended) ->
         # (the receivers' inbox appends, the receivers)
-        self._routes: dict[int, tuple[tuple[Any, ...], tuple[TimedBus, ...]]] = {}
+        self._routes: dict[int, _Route] = {}
         self._tec = 0
         self._rec = 0
         self._off_until = _NOT_OFF
@@ -851,9 +884,11 @@ class TimedBus(BusABC):
         segment = self.segment
         selected = segment._select()
         keep = None
-        if selected is not None and selected[1] < segment._now:
-            keep = selected[0]
-        segment._drop(lambda entry: entry[4] is self and entry is not keep)
+        if selected is not None:
+            entry, start = selected
+            if start < segment._now:
+                keep = entry
+        segment._drop(lambda entry: entry.bus is self and entry is not keep)
 
     # ------------------------------------------------------ fault confinement
 

@@ -16,7 +16,7 @@ from canconsensus.consensus.trajectory import Trajectory
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.reference import SimResult
 
-__all__ = ["assemble", "fault_counters", "jitter_summary"]
+__all__ = ["assemble", "fault_counters", "jitter_summary", "spread"]
 
 
 def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode: str) -> SimResult:
@@ -100,14 +100,19 @@ def fault_counters(
     return out
 
 
+def spread(values: Sequence[float] | np.ndarray) -> dict[str, float]:
+    """The median, 99th percentile and maximum of some (non-empty) timing errors."""
+    x = np.asarray(values, dtype=float)
+    return {
+        "p50": float(np.percentile(x, 50)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(x.max()),
+    }
+
+
 def jitter_summary(sync_wall: Sequence[float], period: float) -> dict[str, float]:
     """Real-time pacing: SYNC period jitter |actual period - h| (p50, p99, max), seconds."""
     t = np.asarray(sync_wall, dtype=float)
     if t.size < 2:
         return {"p50": 0.0, "p99": 0.0, "max": 0.0}
-    jitter = np.abs(np.diff(t) - period)
-    return {
-        "p50": float(np.percentile(jitter, 50)),
-        "p99": float(np.percentile(jitter, 99)),
-        "max": float(jitter.max()),
-    }
+    return spread(np.abs(np.diff(t) - period))

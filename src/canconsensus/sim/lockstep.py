@@ -8,7 +8,6 @@ time; on the timed bus :mod:`.timed_lockstep` drives the nodes in virtual time i
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -30,8 +29,6 @@ from canconsensus.sim.reference import SimResult
 from canconsensus.sim.timed_lockstep import BusFaults, drive_timed, segments_of, timing_summary
 
 __all__ = ["make_node", "run_cosim"]
-
-LOG = logging.getLogger(__name__)
 
 
 def make_node(

@@ -12,7 +12,6 @@ still flushes its chunks at least once a second.
 from __future__ import annotations
 
 import contextlib
-import logging
 import multiprocessing as mp
 import queue
 import signal
@@ -20,18 +19,34 @@ import threading
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
 from canconsensus.errors import CanConsensusError
 
-LOG = logging.getLogger(__name__)
-
 __all__ = ["LogWriterProcess", "open_writers"]
 
 BATCH = 64  # frames per message over the pipe (a few control steps)
-Frame = tuple[float, int, bool, bool, bool, int, bytes, str]
+
+
+class Frame(NamedTuple):
+    """One frame for the writer process (it reads each :data:`FrameFields` as one)."""
+
+    timestamp: float
+    arbitration_id: int
+    is_extended_id: bool
+    is_remote_frame: bool
+    is_error_frame: bool
+    dlc: int
+    data: bytes
+    channel: str
+
+
+#: A :class:`Frame`'s fields as a plain tuple: what crosses the pipe. A NamedTuple
+#: pickles through Python code, some ten times slower per frame, and the pump thread
+#: that pickles the batches shares the co-simulation's interpreter.
+FrameFields = tuple[float, int, bool, bool, bool, int, bytes, str]
 
 
 def open_writers(
@@ -75,11 +90,13 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                 break
             kind, payload = item
             if kind == "frames":
-                for ts, aid, ext, rtr, err, dlc, data, channel in payload:
+                for frame in map(Frame._make, payload):
                     msg = can.Message(
-                        timestamp=ts, arbitration_id=aid, is_extended_id=ext,
-                        is_remote_frame=rtr, is_error_frame=err, dlc=dlc, data=data,
-                        channel=channel, is_rx=True,
+                        timestamp=frame.timestamp, arbitration_id=frame.arbitration_id,
+                        is_extended_id=frame.is_extended_id,
+                        is_remote_frame=frame.is_remote_frame,
+                        is_error_frame=frame.is_error_frame, dlc=frame.dlc, data=frame.data,
+                        channel=frame.channel, is_rx=True,
                     )
                     for writer in writers:
                         writer.on_message_received(msg)
@@ -128,7 +145,7 @@ class LogWriterProcess:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
         child.close()
-        self._batch: list[Frame] = []
+        self._batch: list[FrameFields] = []
         self._closed = False
         self._lost = False
         self._outbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -137,7 +154,7 @@ class LogWriterProcess:
         self._pump.start()
 
     def add(self, msg: can.Message, channel: str) -> None:
-        self._batch.append((
+        self._batch.append((  # the fields of a Frame, in its order
             float(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
             msg.is_error_frame, msg.dlc, bytes(msg.data), channel,
         ))

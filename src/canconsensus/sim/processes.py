@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import logging
 import socket
 import subprocess
 import sys
@@ -24,8 +23,6 @@ from canconsensus.scenario.model import Scenario
 from canconsensus.sim.assemble import assemble
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.reference import SimResult
-
-LOG = logging.getLogger(__name__)
 
 __all__ = ["remote_server", "run_processes"]
 

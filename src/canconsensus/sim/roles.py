@@ -33,6 +33,7 @@ from canconsensus.consensus.statecodec import (
     sensor_raw,
     sensor_value,
 )
+from canconsensus.network.ids import MessageClass
 from canconsensus.scenario.model import Scenario
 
 LOG = logging.getLogger(__name__)
@@ -52,14 +53,15 @@ StateCodec = DifferentialCodec | Float32Codec
 class StateWord(NamedTuple):
     """What an agent sends of its state in one step.
 
-    ``kind`` is ``"STATE"`` (innovation codewords, or float32 values),
-    ``"REFRESH"`` (absolute raw integers) or None (suppressed by event
-    triggering: a zero innovation).
+    ``kind`` is STATE (innovation codewords, or float32 values), REFRESH
+    (absolute raw integers) or None (suppressed by event triggering: a zero
+    innovation). ``c1`` and ``c2`` (position, velocity) are integers (codewords,
+    raw REFRESH values), floats only for a STATE of the float32 baseline.
     """
 
-    kind: str | None
-    c1: float
-    c2: float
+    kind: MessageClass | None
+    c1: int | float
+    c2: int | float
     saturated: bool
 
 
@@ -158,10 +160,6 @@ class AgentController:
         if self.agent > 0 and self.quantizer is None:
             self.quantizer = self.scenario.make_quantizer()
 
-    @property
-    def is_leader(self) -> bool:
-        return self.agent == 0
-
     def encode_state(self, x1: float, x2: float, k: float, step: int = 0) -> StateWord:
         """What this agent sends of its measured state at ``step``; updates its own estimate.
 
@@ -179,9 +177,18 @@ class AgentController:
             rp, _ = sensor_raw(x1, REFRESH_POSITION_RESOLUTION, REFRESH_POSITION_BITS)
             rv, _ = sensor_raw(x2, REFRESH_VELOCITY_RESOLUTION, REFRESH_VELOCITY_BITS)
             self.own.reset(*refresh_value(rp, rv))  # type: ignore[union-attr]
-            return StateWord("REFRESH", rp, rv, False)
-        c1, c2, saturated = self.own.encode(x1, x2, k)
-        self.own.apply(c1, c2, k)  # type: ignore[arg-type]
+            return StateWord(MessageClass.REFRESH, rp, rv, False)
+        own = self.own
+        c1: int | float
+        c2: int | float
+        if isinstance(own, DifferentialCodec):
+            cp, cv, saturated = own.encode(x1, x2, k)
+            own.apply(cp, cv, k)
+            c1, c2 = cp, cv
+        else:
+            f1, f2, saturated = own.encode(x1, x2, k)
+            own.apply(f1, f2, k)
+            c1, c2 = f1, f2
         if saturated:
             self.state_saturations += 1
         if (
@@ -193,7 +200,7 @@ class AgentController:
         ):
             self.states_suppressed += 1
             return StateWord(None, c1, c2, False)
-        return StateWord("STATE", c1, c2, saturated)
+        return StateWord(MessageClass.STATE, c1, c2, saturated)
 
     def receive(self, j: int, word: StateWord | None, k: float, step: int) -> None:
         """Neighbour j's word of this step (None: nothing arrived by the deadline)."""
@@ -212,7 +219,7 @@ class AgentController:
                 self.desync_since[j] = step
             return
         self.missed[j] = 0
-        if word.kind == "REFRESH":
+        if word.kind == MessageClass.REFRESH:
             codec.reset(*refresh_value(int(word.c1), int(word.c2)))  # type: ignore[union-attr]
             since = self.desync_since[j]
             if since is not None:
@@ -223,8 +230,11 @@ class AgentController:
                 self.desync_since[j] = None
         elif word.kind is None:
             codec.apply(0, 0, 1.0)
+        elif isinstance(codec, DifferentialCodec):
+            # a STATE of differential coding carries integer codewords
+            codec.apply(int(word.c1), int(word.c2), k)
         else:
-            codec.apply(word.c1, word.c2, k)  # type: ignore[arg-type]
+            codec.apply(word.c1, word.c2, k)
 
     def receive_late(self, j: int, c1: int, c2: int, k: float) -> None:
         """Neighbour j's STATE of the previous step, after its deadline.

@@ -10,7 +10,6 @@ in flight; real time: the deadline passed).
 
 from __future__ import annotations
 
-import logging
 from collections import Counter
 from collections.abc import Mapping
 from typing import Any
@@ -21,21 +20,26 @@ from canconsensus.consensus.roles import node_name
 from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.e2e import E2EReceiver, E2EStatus
 from canconsensus.network.faults import FaultInjector
-from canconsensus.network.ids import COUNTER_MOD, SYNC_COUNTER_BITS, message_class
+from canconsensus.network.ids import (
+    BACKBONE_CLASSES,
+    COUNTER_MOD,
+    SYNC_COUNTER_BITS,
+    MessageClass,
+    message_class,
+)
 from canconsensus.scenario.model import Scenario
-
-LOG = logging.getLogger(__name__)
 
 __all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
 
 BACKBONE = "backbone"
 PLANT_BUS = "plant"
 _REPEATED = E2EStatus.REPEATED
+_SYNC = MessageClass.SYNC  # per frame: a module global is cheaper than the enum's attribute
 
 
 def bus_for_class(kind: str) -> str:
     """SYNC and STATE cross the backbone; SENSOR and CMD are plant I/O."""
-    return BACKBONE if kind in ("SYNC", "STATE") else PLANT_BUS
+    return BACKBONE if kind in BACKBONE_CLASSES else PLANT_BUS
 
 
 class Node:
@@ -200,7 +204,7 @@ class Node:
             if receiver.check(int(values["CNT"]), True) is _REPEATED:
                 return  # never apply a repeated value
         step: int | None
-        if kind == "SYNC":
+        if kind == _SYNC:
             mod = 1 << SYNC_COUNTER_BITS
             delta = (int(values["COUNTER"]) - self.step) % mod
             step = self.step + delta if delta < mod // 2 else None

@@ -13,8 +13,14 @@ from __future__ import annotations
 from typing import Any
 
 from canconsensus.network.codec import Decoded
+from canconsensus.network.ids import MessageClass
 from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.roles import AgentController, StateWord, measured
+
+# Message classes as module globals: cheaper per frame than the enum's attributes.
+_SYNC, _STATE, _REFRESH, _SENSOR = (
+    MessageClass.SYNC, MessageClass.STATE, MessageClass.REFRESH, MessageClass.SENSOR
+)
 
 __all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
 
@@ -38,11 +44,11 @@ class _AgentNode(Node):
         self.beta = 0
 
     def accepts(self, decoded: Decoded) -> bool:
-        if decoded.kind == "SYNC":
+        if decoded.kind == _SYNC:
             return True
-        if decoded.kind == "SENSOR":
+        if decoded.kind == _SENSOR:
             return decoded.agent == self.agent
-        return decoded.kind in ("STATE", "REFRESH") and decoded.agent in self.listens
+        return decoded.kind in (_STATE, _REFRESH) and decoded.agent in self.listens
 
     def advance(self) -> None:
         while not self.done and self._try_step():
@@ -52,15 +58,15 @@ class _AgentNode(Node):
         """Progress on the current step; True when the step closed."""
         if not self.state_sent:
             pending = self._pending
-            sync = pending.get(("SYNC", 0, self.step))
+            sync = pending.get((_SYNC, 0, self.step))
             if sync is None:
                 if not self._skip_to_latest_sync():
                     return False
-                sync = pending[("SYNC", 0, self.step)]
+                sync = pending[(_SYNC, 0, self.step)]
             if self.step > self.last_step:  # the closing SYNC
                 self.done = True
                 return False
-            sensor = pending.pop(("SENSOR", self.agent, self.step), None)
+            sensor = pending.pop((_SENSOR, self.agent, self.step), None)
             if sensor is None:
                 return False
             self.beta = int(sync["BETA"])
@@ -72,7 +78,7 @@ class _AgentNode(Node):
     def _skip_to_latest_sync(self) -> bool:
         """SYNC frames of later steps came while this step's never did (a flooded or
         bus-off bus): go on from the latest of them, counting the steps skipped."""
-        later = [key[2] for key in self._pending if key[0] == "SYNC" and key[2] > self.step]
+        later = [key[2] for key in self._pending if key[0] == _SYNC and key[2] > self.step]
         if not later:
             return False
         target = max(later)
@@ -90,10 +96,10 @@ class _AgentNode(Node):
         k = self.zoom.k(self.beta)
         word = self.ctrl.encode_state(*self.measurement, k, self.step)
         ts = self.timestamp(self.step)
-        if word.kind == "STATE":
+        if word.kind == _STATE:
             self.send(self.codec.state(self.agent, self.step, self.beta, word.c1, word.c2,
                                        word.saturated, ts))
-        elif word.kind == "REFRESH":
+        elif word.kind == _REFRESH:
             self.send(self.codec.refresh(self.agent, self.step, int(word.c1), int(word.c2), ts))
         self.state_sent = True
 
@@ -110,7 +116,7 @@ class _AgentNode(Node):
     DEADLINE = 0.5
 
     def next_wakeup(self) -> float | None:
-        if self.done or ("SYNC", 0, self.step) not in self._pending:
+        if self.done or (_SYNC, 0, self.step) not in self._pending:
             return None
         return (self.step + self.DEADLINE) * self.period
 
@@ -119,13 +125,13 @@ class _AgentNode(Node):
 
     def on_deadline(self) -> bool:
         # Without SYNC nothing starts; a missing SENSOR keeps the last measurement.
-        if self.done or not self.has("SYNC", 0):
+        if self.done or not self.has(_SYNC, 0):
             return False
         if not self.state_sent:
             if self.step > self.last_step:
                 self.done = True
                 return True
-            sync = self._pending[("SYNC", 0, self.step)]
+            sync = self._pending[(_SYNC, 0, self.step)]
             self.beta = int(sync["BETA"])
             self.frames_missing += 1
             self._send_state()
@@ -173,7 +179,7 @@ class FollowerNode(_AgentNode):
         pending = self._pending
         step = self.step
         for j in self.listens:
-            if ("STATE", j, step) not in pending and ("REFRESH", j, step) not in pending:
+            if (_STATE, j, step) not in pending and (_REFRESH, j, step) not in pending:
                 return False
         self._command()
         return True
@@ -211,7 +217,7 @@ class FollowerNode(_AgentNode):
         innovation corrects the estimate of its sender before this step's
         prediction, which puts both estimates level again.
         """
-        if decoded.kind == "SENSOR" and step is not None and decoded.agent == self.agent:
+        if decoded.kind == _SENSOR and step is not None and decoded.agent == self.agent:
             if not self.state_sent and step >= self.measured_step:
                 self.measurement = measured(
                     self.scenario, int(decoded.values["POS"]), int(decoded.values["VEL"])
@@ -219,14 +225,14 @@ class FollowerNode(_AgentNode):
                 self.measured_step = step
                 self.late_used += 1
             return
-        if (decoded.kind == "REFRESH" and step == self.step - 1
+        if (decoded.kind == _REFRESH and step == self.step - 1
                 and decoded.agent in self.listens):
-            self.ctrl.receive(decoded.agent, StateWord("REFRESH", int(decoded.values["POS"]),
+            self.ctrl.receive(decoded.agent, StateWord(_REFRESH, int(decoded.values["POS"]),
                                                        int(decoded.values["VEL"]), False),
                               1.0, step)
             self.late_used += 1
             return
-        if (decoded.kind == "STATE" and step == self.step - 1 and not self._float_states
+        if (decoded.kind == _STATE and step == self.step - 1 and not self._float_states
                 and decoded.agent in self.listens):
             k = self.zoom.k(int(decoded.values["BETA"]))
             self.ctrl.receive_late(decoded.agent, int(decoded.values["POS"]),
@@ -235,15 +241,15 @@ class FollowerNode(_AgentNode):
 
     def _word(self, j: int) -> tuple[StateWord, int] | None:
         """Neighbour j's word of the current step and its beta, if it arrived."""
-        values = self.take("REFRESH", j)
+        values = self.take(_REFRESH, j)
         if values is not None:
-            return StateWord("REFRESH", int(values["POS"]), int(values["VEL"]), False), 0
-        values = self.take("STATE", j)
+            return StateWord(_REFRESH, int(values["POS"]), int(values["VEL"]), False), 0
+        values = self.take(_STATE, j)
         if values is None:
             return None
         if self._float_states:
-            return StateWord("STATE", float(values["POS"]), float(values["VEL"]), False), 0
-        return (StateWord("STATE", int(values["POS"]), int(values["VEL"]), bool(values["SAT"])),
+            return StateWord(_STATE, float(values["POS"]), float(values["VEL"]), False), 0
+        return (StateWord(_STATE, int(values["POS"]), int(values["VEL"]), bool(values["SAT"])),
                 int(values["BETA"]))
 
     def _deadline_after_state(self) -> bool:

@@ -8,7 +8,6 @@ python-can finds through the ``can.io.message_writer`` entry point).
 from __future__ import annotations
 
 import copy
-import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,8 +20,6 @@ from canconsensus.network.traffic import Clock, TrafficMeter
 from canconsensus.plugins.mcap_log import McapWriter
 from canconsensus.sim.logwriter import LogWriterProcess, open_writers
 from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS, Node
-
-LOG = logging.getLogger(__name__)
 
 __all__ = ["LoggerNode"]
 

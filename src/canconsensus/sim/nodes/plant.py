@@ -9,15 +9,18 @@ SYNC (step n + 1) that closes the run for every listener.
 
 from __future__ import annotations
 
-import logging
 import time
 from typing import Any
 
 from canconsensus.network.codec import Decoded
+from canconsensus.network.ids import MessageClass
 from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.roles import PlantSimulator, measured
 
-LOG = logging.getLogger(__name__)
+# Message classes as module globals: cheaper per frame than the enum's attributes.
+_STATE, _REFRESH, _CMD = (
+    MessageClass.STATE, MessageClass.REFRESH, MessageClass.CMD
+)
 
 __all__ = ["PlantNode"]
 
@@ -59,7 +62,7 @@ class PlantNode(Node):
 
     def late(self, decoded: Decoded, step: int | None) -> None:
         """A CMD of the step just closed: the motor takes it from now on (used next step)."""
-        if decoded.kind == "CMD" and step is not None and step == self.step - 1:
+        if decoded.kind == _CMD and step is not None and step == self.step - 1:
             index = int(decoded.values["Q"])
             if abs(index) <= self.decoder.max_index:
                 k = self.zoom.k(int(decoded.values["BETA"]))
@@ -67,8 +70,8 @@ class PlantNode(Node):
                 self.late_used += 1
 
     def accepts(self, decoded: Decoded) -> bool:
-        return decoded.kind == "CMD" or (
-            decoded.kind in ("STATE", "REFRESH") and self._read_states
+        return decoded.kind == _CMD or (
+            decoded.kind in (_STATE, _REFRESH) and self._read_states
         )
 
     def start(self) -> None:
@@ -137,11 +140,11 @@ class PlantNode(Node):
         pending = self._pending
         step = self.step
         for i in self.followers:
-            if ("CMD", i, step) not in pending:
+            if (_CMD, i, step) not in pending:
                 return False
         if self._wait_states:
             for j in range(self.n_agents):
-                if ("STATE", j, step) not in pending and ("REFRESH", j, step) not in pending:
+                if (_STATE, j, step) not in pending and (_REFRESH, j, step) not in pending:
                     return False
         return True
 
@@ -155,11 +158,11 @@ class PlantNode(Node):
         if self.done:
             return False
         for i in self.followers:
-            if not self.has("CMD", i):
+            if not self.has(_CMD, i):
                 self.frames_missing += 1
         if self._wait_states:
             self.frames_missing += sum(
-                not (self.has("STATE", j) or self.has("REFRESH", j)) for j in range(self.n_agents)
+                not (self.has(_STATE, j) or self.has(_REFRESH, j)) for j in range(self.n_agents)
             )
         self._close_step()
         self.advance()
@@ -169,13 +172,13 @@ class PlantNode(Node):
         saturated = False
         if self._read_states:
             for j in range(self.n_agents):
-                self.take("REFRESH", j)  # absolute states carry no saturation flag
-                values = self.take("STATE", j)
+                self.take(_REFRESH, j)  # absolute states carry no saturation flag
+                values = self.take(_STATE, j)
                 if values is not None:
                     saturated |= bool(values["SAT"])
         row = [0.0] * self.n_agents
         for i in self.followers:
-            values = self.take("CMD", i)
+            values = self.take(_CMD, i)
             if values is None:  # missing: the motor holds its last command
                 row[i] = self.sim.commands[i]
                 continue
