@@ -112,5 +112,10 @@ def test_replay_through_the_api(tmp_path: Path) -> None:
     replayed = canconsensus.replay(tmp_path / "run.log")
     traffic = result.traffic
     assert traffic is not None
-    assert replayed["wire_bits"] == traffic.wire_bits
-    assert replayed["final_position_error"] == result.accuracy.final_position_error
+    assert replayed.traffic.wire_bits == traffic.wire_bits == replayed.summary()["wire_bits"]
+    assert replayed.traffic.bits_per_second == traffic.bits_per_second
+    accuracy = replayed.accuracy
+    assert accuracy is not None
+    assert accuracy.final_position_error == result.accuracy.final_position_error
+    assert accuracy.max_quantization_error is None  # no log holds the controllers' input
+    assert not replayed.damaged

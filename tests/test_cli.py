@@ -75,7 +75,7 @@ def test_dbc_command_writes_file(tmp_path: Path) -> None:
 
 
 PAPER = (
-    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenario" / "builtin" / "paper.toml"
+    Path(__file__).resolve().parents[1] / "src/canconsensus/scenario/builtin/paper.toml"
 ).read_text()
 
 

@@ -15,7 +15,7 @@ import pytest
 from canconsensus.cli.main import main
 from canconsensus.scenario.model import load_scenario
 
-PAPER = Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenario" / "builtin" / "paper.toml"
+PAPER = Path(__file__).resolve().parents[1] / "src/canconsensus/scenario/builtin/paper.toml"
 
 
 def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:

@@ -29,7 +29,7 @@ from canconsensus.studies.replay import read_log, replay
 FUZZ = settings(max_examples=60, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 PAPER_TOML = (
-    Path(__file__).resolve().parents[1] / "src" / "canconsensus" / "scenario" / "builtin" / "paper.toml"
+    Path(__file__).resolve().parents[1] / "src/canconsensus/scenario/builtin/paper.toml"
 ).read_text()
 
 

@@ -21,7 +21,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 if TYPE_CHECKING:
     from canconsensus.api import design, load_scenario, reference, replay, run, sweep
-    from canconsensus.report.summary import RunResult, TrafficSummary
+    from canconsensus.report.summary import ReplayResult, RunResult, TrafficSummary
     from canconsensus.scenario.model import Scenario
 
 _API = {
@@ -32,11 +32,12 @@ _API = {
     "design": "canconsensus.api",
     "load_scenario": "canconsensus.api",
     "RunResult": "canconsensus.report.summary",
+    "ReplayResult": "canconsensus.report.summary",
     "TrafficSummary": "canconsensus.report.summary",
     "Scenario": "canconsensus.scenario.model",
 }
 
-__all__ = ["RunResult", "Scenario", "TrafficSummary", "__version__", "design",
+__all__ = ["ReplayResult", "RunResult", "Scenario", "TrafficSummary", "__version__", "design",
            "load_scenario", "reference", "replay", "run", "sweep"]
 
 

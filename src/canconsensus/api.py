@@ -27,7 +27,7 @@ from canconsensus.report.run_folder import (
     remove_stale_outputs,
     write_run_outputs,
 )
-from canconsensus.report.summary import RunResult, summarize
+from canconsensus.report.summary import ReplayResult, RunResult, summarize
 from canconsensus.scenario.model import Scenario
 from canconsensus.scenario.model import load_scenario as _load
 from canconsensus.sim.assemble import jitter_summary
@@ -206,15 +206,16 @@ def replay(
     scenario: Scenario | str | Path | None = None,
     out: str | Path | None = None,
     plots: bool = False,
-) -> dict[str, Any]:
+) -> ReplayResult:
     """Decode and measure a traffic log (``.mcap``, ``.log``, ``.asc``, ``.blf``, ...).
 
-    Returns the summary ``canconsensus replay`` writes: the live run's wire and accuracy
-    figures, the damage of a damaged log, and more (docs/summary.md).
+    Its ``summary()`` is what ``canconsensus replay`` writes: the live run's wire and
+    accuracy figures, the damage of a damaged log, and more (docs/summary.md); with
+    ``out``, that summary.json (and, with ``plots``, the plots) is written there.
     """
     from canconsensus.studies.replay import replay as _replay
 
-    return _replay(path, dbc=dbc, scenario=scenario, out_dir=out, plots=plots)
+    return ReplayResult(_replay(path, dbc=dbc, scenario=scenario, out_dir=out, plots=plots))
 
 
 def sweep(

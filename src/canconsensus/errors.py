@@ -14,6 +14,7 @@ __all__ = [
     "NodeTimeoutError",
     "ParameterError",
     "ScenarioError",
+    "first_line",
 ]
 
 
@@ -43,3 +44,12 @@ class LogFormatError(CanConsensusError, ValueError):
 
 class NodeTimeoutError(CanConsensusError, TimeoutError):
     """A node waited longer than its deadline for the frames of a step."""
+
+
+def first_line(exc: BaseException, default: str | None = None) -> str:
+    """An error's first line, for a one-line message: its text up to the first newline,
+    or, for an error without text, ``default`` (the error's type name if None)."""
+    text = str(exc)
+    if text:
+        return text.splitlines()[0]
+    return type(exc).__name__ if default is None else default

@@ -7,7 +7,7 @@ import argparse
 import can
 import can.cli
 
-from canconsensus.errors import CanConsensusError
+from canconsensus.errors import CanConsensusError, first_line
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.buses import BusConfig
 
@@ -67,6 +67,6 @@ def _open_error(
 ) -> CanConsensusError:
     # TypeError: a python-can backend called without an argument it needs
     # (socketcand without host and port), which python-can passes on as is.
-    why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    why = first_line(exc)
     where = f" -c {channel}" if channel is not None else ""
     return CanConsensusError(f"{what}-i {config.interface}{where}: cannot open the bus: {why}")

@@ -12,7 +12,7 @@ import can
 
 from canconsensus import __version__
 from canconsensus.cli import dbc_cmd, design_cmd, node_cmd, replay_cmd, run_cmd, sweep_cmd
-from canconsensus.errors import CanConsensusError
+from canconsensus.errors import CanConsensusError, first_line
 
 LOG = logging.getLogger("canconsensus")
 
@@ -64,13 +64,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CanConsensusError, can.CanError, OSError, argparse.ArgumentError) as exc:
         if args.debug:
             raise
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        message = first_line(exc)
         print(f"canconsensus {args.command}: error: {message}", file=sys.stderr)
         return 1
     except Exception as exc:  # a bug of ours or of a library: still one line, still exit 1
         if args.debug:
             raise
-        message = str(exc).splitlines()[0] if str(exc) else ""
+        message = first_line(exc, "")
         print(f"canconsensus {args.command}: internal error: {type(exc).__name__}: {message} "
               "(a bug; --debug shows the traceback)", file=sys.stderr)
         return 1

@@ -7,12 +7,13 @@ the live run.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["consensus_metrics"]
+__all__ = ["consensus_metrics", "spread"]
 
 Array = npt.NDArray[np.float64]
 
@@ -64,3 +65,13 @@ def consensus_metrics(
             np.max(np.abs(np.asarray(qu)[:, 1:] - np.asarray(u)[:, 1:]))
         )
     return out
+
+
+def spread(values: Sequence[float] | np.ndarray) -> dict[str, float]:
+    """The median, 99th percentile and maximum of some (non-empty) timing errors."""
+    x = np.asarray(values, dtype=float)
+    return {
+        "p50": float(np.percentile(x, 50)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(x.max()),
+    }

@@ -21,7 +21,7 @@ from canconsensus.consensus.statecodec import (
     REFRESH_VELOCITY_BITS,
     REFRESH_VELOCITY_RESOLUTION,
 )
-from canconsensus.errors import DbcError
+from canconsensus.errors import DbcError, first_line
 from canconsensus.network.ids import (
     BETA_BITS,
     CMD_BASE,
@@ -234,7 +234,7 @@ def load_database(source: str | Path, scenario: Scenario) -> Database:
     except FileNotFoundError:
         raise DbcError(f"{path}: no such DBC file") from None
     except Exception as exc:  # cantools raises many types for malformed files
-        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        line = first_line(exc)
         raise DbcError(f"{path}: not a valid DBC file: {line}") from None
     check_database(db, scenario, str(path))
     return db

@@ -22,6 +22,7 @@ __all__ = [
     "ChannelTraffic",
     "ClassTraffic",
     "FaultCounters",
+    "ReplayResult",
     "RunResult",
     "TrafficSummary",
     "ZoomSummary",
@@ -208,3 +209,30 @@ class RunResult:
     def period_jitter_s(self) -> Mapping[str, float] | None:
         """Real-time pacing: SYNC period jitter p50, p99 and max (None unless paced)."""
         return self._summary.get("period_jitter_s")
+
+
+@dataclass
+class ReplayResult:
+    """A measured log: its wire figures, and its accuracy where it has SENSOR frames."""
+
+    _summary: dict[str, Any]
+
+    def summary(self) -> dict[str, Any]:
+        """A copy of the summary: what ``canconsensus replay --out`` writes as summary.json."""
+        return copy.deepcopy(self._summary)
+
+    @property
+    def traffic(self) -> TrafficSummary:
+        return TrafficSummary.from_summary(self._summary)
+
+    @property
+    def accuracy(self) -> Accuracy | None:
+        """None for a log without the SENSOR frames of every hanging point."""
+        if "final_position_error" not in self._summary:
+            return None
+        return Accuracy.from_summary(self._summary)
+
+    @property
+    def damaged(self) -> bool:
+        """True if reading stopped at damage; ``summary()["damage"]`` says where."""
+        return bool(self._summary.get("damaged"))

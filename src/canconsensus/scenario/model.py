@@ -23,7 +23,7 @@ from canconsensus.consensus.quantizers import QUANTIZER_NAMES, Quantizer, make_q
 from canconsensus.consensus.roles import Role, node_name
 from canconsensus.consensus.statecodec import DifferentialCoding
 from canconsensus.consensus.zoom import ZoomSchedule
-from canconsensus.errors import CanConsensusError, ScenarioError
+from canconsensus.errors import CanConsensusError, ScenarioError, first_line
 from canconsensus.scenario.faults import BusFault, FaultPlan, SilentInterval
 from canconsensus.scenario.sections import KEYS, defaults
 
@@ -389,7 +389,7 @@ class Scenario:
             m_range = float(self.quantizer_params["M"])
             return design_zoom(self.graph.lbar(), omega, m_range, self.eps, self.theta)
         except (CanConsensusError, ArithmeticError) as exc:  # overflow on extreme eps/theta
-            text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            text = first_line(exc)
             if isinstance(exc, ArithmeticError):
                 text = f"no design for eps = {self.eps!r}, theta = {self.theta!r} ({text})"
             raise ScenarioError(f"{self.source}: zoom: {text}") from None

@@ -11,12 +11,13 @@ from typing import Any
 
 import numpy as np
 
+from canconsensus.consensus.metrics import spread
 from canconsensus.consensus.roles import Role, node_name
 from canconsensus.consensus.trajectory import Trajectory
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.reference import SimResult
 
-__all__ = ["assemble", "fault_counters", "jitter_summary", "spread"]
+__all__ = ["assemble", "fault_counters", "jitter_summary"]
 
 
 def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode: str) -> SimResult:
@@ -98,16 +99,6 @@ def fault_counters(
         if later:
             out["silence_detected_after_s"] = min(later) + 0.5 * scenario.control_period_s - start
     return out
-
-
-def spread(values: Sequence[float] | np.ndarray) -> dict[str, float]:
-    """The median, 99th percentile and maximum of some (non-empty) timing errors."""
-    x = np.asarray(values, dtype=float)
-    return {
-        "p50": float(np.percentile(x, 50)),
-        "p99": float(np.percentile(x, 99)),
-        "max": float(x.max()),
-    }
 
 
 def jitter_summary(sync_wall: Sequence[float], period: float) -> dict[str, float]:

@@ -18,6 +18,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from canconsensus.consensus.roles import node_name
 from canconsensus.errors import CanConsensusError, NodeTimeoutError
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.assemble import assemble
@@ -73,7 +74,7 @@ def _node_command(
     realtime: bool, log_paths: Sequence[Path], step_timeout: float | None = None,
     go: Path | None = None, start_timeout: float = 300.0,
 ) -> tuple[list[str], Path, Path]:
-    name = f"{role}_{agent}" if agent is not None else role
+    name = node_name(role, agent)
     result = out / f"{name}.json"
     ready = out / f"{name}.ready"
     cmd = [sys.executable, "-m", "canconsensus", "node", role]

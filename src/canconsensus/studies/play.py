@@ -10,6 +10,7 @@ from typing import Any
 import can
 import numpy as np
 
+from canconsensus.consensus.metrics import spread
 from canconsensus.errors import CanConsensusError, ParameterError
 from canconsensus.studies.logs import read_log
 
@@ -61,11 +62,7 @@ def play(path: str | Path, bus: can.BusABC, *, speed: float = 1.0) -> dict[str, 
         "skipped": skipped,
         "speed": float(speed),
         "wall_s": wall,
-        "timing_error_s": {
-            "p50": float(np.percentile(err, 50)),
-            "p99": float(np.percentile(err, 99)),
-            "max": float(err.max()),
-        },
+        "timing_error_s": spread(err),
         "damaged": damage is not None,
         "damage": damage.as_dict() if damage is not None else None,
     }

@@ -240,11 +240,5 @@ def plot_replay(meter: TrafficMeter, out_dir: Path, window_s: float = PEAK_WINDO
         ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        target = out_dir / name
-        tmp = target.with_name(target.name + ".tmp.png")
-        fig.savefig(tmp, dpi=110)
-        plt.close(fig)
-        tmp.replace(target)
-        paths.append(target)
+        paths.append(plots.save_figure(fig, out_dir / name))
     return paths

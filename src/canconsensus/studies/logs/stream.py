@@ -10,6 +10,8 @@ from typing import Any
 
 import can
 
+from canconsensus.errors import first_line
+
 # The readers log under the name they had when they were part of studies.replay, so that
 # a damage message reads (and filters) as it always did.
 LOG = logging.getLogger("canconsensus.studies.replay")
@@ -113,5 +115,5 @@ class LogStream(Iterator[can.Message]):
 
 
 def exc_line(exc: BaseException) -> str:
-    text = str(exc).splitlines()[0] if str(exc) else ""
+    text = first_line(exc, "")
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

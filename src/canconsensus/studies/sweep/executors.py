@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from canconsensus.errors import CanConsensusError
+from canconsensus.errors import CanConsensusError, first_line
 from canconsensus.studies.sweep.point import run_point
 
 DASK_CONNECT_TIMEOUT = "10s"
@@ -118,7 +118,7 @@ def dask_client(address: str) -> tuple[Any, Any]:
     try:
         return distributed.Client(address, timeout=DASK_CONNECT_TIMEOUT), distributed
     except (OSError, TimeoutError, ValueError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        message = first_line(exc)
         raise CanConsensusError(f"--scheduler {address}: cannot connect: {message}") from None
 
 

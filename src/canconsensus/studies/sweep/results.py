@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from canconsensus.files import write_json
+from canconsensus.files import replace_text, write_json
 from canconsensus.scenario.model import Scenario
 from canconsensus.studies.sweep.front import front_indices, front_table
 from canconsensus.studies.sweep.grid import SweepGrid
@@ -52,9 +52,7 @@ def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
     for row in rows:
         writer.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v)
                          for k, v in row.items()})
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(buf.getvalue(), encoding="utf-8")
-    tmp.replace(path)
+    replace_text(path, buf.getvalue())
 
 
 def write_results(
@@ -70,9 +68,7 @@ def write_results(
     write_csv(out_dir / "results.csv", rows)
     front = [rows[i]["point_id"] for i in front_indices(rows)]
     table = front_table(rows, outcome.headline)
-    tmp = out_dir / "pareto.txt.tmp"
-    tmp.write_text(table, encoding="utf-8")
-    tmp.replace(out_dir / "pareto.txt")
+    replace_text(out_dir / "pareto.txt", table)
     write_json(out_dir / "results.json", {
         "scenario": base.name if base else None,
         "scenario_source": base.source if base else None,
