@@ -23,6 +23,7 @@ def _readme_python() -> str:
     return blocks[0]
 
 
+@pytest.mark.slow
 def test_the_readme_python_example_runs(tmp_path: Path) -> None:
     """In a fresh interpreter, as a reader would paste it."""
     proc = subprocess.run([sys.executable, "-c", _readme_python()], capture_output=True,

@@ -56,6 +56,7 @@ def test_run_cosim_outputs_and_overrides(tmp_path: Path) -> None:
     assert (tmp_path / "run.mcap").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_design_json_keys() -> None:
     proc = cli("design", "paper", "--json")
     assert proc.returncode == 0, proc.stderr
@@ -66,6 +67,7 @@ def test_design_json_keys() -> None:
     assert data["pi"] == pytest.approx(0.757, abs=0.005)
 
 
+@pytest.mark.slow
 def test_dbc_command_writes_file(tmp_path: Path) -> None:
     out = tmp_path / "x.dbc"
     proc = cli("dbc", "paper", "-o", str(out))

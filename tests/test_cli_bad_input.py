@@ -247,6 +247,7 @@ def test_a_rerun_leaves_one_runs_files(tmp_path: Path) -> None:
         "run.csv", "summary.json", "trajectory.csv"]
 
 
+@pytest.mark.slow
 def test_run_writes_logs_under_their_names(tmp_path: Path) -> None:
     out = tmp_path / "out"
     proc = cli("run", "single", "--duration", "0.5", "--no-plots", "--out", str(out))
@@ -342,6 +343,7 @@ def test_dbc_output_errors(
     assert not list(tmp_path.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_dbc_output_through_a_link_or_into_a_fifo(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

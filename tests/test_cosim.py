@@ -55,6 +55,7 @@ def test_quantized_states_keep_the_papers_accuracy(paper: Scenario) -> None:
     assert finite <= 2 * exact
 
 
+@pytest.mark.slow
 def test_same_seed_same_frames(paper_short: Scenario) -> None:
     def frames() -> list[tuple[float, int, bytes]]:
         config = BusConfig(channel="determinism-probe")
@@ -156,6 +157,7 @@ def test_separate_plant_bus_on_the_timed_bus_equals_the_reference(paper_short: S
     assert set(nodes["logger"]["traffic"]["by_channel"]) == {"backbone", "plant"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plant_io", ["shared", "separate"])
 def test_timed_logger_records_every_frame_of_the_last_step(paper_short: Scenario,
                                                            plant_io: str) -> None:

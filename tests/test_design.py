@@ -137,6 +137,7 @@ def test_bad_parameters() -> None:
         design_zoom(LBAR, 0.84, 1600.0, 2.0, theta_scale=0.0)
 
 
+@pytest.mark.slow
 def test_cli_design_json(tmp_path) -> None:  # type: ignore[no-untyped-def]
     proc = subprocess.run(
         [sys.executable, "-m", "canconsensus", "design", "paper", "--json"],

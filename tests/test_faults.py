@@ -165,6 +165,7 @@ def test_injected_faults_are_logged_in_mcap(paper: Scenario, tmp_path: Path) -> 
     assert kinds.count("corrupted") == result.counters["frames_corrupted"]
 
 
+@pytest.mark.slow
 def test_babbling_node_floods_the_timed_bus_and_the_loop_recovers(paper: Scenario) -> None:
     s = faulty(paper.with_overrides(duration_s=15.0),
                babble=[{"start_s": 10.0, "duration_s": 0.5}])
@@ -193,6 +194,7 @@ def test_a_flood_to_the_end_of_the_run_loads_the_bus_at_most_fully(paper: Scenar
     assert traffic["peak_bus_load"] <= 1.01
 
 
+@pytest.mark.slow
 def test_bus_off_follower_recovers_after_128_times_11_bits(paper: Scenario) -> None:
     s = faulty(paper.with_overrides(duration_s=12.0),
                bus_off=[{"node": "follower_2", "start_s": 10.0}])

@@ -170,6 +170,7 @@ def reachable_graphs(draw: st.DrawFn) -> tuple[int, list[list[float]]]:
     return n, draw(st.permutations(rows))
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None)
 @given(reachable_graphs())
 def test_laplacian_properties(graph: tuple[int, list[list[float]]]) -> None:

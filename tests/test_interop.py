@@ -38,6 +38,7 @@ def test_log2asc_accepts_our_candump_log(run_log: tuple[Path, int], tmp_path: Pa
     assert theirs == ours
 
 
+@pytest.mark.slow
 def test_cantools_decode_reads_our_log_with_our_dbc(run_log: tuple[Path, int]) -> None:
     log, frames = run_log
     with log.open("rb") as stdin:

@@ -444,6 +444,7 @@ while True:  # keep writing until SIGKILLed
 """
 
 
+@pytest.mark.slow
 def test_sigkill_keeps_frames_flushed_before_the_crash(tmp_path: Path) -> None:
     path = tmp_path / "crash.mcap"
     flag = tmp_path / "elapsed.txt"

@@ -230,6 +230,7 @@ def test_golden_run() -> None:
     assert_same_figures(got, live, peak_exact=True)
 
 
+@pytest.mark.slow
 def test_out_dir_summary_and_plots(run: dict[str, Any], tmp_path: Path) -> None:
     out = tmp_path / "out"
     got = replay(run["paths"]["mcap"], out_dir=out)
@@ -406,6 +407,7 @@ def frames(draw: st.DrawFn) -> can.Message:
                        channel=ch)
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(frames(), max_size=80))
 def test_replay_meter_equals_traffic_meter_on_any_frames(msgs: list[can.Message]) -> None:
@@ -649,6 +651,7 @@ def test_a_timestamp_that_is_not_a_number_is_named(tmp_path: Path) -> None:
         replay(path)
 
 
+@pytest.mark.slow
 def test_timestamps_going_backwards_are_counted_and_said(run: dict[str, Any],
                                                         tmp_path: Path) -> None:
     """The run's log in reverse order gave "2 bit/s ... final error 2 m" and no word why."""
@@ -753,6 +756,7 @@ def _cli(args: list[str], *, via_module: bool) -> subprocess.CompletedProcess[st
                           timeout=120, check=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("via_module", [True, False], ids=["python-m", "main"])
 def test_cli(run: dict[str, Any], tmp_path: Path, via_module: bool) -> None:
     if via_module and not _registered():

@@ -378,6 +378,7 @@ def test_unswept_state_bits_keep_the_scenarios_own_codewords(paper) -> None:
 # --------------------------------------------------------------------------- running sweeps
 
 
+@pytest.mark.slow
 def test_results_files_and_resume(paper, tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     first = run_sweep(paper, small_grid(paper), out, jobs=1, target_error=0.5)
@@ -424,6 +425,7 @@ def test_results_files_and_resume(paper, tmp_path: Path) -> None:
     assert (grown.total, grown.ran, grown.skipped) == (4, 2, 2)
 
 
+@pytest.mark.slow
 @pytest.mark.multiprocess
 def test_parallel_jobs_match_serial(paper, tmp_path: Path) -> None:
     serial = run_sweep(paper, small_grid(paper), tmp_path / "one", jobs=1, plots=False)
@@ -463,6 +465,7 @@ def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, cap
     assert (finish.ran, finish.skipped, finish.interrupted) == (2, 1, False)
 
 
+@pytest.mark.slow
 @pytest.mark.multiprocess
 def test_ctrl_c_on_a_process_pool(tmp_path: Path) -> None:
     """A real SIGINT to a sweep with 2 workers: exit 130, finished points kept."""
@@ -498,6 +501,7 @@ def test_ctrl_c_on_a_process_pool(tmp_path: Path) -> None:
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path: Path, capsys) -> None:
     out = tmp_path / "cli"
     code = cli(["sweep", "paper", "--out", str(out), "--jobs", "1", "--quantizers",
@@ -529,6 +533,7 @@ def test_missing_dask_gives_one_clear_line(paper, tmp_path: Path, monkeypatch) -
 @pytest.mark.multiprocess
 @pytest.mark.skipif(not HAVE_DASK, reason="dask.distributed not installed "
                     "(pip install 'canconsensus[dask]')")
+@pytest.mark.slow
 def test_dask_local_cluster_matches_serial(paper, tmp_path: Path) -> None:
     from distributed import LocalCluster  # optional
 

@@ -45,6 +45,7 @@ def _flat(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+@pytest.mark.slow
 def test_rows_match_summary_json_of_a_run_of_the_same_point(paper, tmp_path: Path,
                                                            capsys) -> None:
     outcome = run_sweep(paper, build_grid(paper, TINY), tmp_path / "sweep", jobs=1, plots=False)
