@@ -391,16 +391,20 @@ def test_chunk_size_is_capped(tmp_path: Path) -> None:
 def test_time_based_flush_on_message(tmp_path: Path) -> None:
     path = tmp_path / "x.mcap"
     frames = make_frames(501)
-    with McapWriter(path, flush_interval=0.2, background_flush=False) as writer:
+    now = [100.0]  # a clock stepped by hand: no waiting on the wall clock
+    with McapWriter(path, flush_interval=0.2, background_flush=False,
+                    clock=lambda: now[0]) as writer:
         for frame in frames[:500]:
             writer.on_message_received(frame)
+        now[0] += 0.19
+        writer.on_message_received(frames[499])  # within flush_interval: nothing flushed
         assert read_frames(path.read_bytes())[0] == []  # still in the open chunk
-        time.sleep(0.25)
+        now[0] += 0.06
         writer.on_message_received(frames[500])  # > flush_interval: closes the chunk
         got, damaged = read_frames(path.read_bytes())
-        assert len(got) == 501
+        assert len(got) == 502
         assert damaged is not None
-    assert len(read_frames(path)[0]) == 501
+    assert len(read_frames(path)[0]) == 502
 
 
 def test_background_flush_while_bus_is_idle(tmp_path: Path) -> None:

@@ -35,7 +35,7 @@ import math
 import struct
 import threading
 import time
-from collections.abc import Generator, Iterator, Mapping, Sequence
+from collections.abc import Callable, Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, BinaryIO, cast
@@ -288,6 +288,8 @@ class McapWriter(BinaryIOMessageWriter):
         (default ``True``); otherwise flushing happens only in ``on_message_received``.
     :param compression: ``"zstd"`` (default, falls back to none if zstandard is
         missing), ``"lz4"`` or ``"none"``.
+    :param clock: the monotonic clock, in seconds, that ``flush_interval`` is measured on
+        (default :func:`time.monotonic`; a test can pass one it steps by hand).
     """
 
     def __init__(
@@ -307,6 +309,7 @@ class McapWriter(BinaryIOMessageWriter):
         background_flush: bool = True,
         compression: str = "zstd",
         append: bool = False,
+        clock: Callable[[], float] = time.monotonic,
         **kwargs: Any,
     ) -> None:
         if append:
@@ -355,7 +358,8 @@ class McapWriter(BinaryIOMessageWriter):
         self.decoded_count = 0
         self._pending = 0
         self._flush_interval = flush_interval if flush_interval and flush_interval > 0 else None
-        self._last_flush = time.monotonic()
+        self._clock = clock
+        self._last_flush = clock()
         self._stop_event = threading.Event()
         self._flusher: threading.Thread | None = None
         if self._flush_interval is not None and background_flush:
@@ -521,7 +525,7 @@ class McapWriter(BinaryIOMessageWriter):
             self._pending += 1
             if (
                 self._flush_interval is not None
-                and time.monotonic() - self._last_flush >= self._flush_interval
+                and self._clock() - self._last_flush >= self._flush_interval
             ):
                 self._flush_locked()
 
@@ -564,7 +568,7 @@ class McapWriter(BinaryIOMessageWriter):
             self._writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
             self.file.flush()
         self._pending = 0
-        self._last_flush = time.monotonic()
+        self._last_flush = self._clock()
 
     def flush(self) -> None:
         """Finish the current chunk and flush it to the file now."""
@@ -581,7 +585,7 @@ class McapWriter(BinaryIOMessageWriter):
                 if (
                     self._closed
                     or self._pending == 0
-                    or time.monotonic() - self._last_flush < interval
+                    or self._clock() - self._last_flush < interval
                 ):
                     continue
                 try:
