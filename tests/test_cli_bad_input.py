@@ -543,6 +543,9 @@ def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(tmp_path: Path,
     if earlier_run:
         out.mkdir()
         (out / "summary.json").write_text("{}\n", encoding="utf-8")
+    # The run is long (300 s simulated), so that the interrupt comes mid-run even when the
+    # log writer process, whose partial log the test waits for, is slow to start on a busy
+    # machine (with 20 s the run could finish first, and exit 0).
     # A background job of a non-interactive shell starts with SIGINT ignored, and Python
     # keeps it ignored: give the child what a terminal gives it.
     script = tmp_path / "run.py"
@@ -551,7 +554,7 @@ def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(tmp_path: Path,
         signal.signal(signal.SIGINT, signal.default_int_handler)
         from canconsensus.cli.main import main
         if __name__ == "__main__":
-            sys.exit(main(["run", "paper", "--duration", "20", "--no-plots",
+            sys.exit(main(["run", "paper", "--duration", "300", "--no-plots",
                            "--out", {str(out)!r}]))
     """), encoding="utf-8")
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
