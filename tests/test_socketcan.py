@@ -241,21 +241,28 @@ def test_each_node_started_by_hand(
     assert len(frames_of(tmp_path / "run.log")) == live["frames"]
 
 
+@needs_canutils
 def test_realtime_on_vcan0_reports_period_jitter(tmp_path: Path) -> None:
-    """--realtime paces SYNC by the wall clock; summary.json says how evenly (seconds)."""
+    """--realtime paces SYNC by the wall clock; summary.json says how evenly (seconds).
+
+    Paced on a busy machine (the guest's one CPU), a node that misses its deadline skips
+    a frame, so the frame count is the kernel's, taken by candump on the same link: the
+    logger must have recorded every frame the link carried."""
     for flags in ([], ["--processes"]):
         out = tmp_path / ("processes" if flags else "one")
-        summary, _ = run_folder(out, "paper", *flags, "--realtime", "--duration", "5",
-                                "-i", "socketcan", "-c", "vcan0")
+        with capture(["candump", "-L", "vcan0"], tmp_path / f"{out.name}.log"):
+            summary, _ = run_folder(out, "paper", *flags, "--realtime", "--duration", "5",
+                                    "-i", "socketcan", "-c", "vcan0")
         jitter = summary["period_jitter_s"]
         assert set(jitter) == {"p50", "p99", "max"}
         assert 0 <= jitter["p50"] <= jitter["p99"] <= jitter["max"] < 0.5
         assert summary["clock"] == "timestamps"  # paced: the wall clock is the run's time
-        assert summary["frames"] == 6_013
+        assert summary["frames"] == len(frames_of(tmp_path / f"{out.name}.log"))
+        assert summary["frames"] > 0.99 * 6_013  # 5 s of the paper example
         assert summary["kernel_rx_drops"] == 0
         print(f"realtime {'processes' if flags else 'one process'} on vcan0: period jitter "
               f"p50 {1e3 * jitter['p50']:.3f} ms, p99 {1e3 * jitter['p99']:.3f} ms, "
-              f"max {1e3 * jitter['max']:.3f} ms; bus load {summary['bus_load']:.4f}")
+              f"max {1e3 * jitter['max']:.3f} ms; {summary['frames']} frames")
 
 
 # -- the kernel's own behaviour ---------------------------------------------------------
