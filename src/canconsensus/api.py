@@ -103,14 +103,13 @@ def _simulate(
     if processes:
         if config.interface == "timed":
             raise CanConsensusError("the timed bus lives in one process; drop --processes")
-        if work_dir is None:
-            import tempfile
+        import tempfile
 
-            with tempfile.TemporaryDirectory(prefix="canconsensus-") as tmp:
-                sim, nodes = run_processes(scenario, Path(tmp), bus=config, realtime=realtime,
-                                           log_paths=log_paths, step_timeout=step_timeout)
-        else:
-            sim, nodes = run_processes(scenario, work_dir, bus=config, realtime=realtime,
+        # the nodes' result files go to the run folder, or to a folder of their own
+        folder = (contextlib.nullcontext(str(work_dir)) if work_dir is not None
+                  else tempfile.TemporaryDirectory(prefix="canconsensus-"))
+        with folder as where:
+            sim, nodes = run_processes(scenario, Path(where), bus=config, realtime=realtime,
                                        log_paths=log_paths, step_timeout=step_timeout)
     else:
         sim, nodes = run_cosim(scenario, bus=config, realtime=realtime, log_paths=log_paths)
