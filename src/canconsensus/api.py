@@ -22,6 +22,7 @@ from typing import Any
 from canconsensus.consensus.design import ZoomDesign
 from canconsensus.errors import CanConsensusError
 from canconsensus.files import first_missing, remove_empty_tree
+from canconsensus.report.plot_pool import PlotPool
 from canconsensus.report.run_folder import (
     previous_run_files,
     remove_stale_outputs,
@@ -161,29 +162,28 @@ def write_run(
     partials: list[Path] = []
     done = False
     try:
-        traffic_plots: list[Path] = []
-        if reference_loop:
-            result = reference(scenario)
-        else:
-            formats = DEFAULT_LOG_FORMATS if log_formats is None else log_formats
-            log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
-            for path in log_paths:
-                if path.is_dir():
-                    raise CanConsensusError(f"{path}: is a folder; the run writes its log there")
-            partials.extend(partial_name(path) for path in log_paths)
-            result = _simulate(scenario, config or BusConfig(), processes, realtime,
-                               step_timeout, out, partials, [p.name for p in log_paths])
-            if plots and result.windowed_bits is not None:
-                from canconsensus.report.plots import plot_bus_traffic
-
-                traffic_plots = plot_bus_traffic(
-                    0.1, dict(result.windowed_bits), result._summary["bitrate"], out
-                )
-        result._summary["wall_time_s"] = time.perf_counter() - started
-        previous = previous_run_files(out)
-        written: list[Path] = list(traffic_plots)
-        write_run_outputs(result, out, plots=plots, written=written,
-                          also=[p.name for p in [*traffic_plots, *log_paths]])
+        # the workers import matplotlib while the run goes on, and draw after it
+        with PlotPool() if plots else contextlib.nullcontext() as pool:
+            if reference_loop:
+                result = reference(scenario)
+            else:
+                formats = DEFAULT_LOG_FORMATS if log_formats is None else log_formats
+                log_paths = [out / f"run.{fmt}" for fmt in dict.fromkeys(formats)]
+                for path in log_paths:
+                    if path.is_dir():
+                        raise CanConsensusError(
+                            f"{path}: is a folder; the run writes its log there")
+                partials.extend(partial_name(path) for path in log_paths)
+                result = _simulate(scenario, config or BusConfig(), processes, realtime,
+                                   step_timeout, out, partials, [p.name for p in log_paths])
+                if pool is not None and result.windowed_bits is not None:
+                    pool.bus_traffic(0.1, dict(result.windowed_bits),
+                                     result._summary["bitrate"], out)
+            result._summary["wall_time_s"] = time.perf_counter() - started
+            previous = previous_run_files(out)
+            written: list[Path] = []
+            write_run_outputs(result, out, plots=pool if pool is not None else False,
+                              written=written, also=[p.name for p in log_paths])
         for final, partial in zip(log_paths, partials, strict=True):
             if partial.exists():
                 written.append(partial.replace(final))
@@ -224,15 +224,18 @@ def sweep(
     jobs: int = 1,
     plots: bool = False,
     axes: Mapping[str, Sequence[Any]] | None = None,
+    bus: str = "timed",
     **overrides: Any,
 ) -> Any:
     """A bandwidth-versus-accuracy sweep; the outcome's ``rows`` are results.csv's rows.
 
     ``axes`` are the grid's axes by the names of :class:`~canconsensus.studies.sweep.
     SweepGrid` (``quantizers``, ``state_bits``, ``periods``, ...); without any, the
-    default grid runs.
+    default grid runs. Points run on the timed bus at the scenario's bitrate, or on
+    python-can's virtual bus (``bus="virtual"``).
     """
     from canconsensus.studies.sweep import build_grid, run_sweep
 
     sc = load_scenario(scenario, **overrides)
-    return run_sweep(sc, build_grid(sc, dict(axes or {})), Path(out), jobs=jobs, plots=plots)
+    return run_sweep(sc, build_grid(sc, dict(axes or {})), Path(out), jobs=jobs, plots=plots,
+                     bus=bus)

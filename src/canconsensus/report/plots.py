@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -13,7 +13,7 @@ import numpy as np
 
 from canconsensus.consensus.trajectory import Trajectory
 
-__all__ = ["plot_bus_traffic", "plot_trajectory", "save_figure"]
+__all__ = ["TRAJECTORY_FIGURES", "plot_bus_traffic", "plot_trajectory", "save_figure"]
 
 
 def save_figure(fig: plt.Figure, path: Path) -> Path:
@@ -26,60 +26,83 @@ def save_figure(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
-def plot_trajectory(traj: Trajectory, out_dir: Path, title: str = "") -> list[Path]:
-    """Figs. 4-9 analogues: zoom k, quantization error, speeds, errors, positions."""
-    t = traj.t
-    followers = range(1, traj.agents)
-    paths = []
-
+def _new_axes() -> tuple[plt.Figure, plt.Axes]:
     fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.step(t, traj.k, where="post")
+    return fig, ax
+
+
+def _zoom_k(traj: Trajectory, title: str) -> plt.Figure:
+    fig, ax = _new_axes()
+    ax.step(traj.t, traj.k, where="post")
     ax.set(xlabel="t (s)", ylabel="k", title=f"Zooming variable k {title}".strip())
     ax.grid(alpha=0.3)
-    paths.append(save_figure(fig, out_dir / "zoom_k.png"))
+    return fig
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    for i in followers:
-        ax.plot(t, traj.qu[:, i] - traj.u[:, i], lw=0.8, label=f"follower {i}")
+
+def _quantization_error(traj: Trajectory, title: str) -> plt.Figure:
+    fig, ax = _new_axes()
+    for i in range(1, traj.agents):
+        ax.plot(traj.t, traj.qu[:, i] - traj.u[:, i], lw=0.8, label=f"follower {i}")
     ax.set(xlabel="t (s)", ylabel="q(u) - u", title="Quantization error")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(save_figure(fig, out_dir / "quantization_error.png"))
+    return fig
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.plot(t, traj.x2[:, 0], "k--", lw=1, label="leader")
-    for i in followers:
-        ax.plot(t, traj.x2[:, i], lw=1, label=f"follower {i}")
-    ax.set(xlabel="t (s)", ylabel="x2 (m/s)", title="Speeds of the hanging points")
+
+def _against_leader(traj: Trajectory, values: np.ndarray, ylabel: str, title: str,
+                    *, error: bool) -> plt.Figure:
+    """Each follower's trace (``error``: minus the leader's), the leader's dashed."""
+    fig, ax = _new_axes()
+    if not error:
+        ax.plot(traj.t, values[:, 0], "k--", lw=1, label="leader")
+    for i in range(1, traj.agents):
+        ax.plot(traj.t, values[:, i] - values[:, 0] if error else values[:, i], lw=1,
+                label=f"follower {i}")
+    ax.set(xlabel="t (s)", ylabel=ylabel, title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(save_figure(fig, out_dir / "speeds.png"))
+    return fig
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    for i in followers:
-        ax.plot(t, traj.x2[:, i] - traj.x2[:, 0], lw=1, label=f"follower {i}")
-    ax.set(xlabel="t (s)", ylabel="x2_i - x2_0 (m/s)", title="Speed errors against the leader")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    paths.append(save_figure(fig, out_dir / "speed_errors.png"))
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    for i in followers:
-        ax.plot(t, traj.x1[:, i] - traj.x1[:, 0], lw=1, label=f"follower {i}")
-    ax.set(xlabel="t (s)", ylabel="x1_i - x1_0 (m)", title="Position errors against the leader")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    paths.append(save_figure(fig, out_dir / "position_errors.png"))
+def _speeds(traj: Trajectory, title: str) -> plt.Figure:
+    return _against_leader(traj, traj.x2, "x2 (m/s)", "Speeds of the hanging points",
+                           error=False)
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.plot(t, traj.x1[:, 0], "k--", lw=1, label="leader")
-    for i in followers:
-        ax.plot(t, traj.x1[:, i], lw=1, label=f"follower {i}")
-    ax.set(xlabel="t (s)", ylabel="x1 (m)", title="Positions of the hanging points")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    paths.append(save_figure(fig, out_dir / "positions.png"))
-    return paths
+
+def _speed_errors(traj: Trajectory, title: str) -> plt.Figure:
+    return _against_leader(traj, traj.x2, "x2_i - x2_0 (m/s)",
+                           "Speed errors against the leader", error=True)
+
+
+def _position_errors(traj: Trajectory, title: str) -> plt.Figure:
+    return _against_leader(traj, traj.x1, "x1_i - x1_0 (m)",
+                           "Position errors against the leader", error=True)
+
+
+def _positions(traj: Trajectory, title: str) -> plt.Figure:
+    return _against_leader(traj, traj.x1, "x1 (m)", "Positions of the hanging points",
+                           error=False)
+
+
+#: The trajectory's figures (Figs. 4-9 analogues) by file name, in the order drawn.
+TRAJECTORY_FIGURES: dict[str, Callable[[Trajectory, str], plt.Figure]] = {
+    "zoom_k.png": _zoom_k,
+    "quantization_error.png": _quantization_error,
+    "speeds.png": _speeds,
+    "speed_errors.png": _speed_errors,
+    "position_errors.png": _position_errors,
+    "positions.png": _positions,
+}
+
+
+def plot_trajectory(
+    traj: Trajectory, out_dir: Path, title: str = "", only: Sequence[str] | None = None
+) -> list[Path]:
+    """Figs. 4-9 analogues: zoom k, quantization error, speeds, errors, positions
+    (``only``: these file names of :data:`TRAJECTORY_FIGURES`)."""
+    names = TRAJECTORY_FIGURES if only is None else only
+    return [save_figure(TRAJECTORY_FIGURES[name](traj, title), out_dir / name)
+            for name in names]
 
 
 def plot_bus_traffic(

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from canconsensus.files import write_json
+from canconsensus.report.plot_pool import PlotPool
 from canconsensus.report.summary import RunResult
 
 __all__ = ["previous_run_files", "remove_stale_outputs", "write_run_outputs"]
@@ -20,26 +21,33 @@ __all__ = ["previous_run_files", "remove_stale_outputs", "write_run_outputs"]
 def write_run_outputs(
     result: RunResult,
     out_dir: Path,
-    plots: bool = True,
+    plots: bool | PlotPool = True,
     written: list[Path] | None = None,
     also: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Write summary.json, trajectory.csv and the plots of a run; returns the summary.
 
     summary.json lists under ``files`` every file of the run: these, and ``also`` (the
-    run's logs and traffic plots, written by others). ``written``, if given, gets the
-    path of every file written here.
+    run's logs, written by others). ``written``, if given, gets the path of every file
+    written here. ``plots`` may be a :class:`PlotPool` that draws them, and the figures
+    asked of it before (the bus traffic), while this writes trajectory.csv.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = result._summary
     paths = []
+    title = f"({result.scenario.name})"
+    pool = plots if isinstance(plots, PlotPool) else None
+    if pool is not None:
+        pool.trajectory(result.trajectory, out_dir, title)
     tmp_csv = out_dir / "trajectory.csv.tmp"
     result.trajectory.write_csv(tmp_csv)
     paths.append(tmp_csv.replace(out_dir / "trajectory.csv"))
-    if plots:
+    if pool is not None:
+        paths += pool.paths()
+    elif plots:
         from canconsensus.report.plots import plot_trajectory  # matplotlib only when plotting
 
-        paths += plot_trajectory(result.trajectory, out_dir, title=f"({result.scenario.name})")
+        paths += plot_trajectory(result.trajectory, out_dir, title=title)
     summary["files"] = sorted({p.name for p in paths} | set(also) | {"summary.json"})
     write_json(out_dir / "summary.json", summary)
     paths.append(out_dir / "summary.json")
