@@ -443,11 +443,11 @@ def test_interrupt_keeps_finished_points(paper, tmp_path: Path, monkeypatch, cap
     real = executors.run_point
     calls = []
 
-    def flaky(data: Any, source: str) -> dict[str, Any]:
+    def flaky(data: Any, source: str, bus: str) -> dict[str, Any]:
         calls.append(source)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return real(data, source)
+        return real(data, source, bus)
 
     monkeypatch.setattr(executors, "run_point", flaky)
     out = tmp_path / "cut"

@@ -46,9 +46,11 @@ def _flat(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 @pytest.mark.slow
-def test_rows_match_summary_json_of_a_run_of_the_same_point(paper, tmp_path: Path,
-                                                           capsys) -> None:
-    outcome = run_sweep(paper, build_grid(paper, TINY), tmp_path / "sweep", jobs=1, plots=False)
+@pytest.mark.parametrize("bus", ["timed", "virtual"])
+def test_rows_match_summary_json_of_a_run_of_the_same_point(paper, tmp_path: Path, capsys,
+                                                           bus: str) -> None:
+    outcome = run_sweep(paper, build_grid(paper, TINY), tmp_path / "sweep", jobs=1, plots=False,
+                        bus=bus)
     assert [r["quantizer"] for r in outcome.rows] == ["adaptive", FLOAT32]
     for row, kind in zip(outcome.rows, ("adaptive", FLOAT32), strict=True):
         point = SweepPoint(kind, 8 if kind != FLOAT32 else None, 0.02, duration_s=1.0)
@@ -57,7 +59,7 @@ def test_rows_match_summary_json_of_a_run_of_the_same_point(paper, tmp_path: Pat
         toml.write_text(scenario.to_toml(), encoding="utf-8")
         run_dir = tmp_path / f"run-{kind}"
         assert main(["run", str(toml), "--out", str(run_dir), "--no-plots",
-                     "--log-format", "log"]) == 0
+                     "--log-format", "log", "--bus", bus]) == 0
         summary = json.loads((run_dir / "summary.json").read_text("utf-8"))
         for key, value in _flat(summary).items():
             assert key in row, key
@@ -66,6 +68,7 @@ def test_rows_match_summary_json_of_a_run_of_the_same_point(paper, tmp_path: Pat
             else:
                 assert row[key] == value, key
         assert row["input_quantizer"] == summary["quantizer"]
+        assert row["bus"] == bus
         for cls, figures in summary["by_class"].items():
             assert row[f"{cls.lower()}_bits_per_second"] == pytest.approx(
                 figures["bits_per_second"])
@@ -103,3 +106,23 @@ def test_front_table_lists_exactly_the_non_dominated_points(pts) -> None:
     listed = {line.split()[-1] for line in table[2:] if line.strip()}
     assert listed == expected
     assert table[0].endswith(f"{len(expected)} of {len(rows)} points")
+
+
+@pytest.mark.slow
+def test_timed_and_virtual_sweeps_agree_where_no_frame_is_late(paper, tmp_path: Path) -> None:
+    """The sweep runs on the timed bus by default. Where every frame fits in its period
+    (no overrun, no queueing past a deadline) its rows are the virtual bus's, figure for
+    figure, but for the bus, the point's id and the timed bus's own queue figures."""
+    rows = {bus: run_sweep(paper, build_grid(paper, TINY), tmp_path / bus, jobs=1,
+                           plots=False, bus=bus).rows for bus in ("timed", "virtual")}
+    own = {"bus", "point_id", "wall_time_s", "mode"}
+    for timed, virtual in zip(rows["timed"], rows["virtual"], strict=True):
+        assert timed["overruns"] == 0
+        assert (timed["bus"], virtual["bus"]) == ("timed", "virtual")
+        assert timed["point_id"] != virtual["point_id"]  # the bus is part of the point
+        differ = {key for key, value in virtual.items()
+                  if key not in own and timed[key] != value}
+        # The timed bus stamps a frame when its last bit is on the wire, not at the start
+        # of its step: a step's frames can then straddle the edge of a 100 ms window.
+        assert differ <= {"peak_bus_load"}, differ
+        assert timed["peak_bus_load"] == pytest.approx(virtual["peak_bus_load"], rel=0.05)

@@ -69,10 +69,10 @@ def test_points_run_longest_first_and_rows_keep_grid_order(paper, tmp_path, monk
     ran: list[tuple[float, bool]] = []
     real = executors.run_point
 
-    def recording(data, source):
+    def recording(data, source, bus):
         scenario = Scenario.from_dict(data, source)
         ran.append((scenario.control_period_s, scenario.event_triggered))
-        return real(data, source)
+        return real(data, source, bus)
 
     monkeypatch.setattr(executors, "run_point", recording)
     grid = build_grid(paper, {"quantizers": ("adaptive",), "state_bits": (8,),

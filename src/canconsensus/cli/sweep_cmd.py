@@ -10,7 +10,9 @@ from typing import Any, TypeVar
 
 from canconsensus.cli.common import check_out_dir, positive_float, probability
 from canconsensus.studies.sweep import (
+    DEFAULT_BUS,
     DEFAULT_TARGET_ERROR,
+    SWEEP_BUSES,
     SWEEP_KINDS,
     build_grid,
     front_table,
@@ -90,6 +92,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="tail position error (m, max over the last 10%% of a run) for the headline "
                    f"(default {DEFAULT_TARGET_ERROR:g})")
     p.add_argument("--no-plots", action="store_true", help="skip pareto.png")
+    p.add_argument("--bus", choices=SWEEP_BUSES, default=DEFAULT_BUS,
+                   help="run each point on the timed bus at the scenario's bitrate (default: "
+                        "it models arbitration and the bitrate) or on python-can's virtual "
+                        "bus")
     g = p.add_argument_group("axes")
     g.add_argument("--quantizers", type=_list_of(_kind, "quantizer kinds"), metavar="LIST",
                    help=f"from {', '.join(SWEEP_KINDS)} (float32: 32-bit float states with "
@@ -146,8 +152,9 @@ def run(args: argparse.Namespace) -> int:
     # or prints this: a bad point or no cluster is the one line on stderr.
     outcome = run_sweep(
         base, grid, out, jobs=args.jobs, scheduler=args.scheduler, target_error=target,
-        progress=sys.stderr, plots=not args.no_plots,
-        banner=f"sweep: {base.name}: {len(grid.points())} grid entries {where} -> {out}",
+        progress=sys.stderr, plots=not args.no_plots, bus=args.bus,
+        banner=(f"sweep: {base.name}: {len(grid.points())} grid entries on the {args.bus} bus "
+                f"{where} -> {out}"),
     )
     print(front_table(outcome.rows, outcome.headline), end="")
     print(f"{outcome.total} points: {outcome.ran} ran, {outcome.skipped} resumed, "

@@ -1,6 +1,7 @@
 """Bandwidth-versus-accuracy sweeps: a grid of scenarios, each run over CAN.
 
-Every point of a sweep is one full co-simulation on python-can's virtual bus
+Every point of a sweep is one full co-simulation over CAN, on the timed bus at the
+scenario's bitrate by default or on python-can's virtual bus
 (:func:`canconsensus.sim.lockstep.run_cosim`, never the bus-free reference), so its
 bits per second are bits on the wire, stuffing included.
 
@@ -80,9 +81,9 @@ from canconsensus.studies.sweep.headline import DEFAULT_TARGET_ERROR, headline, 
 from canconsensus.studies.sweep.plot import plot_pareto
 from canconsensus.studies.sweep.point import BACKBONE_KEY as BACKBONE_KEY
 from canconsensus.studies.sweep.point import COST_KEY as COST_KEY
+from canconsensus.studies.sweep.point import DEFAULT_BUS, SWEEP_BUSES, run_point
 from canconsensus.studies.sweep.point import ERROR_KEY as ERROR_KEY
 from canconsensus.studies.sweep.point import point_id as point_id
-from canconsensus.studies.sweep.point import run_point
 from canconsensus.studies.sweep.results import SweepOutcome, write_results
 from canconsensus.studies.sweep.results import columns as columns
 from canconsensus.studies.sweep.results import write_csv as write_csv
@@ -91,7 +92,9 @@ from canconsensus.studies.sweep.study import load_base as load_base
 from canconsensus.studies.sweep.study import load_study
 
 __all__ = [
+    "DEFAULT_BUS",
     "DEFAULT_TARGET_ERROR",
+    "SWEEP_BUSES",
     "SWEEP_KINDS",
     "SweepGrid",
     "SweepOutcome",

@@ -58,14 +58,14 @@ def _terminate_pool(executor: cf.ProcessPoolExecutor) -> None:
             proc.terminate()
 
 
-Job = tuple[str, Mapping[str, Any], str]  # (point id, scenario data, source)
+Job = tuple[str, Mapping[str, Any], str, str]  # (point id, scenario data, source, bus)
 OnResult = Callable[[str, dict[str, Any] | None, BaseException | None], None]
 
 
 def run_serial(jobs: Sequence[Job], on_result: OnResult) -> bool:
-    for pid, data, source in jobs:
+    for pid, data, source, bus in jobs:
         try:
-            row = run_point(data, source)
+            row = run_point(data, source, bus)
         except KeyboardInterrupt:
             return True
         except Exception as exc:
@@ -88,8 +88,8 @@ def run_pool(jobs: Sequence[Job], n_workers: int, on_result: OnResult) -> bool:
         on_result(futures[fut], None if exc else fut.result(), exc)
 
     try:
-        for pid, data, source in jobs:
-            futures[executor.submit(run_point, data, source)] = pid
+        for pid, data, source, bus in jobs:
+            futures[executor.submit(run_point, data, source, bus)] = pid
         for fut in cf.as_completed(futures):
             handle(fut)
     except KeyboardInterrupt:
@@ -126,9 +126,10 @@ def run_dask(jobs: Sequence[Job], dask: tuple[Any, Any], on_result: OnResult) ->
     client, distributed = dask
     futures: dict[Any, str] = {}
     try:
-        for pid, data, source in jobs:
+        for pid, data, source, bus in jobs:
             key = f"canconsensus-{pid}-{os.getpid()}-{time.monotonic_ns()}"
-            futures[client.submit(run_point, dict(data), source, key=key, pure=False)] = pid
+            futures[client.submit(run_point, dict(data), source, bus, key=key,
+                                  pure=False)] = pid
         for fut in distributed.as_completed(list(futures)):
             exc = fut.exception()
             on_result(futures[fut], None if exc else fut.result(), exc)

@@ -9,10 +9,14 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
+from canconsensus.errors import ParameterError
 from canconsensus.scenario.model import Scenario
 from canconsensus.studies.sweep.grid import FLOAT32
 
 POINT_FORMAT = 3  # bump when a point file's row changes meaning
+#: The buses a point can run on; the timed bus models the scenario's bitrate.
+SWEEP_BUSES = ("timed", "virtual")
+DEFAULT_BUS = "timed"
 COST_KEY = "bits_per_second"
 BACKBONE_KEY = "backbone_bits_per_second"
 # The final error without the luck of one sample: max over the last 10% of the run.
@@ -21,7 +25,7 @@ ERROR_KEY = "tail_position_error"
 PARAM_COLUMNS = (
     "point_id", "quantizer", "input_quantizer", "state_coding", "state_bits", "velocity_bits",
     "input_bits", "position_step", "velocity_step", "event_triggered", "control_period_s",
-    "seed", "omega", "followers", "loss", "duration_s",
+    "seed", "omega", "followers", "loss", "duration_s", "bus",
 )
 TRAFFIC_COLUMNS = (
     "bits_per_second", "backbone_bits_per_second", "plant_io_bits_per_second",
@@ -43,12 +47,14 @@ def _version() -> str:
         return "0+unknown"
 
 
-def point_id(scenario: Scenario) -> str:
-    """Stable id of the scenario a point runs: readable prefix + hash of every parameter."""
-    canonical = json.dumps(
-        {"format": POINT_FORMAT, "version": _version(), "scenario": scenario.data},
-        sort_keys=True, default=str,
-    )
+def point_id(scenario: Scenario, bus: str = DEFAULT_BUS) -> str:
+    """Stable id of the scenario a point runs: readable prefix + hash of every parameter
+    and of the bus it runs on."""
+    params: dict[str, Any] = {"format": POINT_FORMAT, "version": _version(),
+                              "scenario": scenario.data}
+    if bus != "virtual":  # the ids of points on the virtual bus stay what they were
+        params["bus"] = bus
+    canonical = json.dumps(params, sort_keys=True, default=str)
     digest = hashlib.sha256(canonical.encode("utf-8")).hexdigest()[:16]
     kind = FLOAT32 if scenario.state_coding == FLOAT32 else scenario.quantizer_kind
     bits = "f32" if scenario.state_coding == FLOAT32 else f"{scenario.differential.position_bits}b"
@@ -123,20 +129,31 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def run_point(scenario_data: Mapping[str, Any], source: str) -> dict[str, Any]:
-    """Run one point over CAN (in-process virtual bus) and return its row.
+def run_point(
+    scenario_data: Mapping[str, Any], source: str, bus: str = DEFAULT_BUS
+) -> dict[str, Any]:
+    """Run one point over CAN, in this process, and return its row.
 
-    Takes the resolved scenario as a plain dict so that a process pool or a
+    ``bus`` is one of :data:`SWEEP_BUSES`: ``timed`` (the default) models arbitration
+    and the scenario's bitrate, so a point whose frames do not fit in a period shows it;
+    ``virtual`` is python-can's own bus, on which every frame arrives at once. Where no
+    frame is late the two give the same row but for ``bus`` and the timed bus's queue
+    figures. Takes the resolved scenario as a plain dict so that a process pool or a
     Dask worker can receive it; runs on any machine with canconsensus.
     """
     from canconsensus.report.summary import summarize
+    from canconsensus.sim.buses import BusConfig
     from canconsensus.sim.lockstep import run_cosim  # python-can only where points run
 
+    if bus not in SWEEP_BUSES:
+        raise ParameterError(f"bus {bus!r}: a sweep runs on {' or '.join(SWEEP_BUSES)}")
     scenario = Scenario.from_dict(scenario_data, source)
     started = time.perf_counter()
-    result, nodes = run_cosim(scenario)
+    config = BusConfig(bus, bitrate=scenario.bitrate) if bus == "timed" else None
+    result, nodes = run_cosim(scenario, bus=config)
     wall = time.perf_counter() - started
-    row = _point_params(scenario, point_id(scenario))
+    row = _point_params(scenario, point_id(scenario, bus))
+    row["bus"] = bus
     summary = _flatten_summary(summarize(result))
     for key in ("control_period_s", "duration_s", "followers", "state_coding"):
         summary.pop(key, None)  # already parameters

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from canconsensus.errors import ParameterError
 from canconsensus.scenario.model import Scenario
 from canconsensus.studies.sweep.executors import (
     Job,
@@ -17,7 +18,7 @@ from canconsensus.studies.sweep.executors import (
 )
 from canconsensus.studies.sweep.grid import SweepGrid, point_scenario
 from canconsensus.studies.sweep.headline import DEFAULT_TARGET_ERROR, headline
-from canconsensus.studies.sweep.point import point_id
+from canconsensus.studies.sweep.point import DEFAULT_BUS, SWEEP_BUSES, point_id
 from canconsensus.studies.sweep.progress import Progress
 from canconsensus.studies.sweep.results import SweepOutcome, write_results
 from canconsensus.studies.sweep.storage import load_point, point_path, save_point
@@ -43,6 +44,7 @@ def run_sweep(
     progress: TextIO | None = None,
     plots: bool = True,
     banner: str | None = None,
+    bus: str = DEFAULT_BUS,
 ) -> SweepOutcome:
     """Run every point of ``grid`` not yet in ``out_dir/points`` and write the results.
 
@@ -53,12 +55,15 @@ def run_sweep(
     every finished point and still writes the results of what is done
     (``outcome.interrupted``). ``banner`` goes to ``progress`` once the points
     are valid and the cluster is reached, so a failure before is its only line.
+    Every point runs on ``bus`` (:data:`~canconsensus.studies.sweep.point.SWEEP_BUSES`).
     """
+    if bus not in SWEEP_BUSES:
+        raise ParameterError(f"bus {bus!r}: a sweep runs on {' or '.join(SWEEP_BUSES)}")
     started = time.perf_counter()
     resolved: dict[str, Scenario] = {}
     for point in grid.points():  # validate every point before running any
         scenario = point_scenario(base, point)
-        resolved.setdefault(point_id(scenario), scenario)
+        resolved.setdefault(point_id(scenario, bus), scenario)
     points_dir = out_dir / "points"
     rows: dict[str, dict[str, Any]] = {}
     pending: list[Job] = []
@@ -67,7 +72,7 @@ def run_sweep(
         if row is not None:
             rows[pid] = row
         else:
-            pending.append((pid, scenario.data, scenario.source))
+            pending.append((pid, scenario.data, scenario.source, bus))
     # Longest first, so that the pool does not end on one long point while the other
     # workers idle (results keep the grid's order whatever order points run in).
     pending.sort(key=lambda job: _expected_cost(resolved[job[0]]), reverse=True)
