@@ -20,6 +20,7 @@ import io
 import itertools
 import json
 import math
+import random
 import signal
 import struct
 import subprocess
@@ -38,7 +39,7 @@ from canconsensus.cli import main, replay_cmd
 from canconsensus.errors import CanConsensusError, DbcError, LogFormatError, ParameterError
 from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database, dbc_text
-from canconsensus.network.traffic import TrafficMeter
+from canconsensus.network.traffic import Clock, TrafficMeter
 from canconsensus.network.wire import data_frame_bits, frame_bits
 from canconsensus.plugins.mcap_log import McapWriter
 from canconsensus.scenario.model import load_scenario
@@ -52,7 +53,8 @@ FORMATS = ("mcap", "log", "asc", "blf")
 EXACT_KEYS = (
     "frames", "wire_bits", "bits_per_second", "payload_bits_per_second",
     "information_bits_per_second", "backbone_bits_per_second", "plant_io_bits_per_second",
-    "bitrate", "bus_load", "unknown_frames", "malformed_frames", "by_class",
+    "bitrate", "bus_load", "unknown_frames", "malformed_frames", "by_class", "fd",
+    "wire_bits_nominal", "wire_bits_data", "bus_time_s",
     "final_position_error", "final_velocity_error", "rms_position_error",
     "max_position_error", "settling_time_s",
 )
@@ -358,6 +360,34 @@ def test_a_sensor_frame_behind_the_next_sync_is_filed_at_its_own_step() -> None:
         assert sorted(meter._sensor) == [0, 1, 2]
         assert meter._sensor[1][0] == meter._sensor[1][1]  # same position as its peers
         assert meter.duration_s() == 3 * meter.scenario.control_period_s
+
+
+def _clock_of_syncs(times: list[float]) -> Clock:
+    meter = _meter_pair()[1]
+    for step, t in enumerate(times):
+        meter.add(meter.codec.sync(step, 0, t))
+    return meter.clock_used()
+
+
+def test_the_clock_of_a_log_is_inferred_from_its_sync_schedule() -> None:
+    """A paced log keeps t = t0 + n h, a few ms late at worst; an unpaced one drifts. One CI
+    guest took about h a step unpaced (median spacing within 2% of h), which the earlier
+    test by median spacing took for paced."""
+    h = load_scenario("paper").control_period_s
+    rng = random.Random(1)
+    n = 300
+    assert _clock_of_syncs([1e9 + k * h for k in range(n)]) is Clock.TIMESTAMPS
+    late = [1e9 + k * h + rng.uniform(0.0, 0.004) for k in range(n)]
+    assert _clock_of_syncs(late) is Clock.TIMESTAMPS
+    # unpaced at h a step on average: each step 6 to 14 ms, median within 2% of h
+    t, unpaced = 1e9, []
+    for _ in range(n):
+        unpaced.append(t)
+        t += h * rng.uniform(0.6, 1.4)
+    spacing = sorted(b - a for a, b in itertools.pairwise(unpaced))
+    assert abs(spacing[len(spacing) // 2] - h) <= 0.05 * h
+    assert _clock_of_syncs(unpaced) is Clock.STEPS
+    assert _clock_of_syncs([1e9 + k * 0.003 for k in range(n)]) is Clock.STEPS  # fast host
 
 
 def test_windowed_follows_frames_added_after_a_summary(run: dict[str, Any]) -> None:

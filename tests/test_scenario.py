@@ -225,6 +225,9 @@ force_max = 75000.0
 [can]
 bitrate = 500000
 plant_io = "shared"
+fd = false
+data_bitrate = 2000000
+brs = true
 
 [metrics]
 settling_tolerance = 0.01
@@ -296,7 +299,8 @@ def test_key_tables_are_derived_from_the_section_dataclasses() -> None:
         assert sections.KEYS[name] == tuple(f.name for f in dataclasses.fields(cls))
     # a section's defaults are its default instance's values (optional fields left out)
     can = sections.defaults(sections.CanSection)
-    assert can == {"bitrate": 500000, "plant_io": "shared"}
+    assert can == {"bitrate": 500000, "plant_io": "shared", "fd": False,
+                   "data_bitrate": 2_000_000, "brs": True}
     assert sections.CanSection(**can) == sections.CanSection()
     assert "rho" not in sections.defaults(sections.QuantizerSection)
     assert "graph" not in sections.defaults()  # required: no default

@@ -39,7 +39,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canconsensus.network.wire import frame_bits, frame_bits_for_message
+from canconsensus.network.wire import fd_frame_bits, frame_bits, frame_bits_for_message
 from canconsensus.plugins import timedbus
 from canconsensus.plugins.timedbus import (
     BUS_OFF_RECOVERY_BITS,
@@ -441,9 +441,9 @@ def test_filters_set_later_apply_to_later_deliveries_and_the_inbox(make_bus: Bus
 
 def test_invalid_frames_are_rejected(make_bus: BusFactory) -> None:
     a = make_bus()
-    with pytest.raises(ValueError, match="classic"):
+    with pytest.raises(ValueError, match="without fd=True"):
         a.send(can.Message(arbitration_id=0x100, data=bytes(12), is_fd=True))
-    with pytest.raises(ValueError, match="classic"):
+    with pytest.raises(ValueError, match="data and remote frames only"):
         a.send(can.Message(arbitration_id=0x100, is_error_frame=True))
     with pytest.raises(ValueError, match="identifier"):
         a.send(can.Message(arbitration_id=0x800, is_extended_id=False))
@@ -452,8 +452,81 @@ def test_invalid_frames_are_rejected(make_bus: BusFactory) -> None:
     with pytest.raises(ValueError, match="DLC"):
         a.send(bad_dlc)
     assert a.segment.pending() == 0
-    with pytest.raises(ValueError, match="classic CAN only"):
+    with pytest.raises(ValueError, match="is classic CAN: cannot join it with fd=True"):
         make_bus(fd=True)
+
+
+# --------------------------------------------------------------------------- CAN FD
+
+
+def test_fd_frame_takes_its_two_rate_time_and_keeps_its_flags(make_bus: BusFactory) -> None:
+    """An FD frame occupies the segment for its nominal bits at the bitrate plus its data
+    phase at the data bitrate (wire.fd_frame_bits), and arrives as the FD frame it was."""
+    a = make_bus(bitrate=500_000, fd=True, data_bitrate=2_000_000)
+    b = make_bus(fd=True)  # adopts the segment's two bitrates
+    assert b.segment.data_bitrate == 2_000_000
+    assert b.protocol is can.CanProtocol.CAN_FD
+    msg = std(0x123, bytes(range(12)), is_fd=True, bitrate_switch=True)
+    a.send(msg)
+    assert run_all(a.segment) == 1
+    phases = fd_frame_bits(0x123, bytes(range(12)), False, True)
+    assert phases.data > 0
+    # 500 kbit/s: 2000 ns a bit; 2 Mbit/s: 500 ns a bit (exact integer ticks)
+    assert a.segment.now_ticks == phases.nominal * 2000 + phases.data * 500
+    assert a.segment.transmission_time(msg) == pytest.approx(phases.seconds(500_000, 2_000_000))
+    (got,) = drain(b)
+    assert (got.is_fd, got.bitrate_switch, bytes(got.data)) == (True, True, bytes(range(12)))
+    stats = a.segment.stats()
+    assert stats["bits"] == phases.total
+    assert stats["busy_time"] == pytest.approx(phases.seconds(500_000, 2_000_000))
+    # without BRS the whole frame goes at the nominal rate
+    a.send(std(0x123, bytes(range(12)), is_fd=True, bitrate_switch=False))
+    start = a.segment.now_ticks
+    run_all(a.segment)
+    slow = fd_frame_bits(0x123, bytes(range(12)), False, False)
+    assert (slow.data, a.segment.now_ticks - start) == (0, slow.nominal * 2000)
+
+
+def test_classic_and_fd_frames_share_a_segment_in_arbitration_order(
+    make_bus: BusFactory,
+) -> None:
+    fd = make_bus(fd=True, data_bitrate=4_000_000)
+    classic = make_bus()  # a classic controller on the FD segment
+    rx = make_bus(fd=True)
+    fd.send(std(0x200, bytes(16), is_fd=True, bitrate_switch=True))
+    classic.send(std(0x100))
+    fd.send(std(0x080, bytes(8), is_fd=True, bitrate_switch=True))
+    run_all(fd.segment)
+    # queued at one time: one arbitration round, the lowest ID first, classic or FD alike
+    assert [(m.arbitration_id, m.is_fd) for m in drain(rx)] == [
+        (0x080, True), (0x100, False), (0x200, True)]
+
+
+def test_fd_frames_need_an_fd_bus_and_segment(make_bus: BusFactory) -> None:
+    classic = make_bus()
+    with pytest.raises(ValueError, match="without fd=True"):
+        classic.send(std(0x100, bytes(12), is_fd=True))
+    fd = make_bus(channel=fresh_channel(), fd=True, data_bitrate=2_000_000)
+    with pytest.raises(ValueError, match="no remote frames"):
+        fd.send(can.Message(arbitration_id=0x100, is_remote_frame=True, is_fd=True, dlc=4))
+    with pytest.raises(ValueError, match="data phase at 2000000"):
+        make_bus(channel=fd.channel_id, fd=True, data_bitrate=5_000_000)
+    with pytest.raises(ValueError, match="give fd=True"):
+        make_bus(channel=fresh_channel(), data_bitrate=2_000_000)
+
+
+def test_can_bus_opens_an_fd_timed_bus_as_python_can_users_expect() -> None:
+    channel = fresh_channel()
+    with can.Bus(interface="timed", channel=channel, fd=True, bitrate=500_000,
+                 data_bitrate=2_000_000) as a, \
+            can.Bus(interface="timed", channel=channel, fd=True) as b:
+        a.send(can.Message(arbitration_id=0x10, data=bytes(64), is_fd=True,
+                           is_extended_id=False))
+        a.segment.advance()
+        got = b.recv(0)
+        assert got is not None
+        assert got.is_fd
+        assert len(got.data) == 64
 
 
 def test_closed_bus_refuses_to_work(make_bus: BusFactory) -> None:

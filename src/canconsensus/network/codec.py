@@ -168,6 +168,9 @@ class FrameCodec:
                 if (cnt.start, cnt.length, cnt.byte_order) == (8, COUNTER_BITS, "little_endian"):
                     self._crc[m.frame_id] = e2e_crc_for(m.frame_id)
         self._float_states = scenario.state_coding == "float32"
+        # CAN FD frames (the DBC marks them so; the scenario says whether BRS is set)
+        self._fd = any(m.is_fd for m in db.messages)
+        self._brs = scenario.brs
         self._recent: dict[tuple[int, bytes], Decoded] = {}
 
     def _crc_of(self, frame_id: int, data: bytes, counter: int) -> int:
@@ -200,6 +203,9 @@ class FrameCodec:
                 data = self._encode(frame_id, values)
         else:
             data = self._encode(frame_id, values)
+        if self._fd:
+            return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
+                               timestamp=timestamp, is_fd=True, bitrate_switch=self._brs)
         return can.Message(
             arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
         )

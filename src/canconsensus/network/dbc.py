@@ -3,16 +3,28 @@
 The DBC is the single source of truth at run time: nodes encode and decode every frame
 through the cantools message objects built (or loaded) here; :mod:`.codec` does the
 encoding and decoding. The message set is in :mod:`.ids`.
+
+CAN FD (``[can] fd = true``) keeps every message's signals and length: the same
+codewords, so the same trajectory, with each frame's data phase at the data bitrate.
+The DBC marks the bus and every message as FD the way both cantools and canmatrix read
+it: ``BA_ "BusType" "CAN FD"`` and ``VFrameFormat`` ``StandardCAN_FD`` per message, and
+``CANFD_BRS`` (default 1, 0 when ``brs = false``). See docs/protocol.md, "CAN FD".
 """
 
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import cantools
 from cantools.database.can import Database, Message, Node, Signal
+from cantools.database.can.formats.dbc import (
+    DbcAttribute,
+    DbcAttributeDefinition,
+    DbcSpecifics,
+)
 from cantools.database.conversion import BaseConversion
 
 from canconsensus.consensus.statecodec import (
@@ -38,7 +50,21 @@ from canconsensus.network.ids import (
 )
 from canconsensus.scenario.model import Scenario
 
-__all__ = ["build_database", "check_database", "dbc_text", "load_database"]
+__all__ = ["FD_LENGTHS", "build_database", "check_database", "dbc_text", "load_database"]
+
+#: The payload lengths a CAN FD frame can have (its DLC codes 0..15).
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def _fd_specifics(brs: bool) -> DbcSpecifics:
+    """The database attributes that make cantools write (and cantools and canmatrix read)
+    every message as a CAN FD frame: the bus type, and the bit-rate switch default."""
+    bus_type = DbcAttributeDefinition("BusType", default_value="CAN", type_name="STRING")
+    brs_def = DbcAttributeDefinition("CANFD_BRS", default_value="1" if brs else "0",
+                                     kind="BO_", type_name="ENUM", choices=["0", "1"])
+    attributes: OrderedDict[str, Any] = OrderedDict(BusType=DbcAttribute("CAN FD", bus_type))
+    definitions: OrderedDict[str, Any] = OrderedDict(BusType=bus_type, CANFD_BRS=brs_def)
+    return DbcSpecifics(attributes=attributes, attribute_definitions=definitions)
 
 
 class _Layout:
@@ -205,15 +231,21 @@ def build_database(scenario: Scenario) -> Database:
         lay.add(f"{p}_VEL", s.sensor_velocity_bits, signed=True,
                 scale=s.sensor_velocity_resolution, unit="m/s", receivers=rx,
                 comment=f"Measured velocity of hanging point {i}.")
-        if lay.start > 64:
-            raise DbcError(f"SENSOR_{i}: {lay.start} bits do not fit a classic CAN frame")
+        room = 8 * (FD_LENGTHS[-1] if s.fd else 8)
+        if lay.start > room:
+            raise DbcError(f"SENSOR_{i}: {lay.start} bits do not fit a "
+                           f"{'CAN FD' if s.fd else 'classic CAN'} frame")
         messages.append(Message(SENSOR_BASE + i, p, lay.length, lay.signals, senders=[PLANT],
                                 comment=f"Measurement of hanging point {i} (plant I/O)."))
 
     for m in messages:
-        if m.length > 8:
+        if s.fd:
+            m.is_fd = True
+            m.length = next(n for n in FD_LENGTHS if n >= m.length)
+        elif m.length > 8:
             raise DbcError(f"{m.name}: needs {m.length} bytes; classic CAN holds 8")
-    db = Database(messages=messages, nodes=nodes, version="")
+    db = Database(messages=messages, nodes=nodes, version="",
+                  dbc_specifics=_fd_specifics(s.brs) if s.fd else None)
     db.refresh()
     return db
 
@@ -256,6 +288,11 @@ def check_database(db: Database, scenario: Scenario, where: str = "DBC") -> None
             raise DbcError(
                 f"{where}: message {want.name} (0x{want.frame_id:03X}) is missing"
             ) from None
+        if have.is_fd != want.is_fd:
+            raise DbcError(
+                f"{where}: {have.name} is a {'CAN FD' if have.is_fd else 'classic CAN'} "
+                f"frame; the scenario runs {'CAN FD' if want.is_fd else 'classic CAN'} "
+                "(can.fd)")
         for sig in want.signals:
             try:
                 got = have.get_signal_by_name(sig.name)

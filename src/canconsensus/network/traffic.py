@@ -8,6 +8,7 @@ point (the leader's included), filed under their step by the SYNC frames.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
@@ -17,11 +18,12 @@ from typing import Any
 import can
 import numpy as np
 from can.typechecking import Channel
+from can.util import len2dlc
 
 from canconsensus.consensus.metrics import consensus_metrics
 from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import BACKBONE_CLASSES, COUNTER_MOD, MessageClass, message_class
-from canconsensus.network.wire import data_frame_bits, frame_bits_for_message, windowed_bits
+from canconsensus.network.wire import data_frame_bits, message_frame_bits, windowed_bits
 from canconsensus.scenario.model import Scenario
 
 __all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter"]
@@ -30,8 +32,10 @@ _OTHER = MessageClass.OTHER  # per frame: a module global is cheaper than the en
 _SYNC = MessageClass.SYNC
 _SENSOR = MessageClass.SENSOR
 PEAK_WINDOW_S = 0.1
-#: SYNC frames whose median spacing is within this fraction of the control period are paced
-PACED_TOLERANCE = 0.02
+_MAX_STANDARD_ID = 0x7FF
+#: A log is paced when its SYNC frames keep to one schedule, t = t0 + step * h, within this
+#: many control periods (5th to 95th percentile of their offsets from it)
+PACED_SPREAD_PERIODS = 1.0
 
 
 class Clock(StrEnum):
@@ -51,6 +55,28 @@ class _Known:
     length: int
     info_bits: int
     decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
+
+
+def _as_sent(msg: can.Message) -> can.Message:
+    """The frame a log line stands for, where the line cannot be taken literally.
+
+    * An identifier wider than 11 bits marked standard (python-can's own BLF test logs
+      have one) exists on the wire only as an extended frame: counted as one.
+    * A remote frame marked FD (Vector's ``CANFD ... r`` lines): CAN FD has no remote
+      frames, so it is a classic remote frame on an FD-capable channel.
+    """
+    widen = not msg.is_extended_id and msg.arbitration_id > _MAX_STANDARD_ID
+    classic_remote = msg.is_fd and msg.is_remote_frame
+    if not (widen or classic_remote):
+        return msg
+    sent = copy.copy(msg)
+    if widen:
+        sent.is_extended_id = True
+    if classic_remote:
+        sent.is_fd = sent.bitrate_switch = sent.error_state_indicator = False
+        if sent.dlc > 8:  # the DLC code on the wire (a length of 64 is code 15)
+            sent.dlc = len2dlc(sent.dlc)
+    return sent
 
 
 @dataclass
@@ -84,9 +110,15 @@ class TrafficMeter:
     #: per frame, the step of the SYNC it follows (-1: before the first SYNC)
     _steps: list[int] = field(default_factory=list)
     _sync_times: list[float] = field(default_factory=list)
+    _sync_steps: list[int] = field(default_factory=list)
     _first_ts: float | None = None
     _last_ts: float | None = None
     closed: bool = False
+    #: CAN FD frames, and of all frames' wire bits those sent at the data bitrate
+    fd_frames: int = 0
+    wire_bits_data: int = 0
+    #: frame number -> its data-phase bits, for the FD frames with BRS (classic: none)
+    _data_bits_at: dict[int, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for m in self.codec.db.messages:
@@ -110,7 +142,7 @@ class TrafficMeter:
         ch = channel if channel is not None else msg.channel
         if (
             msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
-            or msg.dlc != len(msg.data)
+            or msg.dlc != len(msg.data) or msg.arbitration_id > _MAX_STANDARD_ID
         ):
             self.add_generic(msg, ch)
             return
@@ -159,14 +191,21 @@ class TrafficMeter:
         self._record("" if channel is None else str(channel), timestamp, bits, cls, decoded)
 
     def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
-        """Any frame, through :func:`frame_bits_for_message` and :meth:`FrameCodec.decode`."""
+        """Any frame, through :func:`message_frame_bits` and :meth:`FrameCodec.decode`."""
         self.flush()
         self.frames += 1
+        sent = _as_sent(msg)
         try:
-            bits = frame_bits_for_message(msg)
+            phases = message_frame_bits(sent)
         except ValueError:
             self.malformed_frames += 1
             return
+        bits = phases.total
+        if sent.is_fd:
+            self.fd_frames += 1
+        if phases.data:
+            self.wire_bits_data += phases.data
+            self._data_bits_at[len(self._bits)] = phases.data
         kind = message_class(msg.arbitration_id) if not msg.is_extended_id else _OTHER
         decoded = self.codec.decode(msg)
         if decoded is None:
@@ -178,7 +217,7 @@ class TrafficMeter:
         self.payload_bits += 8 * len(msg.data)
         self.information_bits += self._info_bits_by_id.get(msg.arbitration_id, 0) if decoded else 0
         ch_key = str(channel if channel is not None else msg.channel or "")
-        self._count(kind, ch_key, 1, bits)
+        self._count(kind, ch_key, 1, bits, phases.data)
         ts = float(msg.timestamp)
         if self._first_ts is None:
             self._first_ts = ts
@@ -194,14 +233,18 @@ class TrafficMeter:
             self.unknown_frames += 1
         return _OTHER
 
-    def _count(self, cls: str, channel: str, frames: int, bits: int) -> None:
-        """Add frames and their wire bits to a class's and a channel's counters."""
+    def _count(self, cls: str, channel: str, frames: int, bits: int, data_bits: int = 0) -> None:
+        """Add frames and their wire bits (``data_bits`` of them in an FD data phase) to a
+        class's and a channel's counters."""
         c = self.by_class[cls]
         c["frames"] += frames
         c["wire_bits"] += bits
         ch = self.by_channel[channel]
         ch["frames"] += frames
         ch["wire_bits"] += bits
+        if data_bits:
+            c["wire_bits_data"] += data_bits
+            ch["wire_bits_data"] += data_bits
 
     def _record(
         self, channel: str, timestamp: float, bits: int, cls: str, decoded: Decoded | None
@@ -233,6 +276,7 @@ class TrafficMeter:
                 self._sync_step = counter
             else:
                 self._sync_step += (counter - self._sync_step) % 65536
+            self._sync_steps.append(self._sync_step)
             if self._sync_step > self.scenario.n_steps:
                 self.closed = True
         elif kind == _SENSOR and self._sync_step is not None:
@@ -271,15 +315,21 @@ class TrafficMeter:
         time. A run that is not paced, on a bus that stamps frames with the wall clock
         (SocketCAN), has not: its timestamps say how fast the host was, not when the
         frames were due. Such frames are timed by the step they belong to instead.
+
+        The test is the schedule, not the spacing: a paced SYNC master sends step n at
+        t0 + n h or a little late, so the offsets t - n h stay within a period of each
+        other over the whole log. An unpaced host that happens to take about h a step
+        (a slow guest) still drifts, step by step, far beyond that.
         """
         if self.clock is not None:
             return self.clock
-        syncs = self._sync_times
-        if len(syncs) < 3:
+        if len(self._sync_times) < 3:
             return Clock.TIMESTAMPS
         h = self.scenario.control_period_s
-        median = float(np.median(np.diff(np.asarray(syncs, dtype=float))))
-        return Clock.TIMESTAMPS if abs(median - h) <= PACED_TOLERANCE * h else Clock.STEPS
+        offsets = (np.asarray(self._sync_times, dtype=float)
+                   - np.asarray(self._sync_steps, dtype=float) * h)
+        low, high = np.percentile(offsets, [5.0, 95.0])
+        return Clock.TIMESTAMPS if high - low <= PACED_SPREAD_PERIODS * h else Clock.STEPS
 
     def frame_times(self) -> np.ndarray:
         """Every frame's time on the figures' clock (:meth:`clock_used`), seconds."""
@@ -325,10 +375,40 @@ class TrafficMeter:
             return 0.0
         last = len(classes) - 1 - next(i for i, c in enumerate(reversed(classes)) if c != _OTHER)
         times = self.frame_times()
-        start = float(times[first]) - self._bits[first] / self.scenario.bitrate  # ends stamped
+        start = float(times[first]) - self._frame_seconds(first)  # frames are stamped at ends
         if self.run_start_s is not None:
             start = min(start, self.run_start_s)
         return float(times[last]) - start
+
+    def _frame_seconds(self, index: int) -> float:
+        """Time on the wire of frame number ``index``: its nominal bits at the bitrate and
+        its data-phase bits (CAN FD with BRS) at the data bitrate."""
+        data = self._data_bits_at.get(index, 0)
+        s = self.scenario
+        if not data:
+            return self._bits[index] / s.bitrate
+        return (self._bits[index] - data) / s.bitrate + data / s.data_bitrate
+
+    def bus_time_s(self, bits: int, data_bits: int, bitrate: int | None = None) -> float:
+        """Seconds on the wire of ``bits``, ``data_bits`` of them at the data bitrate."""
+        s = self.scenario
+        bitrate = bitrate or s.bitrate
+        if not data_bits:
+            return bits / bitrate
+        return (bits - data_bits) / bitrate + data_bits / s.data_bitrate
+
+    def _windowed_data_bits(self, window_s: float, n_windows: int) -> np.ndarray:
+        """Data-phase bits per window (all classes), on the windows of :meth:`windowed`."""
+        out = np.zeros(n_windows, dtype=np.int64)
+        if not self._data_bits_at:
+            return out
+        times = self.frame_times()
+        start = float(times[0]) if times.size else 0.0
+        index = np.fromiter(self._data_bits_at, dtype=np.int64, count=len(self._data_bits_at))
+        bits = np.fromiter(self._data_bits_at.values(), dtype=np.int64, count=len(index))
+        series = windowed_bits(times[index], bits, window_s, start)
+        out[:len(series)] = series[:n_windows]
+        return out
 
     def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, x1, x2) over steps at which every hanging point reported."""
@@ -377,31 +457,53 @@ class TrafficMeter:
         per_s = (lambda x: x / duration) if duration > 0 else (lambda x: math.nan)
         windows = self.windowed(PEAK_WINDOW_S)
         totals = np.sum(np.array(list(windows.values())), axis=0) if windows else np.zeros(1)
-        peak = float(np.max(totals)) / (bitrate * PEAK_WINDOW_S) if totals.size else 0.0
+        data_bits = self.wire_bits_data
+        if not data_bits:  # classic CAN (or FD without BRS): time on the wire is bits/bitrate
+            peak = float(np.max(totals)) / (bitrate * PEAK_WINDOW_S) if totals.size else 0.0
+            bus_load = per_s(self.wire_bits) / bitrate
+        else:
+            fast = self._windowed_data_bits(PEAK_WINDOW_S, totals.size)
+            busy = (totals - fast) / bitrate + fast / s.data_bitrate
+            peak = float(np.max(busy)) / PEAK_WINDOW_S if totals.size else 0.0
+            bus_load = per_s(self.bus_time_s(self.wire_bits, data_bits, bitrate))
         backbone = sum(self.by_class[k]["wire_bits"] for k in BACKBONE_CLASSES)
+
+        def phases(bits: int, data: int) -> dict[str, Any]:
+            return {"wire_bits_nominal": bits - data, "wire_bits_data": data,
+                    "bus_time_s": self.bus_time_s(bits, data, bitrate)}
+
         out: dict[str, Any] = {
             "frames": self.frames,
             "wire_bits": self.wire_bits,
+            **phases(self.wire_bits, data_bits),
+            "fd": bool(self.fd_frames or s.fd),
+            "fd_frames": self.fd_frames,
+            "data_bitrate": s.data_bitrate if (self.fd_frames or s.fd) else None,
+            "wire_duration_s": duration,
             "bits_per_second": per_s(self.wire_bits),
             "payload_bits_per_second": per_s(self.payload_bits),
             "information_bits_per_second": per_s(self.information_bits),
             "backbone_bits_per_second": per_s(backbone),
             "plant_io_bits_per_second": per_s(self.wire_bits - backbone),
             "bitrate": bitrate,
-            "bus_load": per_s(self.wire_bits) / bitrate,
+            "bus_load": bus_load,
             "peak_bus_load": peak,
             "clock": self.clock_used().value,
             "unknown_frames": self.unknown_frames,
             "malformed_frames": self.malformed_frames,
             "by_class": {
                 k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
+                    **phases(v["wire_bits"], v["wire_bits_data"]),
                     "bits_per_second": per_s(v["wire_bits"])}
                 for k, v in sorted(self.by_class.items())
             },
             "by_channel": {
                 k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
+                    **phases(v["wire_bits"], v["wire_bits_data"]),
                     "bits_per_second": per_s(v["wire_bits"]),
-                    "bus_load": per_s(v["wire_bits"]) / bitrate}
+                    "bus_load": (per_s(v["wire_bits"]) / bitrate if not v["wire_bits_data"]
+                                 else per_s(self.bus_time_s(v["wire_bits"],
+                                                            v["wire_bits_data"], bitrate)))}
                 for k, v in sorted(self.by_channel.items())
             },
         }

@@ -1,4 +1,4 @@
-"""Exact on-the-wire length of classic CAN 2.0 frames, and bits per time window.
+"""Exact on-the-wire length of classic CAN 2.0 and CAN FD frames, and bits per time window.
 
 Why this is written by hand
 ---------------------------
@@ -37,10 +37,64 @@ space, i.e. 13 bits.
 Without stuffing a standard frame is therefore ``47 + 8n`` bits and an
 extended frame ``67 + 8n`` bits (interframe space included).
 
+CAN FD frames (ISO 11898-1:2015, ISO CRC)
+-----------------------------------------
+:func:`fd_frame_bits` and :func:`message_frame_bits` count CAN FD data frames
+(FD has no remote frames).  Standard and extended layouts::
+
+    SOF(1) ID(11) RRS(1)=0 IDE(1)=0 FDF(1)=1 res(1)=0 BRS(1) ESI(1) DLC(4) DATA(8n)
+    SOF(1) BASE-ID(11) SRR(1)=1 IDE(1)=1 EXT-ID(18) RRS(1)=0 FDF(1)=1 res(1)=0
+    BRS(1) ESI(1) DLC(4) DATA(8n)
+
+followed by the CRC field and the same 13-bit tail as classic frames.  The data
+field holds 0..8, 12, 16, 20, 24, 32, 48 or 64 bytes (DLC codes 0..15); any
+other length is padded to the next of these (python-can's ``len2dlc`` /
+``dlc2len``, the kernel's ``canfd_sanitize_len``) with 0x00 bytes, which is what
+python-can's socketcan interface writes there (``data.ljust(64, b"\x00")``).
+A controller padding with another value (0xCC, say) may stuff a few bits
+differently.
+
+* Dynamic stuffing, as for classic frames, runs from SOF through the last data
+  bit (the last DLC bit when there is no data) and no further.  ISO 11898-1:2015
+  10.5 (quoted in the Linux kernel's ``can: length: fix bitstuffing count``):
+  there is a fixed stuff bit before the stuff count "even if the last bits of
+  the preceding field are a sequence of five consecutive bits of identical
+  value, there shall be only the fixed stuff bit, there shall not be two
+  consecutive stuff bits" - so the final bit of that region never adds one.
+* The CRC field is ``FSB, stuff count (3-bit Gray code of the dynamic stuff-bit
+  count modulo 8, then an even-parity bit), CRC`` with a further fixed stuff bit
+  (the complement of the bit before it) after every 4 bits of stuff count and
+  CRC: CRC-17 (x^17 term included: 0x3685B) for up to 16 data bytes, 4 + 17 bits
+  with 6 fixed stuff bits; CRC-21 (0x302899) above, 4 + 21 bits with 7.  The CRC
+  is computed over the stuffed stream from SOF (dynamic stuff bits included,
+  fixed ones not) and the stuff count, from the ISO initial value 1 << 16 (1 << 20).
+* No dynamic stuffing applies inside the CRC field, so its length (27 or 32
+  bits up to the last CRC bit) does not depend on the CRC or stuff-count value:
+  an FD frame's length is fixed by its header, its data length and its dynamic
+  stuff bits alone, and this module therefore counts those and never computes
+  the FD CRC itself (the tests build every frame bit by bit, CRC included, and
+  compare).  A classic frame's CRC, by contrast, is stuffed and must be computed.
+
+Without stuffing an FD frame is therefore ``62 + 8n`` (standard) or ``81 + 8n``
+(extended) bits up to 16 data bytes and 5 bits more above (IFS included),
+the Linux kernel's ``can_frame_bits(true, is_eff, false, true, n)``.
+
+Two bit rates (:class:`FrameBits`): with BRS set, the data phase - counted in
+``FrameBits.data`` - runs from ESI through the last CRC bit; SOF through BRS and
+CRC delimiter through IFS are at the nominal rate.  The rate switches at the
+sample point of BRS, so a dynamic stuff bit belongs to the phase in which it is
+sent: one triggered by a bit before BRS is nominal, one triggered by BRS or a
+later bit is data.  (A stuff bit right after a recessive BRS cannot actually
+occur: BRS follows the dominant res bit, with no stuff bit between them, since
+res ends a run of at most two dominant bits after the recessive FDF; so a
+recessive BRS always starts a new run.)
+Without BRS every bit is nominal and ``FrameBits.data`` is 0; classic frames
+are ``FrameBits(frame_bits_for_message(msg), 0)``.
+
 Everything here is pure computation: no I/O and no python-can import; any
 object with the attributes of a :class:`can.Message` is accepted by
-:func:`frame_bits_for_message`.  numpy is imported only inside
-:func:`windowed_bits`, so the frame-length functions (all
+:func:`frame_bits_for_message` and :func:`message_frame_bits`.  numpy is
+imported only inside :func:`windowed_bits`, so the frame-length functions (all
 that :mod:`canconsensus.plugins.timedbus`, a python-can plugin loaded by every
 ``can.Bus(interface="timed")``, needs) import nothing heavy.
 """
@@ -50,7 +104,9 @@ from __future__ import annotations
 from array import array
 from collections.abc import Sequence
 from functools import lru_cache
-from typing import TYPE_CHECKING, Final, Protocol
+from operator import index as _as_index
+from struct import Struct
+from typing import TYPE_CHECKING, Final, NamedTuple, Protocol
 
 if TYPE_CHECKING:  # numpy is imported where it is used: this module is plugin-light
     import numpy as np
@@ -58,12 +114,20 @@ if TYPE_CHECKING:  # numpy is imported where it is used: this module is plugin-l
 __all__ = [
     "CRC15_POLY",
     "EXTENDED_UNSTUFFED_OVERHEAD",
+    "FD_CRC17_FIELD_BITS",
+    "FD_CRC21_FIELD_BITS",
+    "FD_DATA_LENGTHS",
+    "FD_EXTENDED_UNSTUFFED_OVERHEAD",
+    "FD_STANDARD_UNSTUFFED_OVERHEAD",
     "STANDARD_UNSTUFFED_OVERHEAD",
     "TAIL_BITS",
+    "FrameBits",
     "MessageLike",
     "data_frame_bits",
+    "fd_frame_bits",
     "frame_bits",
     "frame_bits_for_message",
+    "message_frame_bits",
     "windowed_bits",
 ]
 
@@ -365,6 +429,241 @@ def frame_bits_for_message(msg: MessageLike) -> int:
     if fast >= 0:
         return fast
     return frame_bits(msg.arbitration_id, data, msg.is_extended_id, False, dlc=msg.dlc)
+
+
+# --------------------------------------------------------------------------
+# CAN FD (ISO 11898-1:2015, ISO CRC): see "CAN FD frames" in the module docstring.
+# An FD frame's length is its fixed fields plus its dynamic stuff bits, and only
+# those are counted: from the header's stuffing state (found bit by bit once per
+# ID, IDE, BRS, ESI and DLC, and cached), the data runs through the classic
+# _STUFF16 table a 16-bit word at a time, then, for an even length, one byte
+# through _STUFF8, and the final byte through _STUFF8_LAST, where its last bit
+# adds no stuff bit.  The tests check it against frames built bit by bit.
+
+#: CAN FD data lengths, indexed by DLC code.
+FD_DATA_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+#: DLC code of the shortest CAN FD data field holding ``n`` bytes, for ``n`` in 0..64.
+_FD_CODE: Final = tuple(
+    next(code for code, size in enumerate(FD_DATA_LENGTHS) if size >= n) for n in range(65)
+)
+#: CRC field of an FD frame up to its last CRC bit (data phase): fixed stuff bit, stuff
+#: count (3 Gray-coded bits and a parity bit), CRC-17 with 5 more fixed stuff bits
+#: (up to 16 data bytes) or CRC-21 with 6 more (20 to 64 bytes).
+FD_CRC17_FIELD_BITS: Final = 1 + 4 + 17 + 5  # 27
+FD_CRC21_FIELD_BITS: Final = 1 + 4 + 21 + 6  # 32
+#: Unstuffed length of an FD frame with no data (CRC-17, interframe space included).
+FD_STANDARD_UNSTUFFED_OVERHEAD: Final = 22 + FD_CRC17_FIELD_BITS + TAIL_BITS  # 62
+FD_EXTENDED_UNSTUFFED_OVERHEAD: Final = 41 + FD_CRC17_FIELD_BITS + TAIL_BITS  # 81
+
+
+class FrameBits(NamedTuple):
+    """Bit times of one frame, split by bit rate.
+
+    ``nominal`` bits are sent at the nominal (arbitration) bit rate, ``data`` bits at the
+    data bit rate: the data phase of a CAN FD frame sent with BRS (ESI through the last CRC
+    bit).  ``data`` is 0 for classic frames and for FD frames without BRS.
+    """
+
+    nominal: int
+    data: int
+
+    @property
+    def total(self) -> int:
+        """All bit times of the frame, interframe space included."""
+        return self.nominal + self.data
+
+    def seconds(self, bitrate: float, data_bitrate: float) -> float:
+        """Time on the bus: ``nominal / bitrate + data / data_bitrate``.
+
+        ``data_bitrate`` is not used (and may be 0) when ``data`` is 0.
+        """
+        if not bitrate > 0:
+            raise ValueError(f"bitrate must be positive, got {bitrate}")
+        if not self.data:
+            return self.nominal / bitrate
+        if not data_bitrate > 0:
+            raise ValueError(f"data_bitrate must be positive, got {data_bitrate}")
+        return self.nominal / bitrate + self.data / data_bitrate
+
+
+def _byte_stuff_tables() -> tuple[bytes, bytes]:
+    """Bit stuffing over one byte, per stuffing state (see :func:`_stuff_table`).
+
+    ``step[state << 8 | byte]`` = ``new_state << 4 | stuff_bits`` for a whole byte;
+    ``last[state << 8 | byte]`` = the stuff bits of a frame's *final* byte before its CRC
+    field, whose last bit never triggers a stuff bit (the fixed stuff bit takes its place).
+    """
+    step, last = bytearray(), bytearray()
+    for state in range(8):
+        for value in range(256):
+            bit_last, run, count = state >> 2, (state & 3) + 1, 0
+            for i in range(7, -1, -1):
+                bit = (value >> i) & 1
+                if bit == bit_last:
+                    run += 1
+                    if run == 5:
+                        if i == 0:  # the final bit: no dynamic stuff bit (for ``last``)
+                            last.append(count)
+                        count += 1
+                        bit_last, run = 1 - bit, 1
+                        continue
+                else:
+                    bit_last, run = bit, 1
+                if i == 0:
+                    last.append(count)
+            step.append(((bit_last * 4 + run - 1) << 4) | count)
+    return bytes(step), bytes(last)
+
+
+_STUFF8, _STUFF8_LAST = _byte_stuff_tables()
+_FD_HEADER_CACHE_LIMIT: Final = 16384
+_WORDS: Final = tuple(Struct(f">{k}H") for k in range(32))
+
+# (arbitration_id, is_extended, bitrate_switch, error_state_indicator, code) ->
+#   (stuffing state after the header, its stuff bits, all fixed bits of the frame,
+#    nominal-rate bits (-1 without BRS: all of them), data length)
+_fd_headers: Final[dict[tuple[int, bool, bool, bool, int], tuple[int, int, int, int, int]]] = {}
+
+
+def _fd_header(
+    arbitration_id: int, is_extended: bool, brs: bool, esi: bool, code: int
+) -> tuple[int, int, int, int, int]:
+    """Precompute the header's share of an FD frame's length, bit by bit."""
+    if is_extended:
+        if not 0 <= arbitration_id <= _MAX_EXTENDED_ID:
+            raise ValueError(f"extended identifier out of range: {arbitration_id:#x}")
+        # SOF base(11) SRR=1 IDE=1 ext(18) RRS=0 FDF=1 res=0 BRS ESI DLC(4): 41 bits
+        head = (
+            ((arbitration_id >> 18) << 29)
+            | (3 << 27)
+            | ((arbitration_id & 0x3FFFF) << 9)
+            | (1 << 7)
+            | (brs << 5)
+            | (esi << 4)
+            | code
+        )
+        width, brs_at = 41, 35
+    else:
+        if not 0 <= arbitration_id <= _MAX_STANDARD_ID:
+            raise ValueError(f"standard identifier out of range: {arbitration_id:#x}")
+        # SOF ID(11) RRS=0 IDE=0 FDF=1 res=0 BRS ESI DLC(4): 22 bits
+        head = (arbitration_id << 10) | (1 << 7) | (brs << 5) | (esi << 4) | code
+        width, brs_at = 22, 16
+    n = FD_DATA_LENGTHS[code]
+    # With no data field the last DLC bit ends the dynamically stuffed region: it never
+    # triggers a stuff bit (the fixed stuff bit follows it), so it is left out here.
+    last_index = width - 1 if n == 0 else width
+    bit_last, run, stuffed, nominal_stuffed = 1, 0, 0, 0  # bus idle (recessive) before SOF
+    for index in range(last_index):
+        bit = (head >> (width - 1 - index)) & 1
+        if bit == bit_last:
+            run += 1
+            if run == 5:
+                stuffed += 1
+                if index < brs_at:  # triggered before BRS: sent before the rate switch
+                    nominal_stuffed += 1
+                bit_last, run = 1 - bit, 1
+        else:
+            bit_last, run = bit, 1
+    state = bit_last * 4 + run - 1
+    crc_field = FD_CRC17_FIELD_BITS if n <= 16 else FD_CRC21_FIELD_BITS
+    fixed = width + 8 * n + crc_field + TAIL_BITS
+    # nominal: SOF through BRS, its stuff bits, then CRC delimiter through IFS
+    nominal = brs_at + 1 + nominal_stuffed + TAIL_BITS if brs else -1
+    return state, stuffed, fixed, nominal, n
+
+
+def fd_frame_bits(
+    arbitration_id: int,
+    data: bytes | bytearray,
+    is_extended: bool = False,
+    bitrate_switch: bool = True,
+    error_state_indicator: bool = False,
+) -> FrameBits:
+    """Exact bit times of a CAN FD data frame (ISO CRC), split by bit rate, IFS included.
+
+    ``data`` of a length that is no CAN FD data length (9..11, 13..15, 17..19, 21..23,
+    25..31, 33..47, 49..63 bytes) is padded with 0x00 bytes to the next one (12, 16, 20,
+    24, 32, 48 or 64), as python-can's socketcan interface sends it.
+    With ``bitrate_switch`` the data phase (ESI through the last CRC bit) is counted in
+    :attr:`FrameBits.data`; without it every bit is nominal.
+
+    Raises:
+        ValueError: identifier out of range or more than 64 data bytes.
+    """
+    if type(data) is not bytes and type(data) is not bytearray:
+        data = bytes(data)
+    n = len(data)
+    if n > 64:
+        raise ValueError(f"a CAN FD data frame carries at most 64 bytes, got {n}")
+    code = _FD_CODE[n]
+    if type(arbitration_id) is not int:
+        arbitration_id = _as_index(arbitration_id)
+    key = (arbitration_id, is_extended, bitrate_switch, error_state_indicator, code)
+    header = _fd_headers.get(key)
+    if header is None:
+        header = _fd_header(
+            arbitration_id,
+            bool(is_extended),
+            bool(bitrate_switch),
+            bool(error_state_indicator),
+            code,
+        )
+        if len(_fd_headers) >= _FD_HEADER_CACHE_LIMIT:
+            _fd_headers.clear()
+        _fd_headers[key] = header
+    state, stuffed, fixed, nominal, size = header
+    if size:
+        if size != n:
+            data = bytes(data) + bytes(size - n)
+        # whole 16-bit words, then (for an even length) one more byte, then the final
+        # byte, whose last bit triggers no stuff bit
+        words = (size - 1) >> 1
+        if words:
+            table = _STUFF16
+            shifted = state << 16
+            for word in _WORDS[words].unpack_from(data):
+                entry = table[shifted | word]
+                shifted = (entry >> 4) << 16
+                stuffed += entry & 15
+            state = shifted >> 16
+        if not size & 1:
+            entry = _STUFF8[(state << 8) | data[size - 2]]
+            state = entry >> 4
+            stuffed += entry & 15
+        stuffed += _STUFF8_LAST[(state << 8) | data[size - 1]]
+    total = fixed + stuffed
+    if nominal < 0:
+        return FrameBits(total, 0)
+    return FrameBits(nominal, total - nominal)
+
+
+def message_frame_bits(msg: MessageLike) -> FrameBits:
+    """Bit times of a :class:`can.Message` (or duck-typed equivalent), classic or CAN FD.
+
+    A classic frame gives ``FrameBits(frame_bits_for_message(msg), 0)``.  A CAN FD frame
+    (``msg.is_fd``) gives :func:`fd_frame_bits` with ``msg.bitrate_switch`` and
+    ``msg.error_state_indicator``; its length comes from ``msg.data`` (python-can keeps
+    an FD frame's byte count, not its DLC code, in ``msg.dlc``).  ``is_fd``,
+    ``bitrate_switch`` and ``error_state_indicator`` default to False when absent.
+
+    Raises:
+        ValueError: as :func:`frame_bits_for_message` and :func:`fd_frame_bits`; also
+            for an FD remote frame (CAN FD has none) and error frames.
+    """
+    if not getattr(msg, "is_fd", False):
+        return FrameBits(frame_bits_for_message(msg), 0)
+    if getattr(msg, "is_error_frame", False):
+        raise ValueError("error frames have no data-frame layout")
+    if msg.is_remote_frame:
+        raise ValueError("CAN FD has no remote frames")
+    return fd_frame_bits(
+        msg.arbitration_id,
+        msg.data,
+        bool(msg.is_extended_id),
+        bool(getattr(msg, "bitrate_switch", False)),
+        bool(getattr(msg, "error_state_indicator", False)),
+    )
 
 
 #: How far below a window edge a timestamp may fall and still count in the next window.

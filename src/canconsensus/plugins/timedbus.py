@@ -1,4 +1,4 @@
-"""A python-can interface that models one classic CAN segment in virtual time.
+"""A python-can interface that models one CAN segment (classic or CAN FD) in virtual time.
 
 python-can's ``virtual`` interface hands every sent message to every other bus
 at once: it has no bitrate, no arbitration and no notion of a busy bus, so it
@@ -9,7 +9,11 @@ can: every frame occupies its :class:`Segment` for its exact wire length
 for the bus are ordered by CAN arbitration.  (The length is computed by a
 table-driven equivalent of ``wire.frame_bits``, about ten times faster on a
 payload not seen before; the tests check the two agree, and anything unusual
-is handed to ``wire`` itself.)
+is handed to ``wire`` itself.)  A segment opened with ``fd=True`` and a
+``data_bitrate`` also carries CAN FD frames: each takes its nominal bits (SOF to
+BRS, CRC delimiter to IFS) at the bitrate and its data phase (ESI to the CRC's
+last bit, when BRS is set) at the data bitrate (:func:`~canconsensus.network.
+wire.fd_frame_bits`); classic and FD frames arbitrate alike.
 
 Usage::
 
@@ -29,7 +33,7 @@ Semantics
 Virtual time.
     Each segment has its own clock, ``segment.now`` (float seconds, starting at
     0).  Internally the clock is an integer count of *ticks*,
-    ``ticks_per_second = lcm(10**9, bitrate)`` (1 ns for every bitrate that
+    ``ticks_per_second = lcm(10**9, bitrate[, data_bitrate])`` (1 ns for every bitrate that
     divides 1 GHz, e.g. 1 M, 500 k, 250 k, 125 k, 50 k, 10 k bit/s), so a bit
     time is a whole number of ticks and every start, end and delay is exact and
     deterministic; floats are made only for display (``now``, timestamps,
@@ -145,7 +149,12 @@ from can import BusABC, BusState, CanOperationError, Message
 from can.bus import CanProtocol
 from can.typechecking import AutoDetectedConfig, Channel
 
-from canconsensus.network.wire import _fast_frame_bits, data_frame_bits, frame_bits_for_message
+from canconsensus.network.wire import (
+    _fast_frame_bits,
+    data_frame_bits,
+    fd_frame_bits,
+    frame_bits_for_message,
+)
 
 __all__ = [
     "BUS_OFF_RECOVERY_BITS",
@@ -162,6 +171,9 @@ _BUS_OFF_LIMIT: Final = 255
 _TEC_STEP: Final = 8
 _NOT_OFF: Final = -1
 _CACHE_LIMIT: Final = 16384
+#: The data-phase bitrate of an FD bus opened without one (as python-can's own default
+#: bit timings for CAN FD adapters commonly use).
+DEFAULT_DATA_BITRATE: Final = 2_000_000
 
 _heappush = heapq.heappush
 _heappop = heapq.heappop
@@ -214,6 +226,7 @@ class _Entry(NamedTuple):
     queued: int  # queue time, ticks
     seq: int  # order of the send() calls
     bits: int  # wire length, interframe space included
+    ticks: int  # time on the wire, ticks (CAN FD: the data phase at the data bitrate)
     bus: TimedBus  # the sender
     msg: Message  # the private copy every receiver shares
 
@@ -249,17 +262,25 @@ class Segment:
     _stats_since: int
     _n_frames: int
     _n_bits: int
+    _n_ticks: int
     _delay_total: int
     _delay_max: int
     _per_id: dict[int, list[int]]
 
-    def __init__(self, channel: Channel, bitrate: int) -> None:
+    def __init__(self, channel: Channel, bitrate: int, data_bitrate: int | None = None) -> None:
         self.channel: Final = channel
         self.bitrate: Final[int] = _check_bitrate(bitrate)
-        #: Clock resolution: ticks per second (a multiple of both 10**9 and the bitrate).
-        self.ticks_per_second: Final[int] = lcm(10**9, self.bitrate)
-        #: Ticks per bit time (exact).
+        #: CAN FD data-phase bitrate; None: a classic CAN segment, which carries no FD frame.
+        self.data_bitrate: Final[int | None] = (
+            None if data_bitrate is None else _check_bitrate(data_bitrate))
+        #: Clock resolution: ticks per second (a multiple of 10**9 and of both bitrates).
+        self.ticks_per_second: Final[int] = lcm(10**9, self.bitrate, self.data_bitrate or 1)
+        #: Ticks per bit time (exact), and per bit of an FD data phase.
         self.ticks_per_bit: Final[int] = self.ticks_per_second // self.bitrate
+        self.ticks_per_data_bit: Final[int] = (
+            self.ticks_per_second // self.data_bitrate if self.data_bitrate else 0)
+        # (arbitration_id, is_extended, brs, esi, data) -> (bits, ticks), FD frames only
+        self._fd_cache: dict[tuple[int, bool, bool, bool, bytes], tuple[int, int]] = {}
         self._now = 0
         self._idle = 0  # end of the last transmission
         self._seq = 0
@@ -323,7 +344,10 @@ class Segment:
         return ticks / self.ticks_per_second
 
     def transmission_time(self, msg: Message) -> float:
-        """Seconds ``msg`` occupies this segment (exact wire length / bitrate)."""
+        """Seconds ``msg`` occupies this segment (exact wire length / bitrate; a CAN FD
+        frame's data phase at the data bitrate)."""
+        if msg.is_fd:
+            return self._fd_bits_and_ticks(msg, bytes(msg.data))[1] / self.ticks_per_second
         return frame_bits_for_message(msg) / self.bitrate
 
     # ------------------------------------------------------------ scheduling
@@ -370,8 +394,8 @@ class Segment:
             return entry, start
 
     def _deliver(self, entry: _Entry, start: int) -> None:
-        _, queued, _, bits, bus, msg = entry
-        end = start + bits * self.ticks_per_bit
+        _, queued, _, bits, ticks, bus, msg = entry
+        end = start + ticks
         self._idle = end
         if end > self._now:  # noqa: PLR1730 (hot path)
             self._now = end
@@ -408,6 +432,7 @@ class Segment:
             row[3] = delay
         self._n_frames += 1
         self._n_bits += bits
+        self._n_ticks += ticks
         self._delay_total += delay
         if delay > self._delay_max:  # noqa: PLR1730 (hot path)
             self._delay_max = delay
@@ -436,13 +461,12 @@ class Segment:
     def _advance_until_ticks(self, limit: int) -> int:
         count = 0
         arb = self._arb
-        tpb = self.ticks_per_bit
         while True:
             selected = self._select()
             if selected is None:
                 break
             entry, start = selected
-            if start + entry.bits * tpb > limit:
+            if start + entry.ticks > limit:
                 break
             _heappop(arb)
             self._deliver(entry, start)
@@ -480,7 +504,7 @@ class Segment:
         if selected is None:
             return None
         entry, start = selected
-        return start + entry.bits * self.ticks_per_bit
+        return start + entry.ticks
 
     def advance_through(self, t: float) -> bool:
         """:meth:`advance` if the next transmission ends at or before ``t`` seconds.
@@ -491,7 +515,7 @@ class Segment:
         if selected is None:
             return False
         entry, start = selected
-        if (start + entry.bits * self.ticks_per_bit) / self.ticks_per_second > t:
+        if (start + entry.ticks) / self.ticks_per_second > t:
             return False
         _heappop(self._arb)
         self._deliver(entry, start)
@@ -525,24 +549,53 @@ class Segment:
             cache[key] = info
         return info
 
+    def _fd_bits_and_ticks(self, msg: Message, data: bytes) -> tuple[int, int]:
+        """(wire bits, ticks on the wire) of a CAN FD frame (memoised)."""
+        if self.data_bitrate is None:
+            raise ValueError(f"segment {self.channel!r} is classic CAN: a CAN FD frame "
+                             "needs a bus opened with fd=True (and data_bitrate)")
+        brs, esi = bool(msg.bitrate_switch), bool(msg.error_state_indicator)
+        key = (msg.arbitration_id, bool(msg.is_extended_id), brs, esi, data)
+        found = self._fd_cache.get(key)
+        if found is None:
+            phases = fd_frame_bits(key[0], data, key[1], brs, esi)
+            found = (phases.total, phases.nominal * self.ticks_per_bit
+                     + phases.data * self.ticks_per_data_bit)
+            if len(self._fd_cache) >= _CACHE_LIMIT:
+                self._fd_cache.clear()
+            self._fd_cache[key] = found
+        return found
+
     def _enqueue(self, bus: TimedBus, msg: Message) -> None:
-        if msg.is_fd or msg.is_error_frame:
-            raise ValueError("the timed bus carries classic CAN data and remote frames only")
+        if msg.is_error_frame:
+            raise ValueError("the timed bus carries data and remote frames only")
         data = bytes(msg.data)
-        if not msg.is_remote_frame and msg.dlc == len(data):
+        if msg.is_fd:
+            if not bus._fd:
+                raise ValueError(f"{bus!r} was opened without fd=True: it cannot send a "
+                                 "CAN FD frame")
+            if msg.is_remote_frame:
+                raise ValueError("CAN FD has no remote frames")
+            bits, ticks = self._fd_bits_and_ticks(msg, data)
+            aid, ext = msg.arbitration_id, msg.is_extended_id
+            # the arbitration field is a classic data frame's (RRS is dominant, as RTR)
+            priority = _priority(aid, True, False) if ext else aid << 21
+        elif not msg.is_remote_frame and msg.dlc == len(data):
             # A plain data frame: its length from wire's memo, where the logger's meter
             # finds it too (wire checks the identifier and the length).
             aid, ext = msg.arbitration_id, msg.is_extended_id
             bits = data_frame_bits(aid, data, ext)
+            ticks = bits * self.ticks_per_bit
             priority = _priority(aid, True, False) if ext else aid << 21  # as _priority
         else:
             bits, priority = self._frame_info(msg, data)
+            ticks = bits * self.ticks_per_bit
         seq = self._seq
         self._seq = seq + 1
         now = self._now
         # one private copy per frame, shared by all receivers
         copy = _copy_message(msg, data, self.channel)
-        entry: _Entry = _new_tuple(_Entry, (priority, now, seq, bits, bus, copy))
+        entry: _Entry = _new_tuple(_Entry, (priority, now, seq, bits, ticks, bus, copy))
         arb = self._arb
         if arb:
             floor = self._arb_floor
@@ -682,6 +735,7 @@ class Segment:
         self._stats_since = self._now
         self._n_frames = 0
         self._n_bits = 0
+        self._n_ticks = 0
         self._delay_total = 0
         self._delay_max = 0
         # arbitration_id -> [frames, bits, total delay ticks, max delay ticks]
@@ -702,7 +756,7 @@ class Segment:
         """
         tps = self.ticks_per_second
         elapsed = self._now - self._stats_since
-        busy = self._n_bits * self.ticks_per_bit
+        busy = self._n_ticks
         n = self._n_frames
         per_id = {
             aid: {
@@ -717,6 +771,7 @@ class Segment:
         return {
             "channel": self.channel,
             "bitrate": self.bitrate,
+            "data_bitrate": self.data_bitrate,
             "now": self._now / tps,
             "elapsed": elapsed / tps,
             "frames": n,
@@ -732,7 +787,7 @@ class Segment:
 
 
 def _copy_message(msg: Message, data: bytes | bytearray, channel: Channel) -> Message:
-    """A cheap copy of a classic CAN message (no constructor checks), marked as received."""
+    """A cheap copy of a CAN message (no constructor checks), marked as received."""
     copy = _new_message(Message)
     copy.timestamp = msg.timestamp
     copy.arbitration_id = msg.arbitration_id
@@ -742,10 +797,10 @@ def _copy_message(msg: Message, data: bytes | bytearray, channel: Channel) -> Me
     copy.channel = channel
     copy.dlc = msg.dlc
     copy.data = bytearray(data)
-    copy.is_fd = False
+    copy.is_fd = msg.is_fd
     copy.is_rx = True
-    copy.bitrate_switch = False
-    copy.error_state_indicator = False
+    copy.bitrate_switch = msg.bitrate_switch
+    copy.error_state_indicator = msg.error_state_indicator
     return copy
 
 
@@ -765,8 +820,13 @@ class TimedBus(BusABC):
     :param receive_own_messages: also deliver this bus's frames to itself
         (as a separate copy with ``is_rx = False``).
     :param can_filters: as for :class:`can.BusABC`.
-    :param kwargs: accepted and ignored (as other python-can interfaces do),
-        except ``fd=True``, which raises :class:`ValueError` (classic CAN only).
+    :param kwargs: accepted and ignored, as other python-can interfaces do
+        (``timing`` and the like).
+    :param fd: CAN FD: this bus may send FD frames. The first bus on a channel sets
+        whether the segment carries them; an FD frame on a classic segment, or sent
+        by a bus opened without ``fd=True``, raises :class:`ValueError`.
+    :param data_bitrate: the FD data phase's bit/s (needs ``fd=True``; default
+        2 Mbit/s for a new segment, the segment's for a later bus).
 
     ``send`` queues the frame at ``segment.now``; ``recv`` never waits.  See
     the module docstring for the full semantics.
@@ -778,12 +838,17 @@ class TimedBus(BusABC):
         bitrate: int | None = 500_000,
         receive_own_messages: bool = False,
         can_filters: Any = None,
+        fd: bool = False,
+        data_bitrate: int | None = None,
         **kwargs: Any,
     ) -> None:
-        if kwargs.get("fd"):
-            raise ValueError("the timed bus models classic CAN only (fd=True given)")
         if bitrate is not None:
             bitrate = _check_bitrate(bitrate)
+        self._fd = bool(fd)
+        if data_bitrate is not None:
+            if not self._fd:
+                raise ValueError("data_bitrate is the CAN FD data phase's: give fd=True too")
+            data_bitrate = _check_bitrate(data_bitrate)
         self._open = False
         #: Frames delivered to this bus and not yet received, oldest first. A lockstep
         #: driver may look at it to see who has frames; take them with :meth:`recv`.
@@ -794,23 +859,35 @@ class TimedBus(BusABC):
         self._tec = 0
         self._rec = 0
         self._off_until = _NOT_OFF
-        self._can_protocol = CanProtocol.CAN_20
+        self._can_protocol = CanProtocol.CAN_FD if self._fd else CanProtocol.CAN_20
         self.channel_id = channel
         self.receive_own_messages = bool(receive_own_messages)
         with _segments_lock:
             segment = _segments.get(channel)
             if segment is None:
-                segment = Segment(channel, 500_000 if bitrate is None else bitrate)
+                if self._fd and data_bitrate is None:
+                    data_bitrate = DEFAULT_DATA_BITRATE
+                segment = Segment(channel, 500_000 if bitrate is None else bitrate,
+                                  data_bitrate)
                 _segments[channel] = segment
             elif bitrate is not None and bitrate != segment.bitrate:
                 raise ValueError(
                     f"segment {channel!r} runs at {segment.bitrate} bit/s; "
                     f"cannot join it at {bitrate} bit/s"
                 )
+            elif self._fd and segment.data_bitrate is None:
+                raise ValueError(f"segment {channel!r} is classic CAN: cannot join it with "
+                                 "fd=True (the first bus on a channel sets its mode)")
+            elif self._fd and data_bitrate not in (None, segment.data_bitrate):
+                raise ValueError(
+                    f"segment {channel!r} has its data phase at {segment.data_bitrate} "
+                    f"bit/s; cannot join it at {data_bitrate} bit/s")
             self.segment: Segment = segment
             segment._attach(self)
             self._open = True
-        self.channel_info = f"Timed CAN segment {channel!r} at {segment.bitrate} bit/s"
+        self.channel_info = f"Timed CAN segment {channel!r} at {segment.bitrate} bit/s" + (
+            f", CAN FD data phase at {segment.data_bitrate} bit/s" if segment.data_bitrate
+            else "")
         try:
             super().__init__(channel=channel, can_filters=can_filters, **kwargs)
         except BaseException:

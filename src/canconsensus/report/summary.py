@@ -71,6 +71,9 @@ class ClassTraffic:
     frames: int
     wire_bits: int
     bits_per_second: float
+    wire_bits_nominal: int = 0  # at the nominal bitrate (classic CAN: all of them)
+    wire_bits_data: int = 0  # in CAN FD data phases, at the data bitrate
+    bus_time_s: float = 0.0  # the sum of the frames' times on the wire
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,9 @@ class ChannelTraffic:
     wire_bits: int
     bits_per_second: float
     bus_load: float
+    wire_bits_nominal: int = 0
+    wire_bits_data: int = 0
+    bus_time_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -103,6 +109,16 @@ class TrafficSummary:
     by_class: Mapping[str, ClassTraffic]
     by_channel: Mapping[str, ChannelTraffic]
     kernel_rx_drops: int | None = None
+    #: CAN FD: whether the frames were FD, how many, and the data phase's bitrate
+    fd: bool = False
+    fd_frames: int = 0
+    data_bitrate: int | None = None
+    wire_bits_nominal: int = 0
+    wire_bits_data: int = 0
+    #: the sum of every frame's time on the wire; ``bus_load`` is it over
+    #: ``wire_duration_s``
+    bus_time_s: float = 0.0
+    wire_duration_s: float = 0.0
 
     @classmethod
     def from_summary(cls, data: Mapping[str, Any]) -> Self:

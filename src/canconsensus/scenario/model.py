@@ -30,6 +30,9 @@ from canconsensus.scenario.sections import KEYS, defaults
 __all__ = ["BUILTIN_SCENARIOS", "STATE_CODINGS", "Scenario", "load_scenario"]
 
 BUILTIN_SCENARIOS = ("paper", "single")
+#: The fastest CAN FD data phase a scenario may ask for (ISO 11898-2 transceivers: 8 Mbit/s
+#: and some 12; 15 leaves room without accepting typos such as 20000000).
+MAX_DATA_BITRATE = 15_000_000
 STATE_CODINGS = ("differential", "float32", "exact")
 # The wide codewords of the "exact" coding: one 8-byte STATE frame holds
 # beta, flag and counter (13 bits) and two 25-bit innovations at 2**-22
@@ -108,6 +111,12 @@ class _Checker:
             raise self.fail(where, f"must be an integer in {lo}..{hi}, got {value!r}")
         return value
 
+    def boolean(self, section: str, key: str) -> bool:
+        value = self.get(section, key)
+        if not isinstance(value, bool):
+            raise self.fail(f"{section}.{key}", f"must be true or false, got {value!r}")
+        return value
+
     def choice(self, section: str, key: str, choices: tuple[str, ...]) -> str:
         value = self.get(section, key)
         if value not in choices:
@@ -162,6 +171,9 @@ class Scenario:
     points: tuple[HangingPoint, ...]
     bitrate: int
     plant_io: str
+    fd: bool
+    data_bitrate: int
+    brs: bool
     settling_tolerance: float
     e2e: bool
     refresh_steps: int
@@ -304,13 +316,17 @@ class Scenario:
         c.section("can")
         bitrate = c.integer("can", "bitrate", 1000, 1_000_000)
         plant_io = c.choice("can", "plant_io", ("shared", "separate"))
+        fd = c.boolean("can", "fd")
+        brs = c.boolean("can", "brs")
+        data_bitrate = c.integer("can", "data_bitrate", 1000, MAX_DATA_BITRATE)
+        if fd and brs and data_bitrate < bitrate:
+            raise c.fail("can.data_bitrate", f"must be >= can.bitrate ({bitrate}) with "
+                         f"can.brs = true, got {data_bitrate}")
         c.section("metrics")
         tol = c.number("metrics", "settling_tolerance", positive=True)
 
         c.section("protection")
-        e2e = c.get("protection", "e2e")
-        if not isinstance(e2e, bool):
-            raise c.fail("protection.e2e", f"must be true or false, got {e2e!r}")
+        e2e = c.boolean("protection", "e2e")
         if e2e and coding != "differential":
             raise c.fail("protection.e2e", "needs states.coding = 'differential' "
                          "(float32 and exact STATE frames leave no room for CRC and counter)")
@@ -329,7 +345,8 @@ class Scenario:
             heartbeat_steps=heartbeat, differential=differential,
             sensor_position_resolution=s_pr, sensor_velocity_resolution=s_vr,
             sensor_position_bits=s_pb, sensor_velocity_bits=s_vb, points=tuple(points),
-            bitrate=bitrate, plant_io=plant_io, settling_tolerance=tol,
+            bitrate=bitrate, plant_io=plant_io, fd=fd, data_bitrate=data_bitrate, brs=brs,
+            settling_tolerance=tol,
             e2e=e2e, refresh_steps=refresh, timeout_steps=timeout, faults=faults,
         )
         if enabled:

@@ -120,10 +120,14 @@ class PlantSection:
 
 @dataclass(frozen=True, kw_only=True)
 class CanSection:
-    """``[can]``: the bus."""
+    """``[can]``: the bus. ``fd``: CAN FD frames, the data phase at ``data_bitrate`` when
+    ``brs`` (bit-rate switch) is set, else at ``bitrate`` too."""
 
     bitrate: int = 500000
     plant_io: str = "shared"
+    fd: bool = False
+    data_bitrate: int = 2000000
+    brs: bool = True
 
 
 @dataclass(frozen=True, kw_only=True)

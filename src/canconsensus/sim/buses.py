@@ -13,6 +13,7 @@ from typing import Any
 
 import can
 
+from canconsensus.errors import CanConsensusError
 from canconsensus.network import socketcan
 from canconsensus.network.traffic import Clock
 from canconsensus.scenario.model import Scenario
@@ -38,12 +39,30 @@ class BusConfig:
         scenario's ``can.bitrate`` follows it, so the meter measures against it), else
         the scenario's (the timed bus runs at it). Hardware and OS buses get a bitrate
         only where one is named: a site's wiring sets its own."""
+        kwargs = dict(self.kwargs)
+        can_overrides: dict[str, Any] = {}
         if self.bitrate is not None and self.bitrate != scenario.bitrate:
-            scenario = scenario.with_overrides(extra={"can": {"bitrate": self.bitrate}})
-        elif self.bitrate is None and self.interface == "timed":
-            return BusConfig(self.interface, self.channel, self.plant_channel,
-                             scenario.bitrate, dict(self.kwargs)), scenario
-        return self, scenario
+            can_overrides["bitrate"] = self.bitrate
+        # CAN FD: python-can's --fd and --data-bitrate set the scenario's can.fd and
+        # can.data_bitrate, and every bus opens FD-capable at the scenario's data bitrate.
+        if kwargs.pop("fd", False):
+            can_overrides["fd"] = True
+        data_bitrate = kwargs.pop("data_bitrate", None)
+        if data_bitrate is not None:
+            if not (can_overrides.get("fd") or scenario.fd):
+                raise CanConsensusError(
+                    f"--data-bitrate {data_bitrate}: needs CAN FD (--fd or can.fd = true)")
+            can_overrides["data_bitrate"] = data_bitrate
+        if can_overrides:
+            scenario = scenario.with_overrides(extra={"can": can_overrides})
+        if scenario.fd:
+            kwargs["fd"] = True
+            kwargs["data_bitrate"] = scenario.data_bitrate
+        bitrate = self.bitrate
+        if bitrate is None and self.interface == "timed":
+            bitrate = scenario.bitrate
+        return BusConfig(self.interface, self.channel, self.plant_channel, bitrate,
+                         kwargs), scenario
 
     def resolved(self, scenario: Scenario) -> BusConfig:
         """Fill in channel names (unique per run for the in-process virtual bus)."""

@@ -41,12 +41,15 @@ class Frame(NamedTuple):
     dlc: int
     data: bytes
     channel: str
+    is_fd: bool
+    bitrate_switch: bool
+    error_state_indicator: bool
 
 
 #: A :class:`Frame`'s fields as a plain tuple: what crosses the pipe. A NamedTuple
 #: pickles through Python code, some ten times slower per frame, and the pump thread
 #: that pickles the batches shares the co-simulation's interpreter.
-FrameFields = tuple[float, int, bool, bool, bool, int, bytes, str]
+FrameFields = tuple[float, int, bool, bool, bool, int, bytes, str, bool, bool, bool]
 
 
 def open_writers(
@@ -96,7 +99,9 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                         is_extended_id=frame.is_extended_id,
                         is_remote_frame=frame.is_remote_frame,
                         is_error_frame=frame.is_error_frame, dlc=frame.dlc, data=frame.data,
-                        channel=frame.channel, is_rx=True,
+                        channel=frame.channel, is_rx=True, is_fd=frame.is_fd,
+                        bitrate_switch=frame.bitrate_switch,
+                        error_state_indicator=frame.error_state_indicator,
                     )
                     for writer in writers:
                         writer.on_message_received(msg)
@@ -156,7 +161,8 @@ class LogWriterProcess:
     def add(self, msg: can.Message, channel: str) -> None:
         self._batch.append((  # the fields of a Frame, in its order
             float(msg.timestamp), msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
-            msg.is_error_frame, msg.dlc, bytes(msg.data), channel,
+            msg.is_error_frame, msg.dlc, bytes(msg.data), channel, msg.is_fd,
+            msg.bitrate_switch, msg.error_state_indicator,
         ))
         if len(self._batch) >= BATCH:
             self.flush()
