@@ -10,6 +10,7 @@ __all__ = [
     "CanConsensusError",
     "DbcError",
     "GraphError",
+    "KeyFileError",
     "LogFormatError",
     "NodeTimeoutError",
     "ParameterError",
@@ -44,6 +45,11 @@ class LogFormatError(CanConsensusError, ValueError):
 
 class NodeTimeoutError(CanConsensusError, TimeoutError):
     """A node waited longer than its deadline for the frames of a step."""
+
+
+class KeyFileError(CanConsensusError, ValueError):
+    """A SecOC key file that is missing or malformed, or that lacks a node's key; the
+    message names the file (and the key and line where it can), never the key itself."""
 
 
 def first_line(exc: BaseException, default: str | None = None) -> str:

@@ -11,12 +11,20 @@ from typing import NoReturn
 import can
 
 from canconsensus import __version__
-from canconsensus.cli import dbc_cmd, design_cmd, node_cmd, replay_cmd, run_cmd, sweep_cmd
+from canconsensus.cli import (
+    dbc_cmd,
+    design_cmd,
+    keys_cmd,
+    node_cmd,
+    replay_cmd,
+    run_cmd,
+    sweep_cmd,
+)
 from canconsensus.errors import CanConsensusError, first_line
 
 LOG = logging.getLogger("canconsensus")
 
-SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, node_cmd, replay_cmd, sweep_cmd)
+SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, keys_cmd, node_cmd, replay_cmd, sweep_cmd)
 
 
 class OneLineParser(argparse.ArgumentParser):
