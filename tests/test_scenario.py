@@ -236,6 +236,7 @@ settling_tolerance = 0.01
 e2e = false
 refresh_steps = 0
 timeout_steps = 3
+secoc = false
 
 [faults]
 loss = 0.0
@@ -251,6 +252,11 @@ babble = []
 bus_off = []
 delay_s = 0.0
 jitter_s = 0.0
+
+[attacks]
+spoof = []
+replay = []
+masquerade = []
 
 [graph]
 followers = 1
@@ -272,7 +278,7 @@ def test_minimal_scenario_writes_the_defaults_in_field_order() -> None:
     ("section", "allowed"),
     [
         ("", "name, description, duration_s, control_period_s, seed, graph, initial, quantizer, "
-             "zoom, states, sensor, plant, can, metrics, protection, faults"),
+             "zoom, states, sensor, plant, can, metrics, protection, faults, attacks"),
         ("quantizer", "kind, d, delta, rho, u_th, omega, M"),
         ("zoom", "enabled, k0, eps, theta, psi, pi, zoom_out_steps"),
         ("plant", "mass, friction, normal_force, g, force_max, points"),

@@ -75,6 +75,7 @@ def run(
     out: str | Path | None = None,
     log_formats: Sequence[str] | None = None,
     plots: bool = True,
+    keys: Keys = None,
     **overrides: Any,
 ) -> RunResult:
     """Co-simulate a scenario over CAN; with ``out``, also write its run folder.
@@ -85,22 +86,40 @@ def run(
     it (default: the scenario's ``can.bitrate``). ``processes`` runs every node as its own
     OS process. ``out`` writes summary.json, trajectory.csv, the logs
     (``log_formats``, default log and mcap) and, with ``plots``, the PNGs, exactly as
-    ``canconsensus run`` does; without ``out`` nothing is written.
+    ``canconsensus run`` does; without ``out`` nothing is written. ``keys`` are the SecOC
+    keys of a scenario with ``[protection] secoc``: a key file's path (``canconsensus
+    keys``) or ``{node: 16-byte key}``.
     """
     sc = load_scenario(scenario, **overrides)
     config = BusConfig(bus, channel, plant_channel, bitrate, dict(bus_kwargs or {}))
     if out is None:
-        return _simulate(sc, config, processes, realtime, step_timeout, None, (), None)
+        return _simulate(sc, config, processes, realtime, step_timeout, None, (), None, keys)
     return write_run(sc, Path(out), config, processes=processes, realtime=realtime,
-                     step_timeout=step_timeout, log_formats=log_formats, plots=plots)
+                     step_timeout=step_timeout, log_formats=log_formats, plots=plots,
+                     keys=keys)
+
+
+#: SecOC keys as the API takes them: a key file's path, or node name -> AES-128 key.
+Keys = str | Path | Mapping[str, bytes] | None
+
+
+def _key_material(keys: Keys, scenario: Scenario) -> tuple[Mapping[str, bytes] | None,
+                                                              Path | None]:
+    """(the keys, the key file they came from) of a run."""
+    if keys is None or isinstance(keys, Mapping):
+        return keys, None
+    from canconsensus.network.keys import load_run_keys
+
+    return load_run_keys(keys, scenario.graph.n_agents), Path(keys)
 
 
 def _simulate(
     scenario: Scenario, config: BusConfig, processes: bool, realtime: bool,
     step_timeout: float | None, work_dir: Path | None, log_paths: Sequence[Path],
-    log_names: list[str] | None,
+    log_names: list[str] | None, keys: Keys = None,
 ) -> RunResult:
     started = time.perf_counter()
+    key_map, key_file = _key_material(keys, scenario)
     if processes:
         if config.interface == "timed":
             raise CanConsensusError("the timed bus lives in one process; drop --processes")
@@ -109,11 +128,19 @@ def _simulate(
         # the nodes' result files go to the run folder, or to a folder of their own
         folder = (contextlib.nullcontext(str(work_dir)) if work_dir is not None
                   else tempfile.TemporaryDirectory(prefix="canconsensus-"))
-        with folder as where:
+        with folder as where, contextlib.ExitStack() as stack:
+            if key_map is not None and key_file is None:  # the nodes read them from a file
+                from canconsensus.network.keys import KeyRing, write_key_file
+
+                secret = Path(stack.enter_context(tempfile.TemporaryDirectory()))
+                key_file = secret / "keys.toml"
+                write_key_file(key_file, KeyRing(dict(key_map)))
             sim, nodes = run_processes(scenario, Path(where), bus=config, realtime=realtime,
-                                       log_paths=log_paths, step_timeout=step_timeout)
+                                       log_paths=log_paths, step_timeout=step_timeout,
+                                       key_file=key_file)
     else:
-        sim, nodes = run_cosim(scenario, bus=config, realtime=realtime, log_paths=log_paths)
+        sim, nodes = run_cosim(scenario, bus=config, realtime=realtime, log_paths=log_paths,
+                               keys=key_map)
     summary = summarize(sim)
     traffic = nodes["logger"]["traffic"]
     summary.update(traffic)
@@ -144,6 +171,7 @@ def write_run(
     log_formats: Sequence[str] | None = None,
     plots: bool = True,
     reference_loop: bool = False,
+    keys: Keys = None,
 ) -> RunResult:
     """Run and write the run folder ``out`` as ``canconsensus run`` does.
 
@@ -175,7 +203,8 @@ def write_run(
                             f"{path}: is a folder; the run writes its log there")
                 partials.extend(partial_name(path) for path in log_paths)
                 result = _simulate(scenario, config or BusConfig(), processes, realtime,
-                                   step_timeout, out, partials, [p.name for p in log_paths])
+                                   step_timeout, out, partials, [p.name for p in log_paths],
+                                   keys)
                 if pool is not None and result.windowed_bits is not None:
                     pool.bus_traffic(0.1, dict(result.windowed_bits),
                                      result._summary["bitrate"], out)

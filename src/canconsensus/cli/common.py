@@ -123,6 +123,40 @@ def bus_off_event(text: str) -> dict[str, Any]:
         raise error from None
 
 
+def spoof_attack(text: str) -> dict[str, Any]:
+    """``CLASS:NODE@START+DURATION[:STRATEGY]``, e.g. ``CMD:follower_2@10+1``."""
+    error = argparse.ArgumentTypeError(
+        f"expected CLASS:NODE@START+DURATION[:bias|extreme] (e.g. CMD:follower_2@10+1), "
+        f"got {text!r}")
+    cls, colon, rest = text.partition(":")
+    rest, _, strategy = rest.partition(":")
+    if not (cls and colon):
+        raise error
+    try:
+        value = silent_interval(rest)
+    except argparse.ArgumentTypeError:
+        raise error from None
+    value["class"] = cls.upper()
+    if strategy:
+        value["strategy"] = strategy
+    return value
+
+
+def replay_attack(text: str) -> dict[str, Any]:
+    """``START+DURATION@AT``, e.g. ``5+1@12``: frames of [5, 6) s sent again from 12 s."""
+    window, at, when = text.partition("@")
+    error = argparse.ArgumentTypeError(
+        f"expected START+DURATION@AT (e.g. 5+1@12), got {text!r}")
+    if not at:
+        raise error
+    try:
+        value = babble_interval(window)
+        value["at_s"] = _finite(when)
+    except (argparse.ArgumentTypeError, ValueError):
+        raise error from None
+    return value
+
+
 def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("scenario overrides")
     group.add_argument("--quantizer", choices=QUANTIZER_NAMES, help="input quantizer kind")
@@ -159,6 +193,19 @@ def add_scenario_overrides(parser: argparse.ArgumentParser) -> None:
                         help="E2E-protect STATE, REFRESH and CMD frames (CRC-8 and alive counter)")
     faults.add_argument("--refresh", type=positive_int, metavar="N",
                         help="send an absolute REFRESH every N steps (recovers lost frames)")
+    faults.add_argument("--secoc", action="store_true",
+                        help="authenticate every frame (AES-128-CMAC, 24-bit MAC, 8-bit "
+                        "freshness; CAN FD frames, which have room for it; needs --keys)")
+    attacks = parser.add_argument_group("attacks (a rogue node on the bus)")
+    attacks.add_argument("--spoof", type=spoof_attack, action="append",
+                         metavar="CLASS:NODE@T+D",
+                         help="forge CLASS frames (SYNC, STATE, REFRESH, CMD, SENSOR) under "
+                         "NODE's ID from T for D seconds; :extreme for the largest values")
+    attacks.add_argument("--replay-attack", type=replay_attack, action="append",
+                         metavar="T0+D@T1", help="send the frames of [T0, T0+D) again from T1")
+    attacks.add_argument("--masquerade", type=bus_off_event, action="append",
+                         metavar="NODE@T",
+                         help="timed bus: drive NODE bus-off at T and speak in its place")
 
 
 def positive_int(text: str) -> int:
@@ -200,6 +247,15 @@ def _extra(args: argparse.Namespace) -> dict[str, Any]:
         put("protection", "refresh_steps", args.refresh)
     if getattr(args, "bitrate", None) is not None:
         put("can", "bitrate", args.bitrate)
+    if getattr(args, "secoc", False):
+        put("protection", "secoc", {"mac_bits": 24, "freshness_bits": 8})
+        put("can", "fd", True)
+    if getattr(args, "spoof", None):
+        put("attacks", "spoof", args.spoof)
+    if getattr(args, "replay_attack", None):
+        put("attacks", "replay", args.replay_attack)
+    if getattr(args, "masquerade", None):
+        put("attacks", "masquerade", args.masquerade)
     return extra
 
 
@@ -215,6 +271,9 @@ _FLAG_KEYS = (
     # before --states, whose key prefixes it: the first match names the flag
     ("event_triggered", "--event-triggered", "states.event_triggered"),
     ("states", "--states", "states"), ("no_zoom", "--no-zoom", "zoom"),
+    ("secoc", "--secoc", "protection.secoc"), ("spoof", "--spoof", "attacks.spoof"),
+    ("replay_attack", "--replay-attack", "attacks.replay"),
+    ("masquerade", "--masquerade", "attacks.masquerade"),
 )
 
 

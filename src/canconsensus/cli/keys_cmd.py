@@ -11,17 +11,9 @@ from canconsensus.cli.common import (
     add_scenario_overrides,
     scenario_from_args,
 )
-from canconsensus.consensus.roles import Role, node_name
+from canconsensus.consensus.roles import sending_nodes
 from canconsensus.errors import CanConsensusError
 from canconsensus.network.keys import generate_keys, write_key_file
-from canconsensus.scenario.model import Scenario
-
-
-def sending_nodes(scenario: Scenario) -> list[str]:
-    """Every node that sends frames a node acts on: the plant (SYNC, SENSOR), the leader
-    and the followers (STATE, REFRESH, CMD). The logger only listens."""
-    followers = [node_name(Role.FOLLOWER, i) for i in range(1, scenario.graph.n_agents)]
-    return [str(Role.PLANT), str(Role.LEADER), *followers]
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -39,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.output
     if out.is_file() and not args.force:
         raise CanConsensusError(f"-o {out}: exists; give --force to replace its keys")
-    nodes = sending_nodes(scenario)
+    nodes = sending_nodes(scenario.graph.n_agents)
     try:
         write_key_file(out, generate_keys(nodes), overwrite=args.force)
     except OSError as exc:

@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -15,14 +16,15 @@ from canconsensus.consensus.roles import Role, node_name
 from canconsensus.errors import CanConsensusError, NodeTimeoutError
 from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database
+from canconsensus.network.keys import load_run_keys
 from canconsensus.scenario.model import Scenario, load_scenario
-from canconsensus.sim.lockstep import make_node
+from canconsensus.sim.lockstep import make_node, secoc_keys
 from canconsensus.sim.node_runner import run_node, write_node_result
 from canconsensus.sim.nodes.logger import LoggerNode
 
 LOG = logging.getLogger(__name__)
 
-ROLES = ("plant", "leader", "follower", "logger")
+ROLES = ("plant", "leader", "follower", "logger", "attacker")
 #: Suffixes --log writes (the formats ``run --log-format`` offers and ``replay`` reads).
 LOG_SUFFIXES = tuple(f".{fmt}" for fmt in LOG_FORMATS)
 
@@ -86,6 +88,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="logger only: write every frame to FILE (format by suffix); repeatable")
     p.add_argument("--result", type=Path, help="write the node's result as JSON here")
     p.add_argument("--ready", type=Path, help="create this file once the bus is open")
+    p.add_argument("--keys", type=Path, metavar="FILE",
+                   help="SecOC key file (canconsensus keys SCENARIO -o FILE)")
     p.add_argument("--wait-for", type=Path, metavar="FILE",
                    help="after --ready, wait until FILE exists before starting (a launcher "
                    "that starts every node at once creates it when all are ready)")
@@ -153,6 +157,14 @@ def run(args: argparse.Namespace) -> int:
         )
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
+    keys: Mapping[str, bytes] | None = None
+    if args.keys is not None:
+        if args.role in ("logger", "attacker"):
+            raise CanConsensusError(f"node {args.role}: --keys is for the nodes that act on "
+                                    "frames (the logger only measures; an attacker has none)")
+        keys = load_run_keys(args.keys, scenario.graph.n_agents)
+    if args.role not in ("logger", "attacker"):
+        keys = secoc_keys(scenario, codec, keys)
     buses = open_buses(config, scenario)
     try:
         node = make_node(
@@ -160,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
             log_paths=args.log, dbc_text=str(db.as_dbc_string()),
             # The logger only reads and measures; its log files are written by a process
             # of their own, so that it keeps up with the bus.
-            writer_process=True, clock=config.clock(args.realtime),
+            writer_process=True, clock=config.clock(args.realtime), keys=keys,
         )
     except BaseException:
         for bus in {id(b): b for b in buses.values()}.values():

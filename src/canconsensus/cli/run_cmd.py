@@ -41,6 +41,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--log-format", action="append", choices=LOG_FORMATS, dest="log_formats",
                    help="log formats to write as run.<format> (default: log and mcap)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--keys", type=Path, metavar="FILE",
+                   help="SecOC keys of every node (canconsensus keys SCENARIO -o FILE)")
     p.add_argument("--step-timeout", type=positive_float, metavar="S",
                    help="with --processes: how long a node waits for a step's frames before "
                    "it counts them lost (default 2 s; half a period with --realtime)")
@@ -64,6 +66,8 @@ def check_bus(config: BusConfig, scenario: Scenario) -> None:
 _BUS_ONLY = (
     ("interface", "-i"), ("channel", "-c"), ("bus", "--bus"), ("plant_channel", "--plant-channel"),
     ("log_formats", "--log-format"), ("step_timeout", "--step-timeout"), *FAULT_FLAGS,
+    ("keys", "--keys"), ("spoof", "--spoof"), ("replay_attack", "--replay-attack"),
+    ("masquerade", "--masquerade"),
 )
 
 
@@ -92,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         result = write_run(
             scenario, out, config, processes=args.processes, realtime=args.realtime,
             step_timeout=args.step_timeout, log_formats=args.log_formats,
-            plots=not args.no_plots, reference_loop=args.reference,
+            plots=not args.no_plots, reference_loop=args.reference, keys=args.keys,
         )
         done = True
     finally:
@@ -104,7 +108,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def headline(summary: dict[str, Any], traffic: dict[str, Any] | None, out: Path) -> str:
-    parts = [f"{summary['scenario']} [{summary['mode']}]"]
+    tags = [summary["mode"]]
+    if traffic is not None and traffic.get("fd"):
+        tags.append("CAN FD")
+    if "secoc_rejected" in summary:
+        tags.append("SecOC")
+    parts = [f"{summary['scenario']} [{', '.join(tags)}]"]
     if traffic is not None:
         parts.append(f"{traffic['bits_per_second']:,.0f} bit/s on the wire")
         parts.append(
@@ -125,6 +134,13 @@ def headline(summary: dict[str, Any], traffic: dict[str, Any] | None, out: Path)
                      f"{summary['overruns']} overruns")
     elif summary.get("overruns"):
         parts.append(f"{summary['overruns']} overruns")
+    if "attack_frames_sent" in summary:
+        parts.append(f"attack: {summary['attack_frames_sent']} frames sent, "
+                     f"{summary['attack_frames_accepted']} accepted, max spread "
+                     f"{summary['attack_max_spread_m']:.3g} m")
+    rejected = summary.get("secoc_rejected")
+    if rejected:
+        parts.append(f"SecOC rejected {sum(rejected.values())} frames")
     parts.append(f"final position error {summary['final_position_error']:.3g} m")
     settle = summary.get("settling_time_s")
     parts.append(f"settled at {settle:.2f} s" if settle is not None else "not settled")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-__all__ = ["Role", "agent_of", "node_name"]
+__all__ = ["Role", "agent_of", "node_name", "sending_nodes"]
 
 
 class Role(StrEnum):
@@ -18,6 +18,7 @@ class Role(StrEnum):
     LEADER = "leader"
     FOLLOWER = "follower"
     LOGGER = "logger"
+    ATTACKER = "attacker"  # a rogue node (attacks), never part of the control loop
 
 
 def node_name(role: str, agent: int | None = None) -> str:
@@ -27,6 +28,14 @@ def node_name(role: str, agent: int | None = None) -> str:
             raise ValueError("a follower's name needs its agent number")
         return f"{Role.FOLLOWER}_{agent}"
     return str(Role(role))
+
+
+def sending_nodes(n_agents: int) -> list[str]:
+    """Every node whose frames another node acts on: the plant (SYNC, SENSOR), the leader
+    and the followers (STATE, REFRESH, CMD); the SecOC key holders. The logger only
+    listens."""
+    followers = [node_name(Role.FOLLOWER, i) for i in range(1, n_agents)]
+    return [str(Role.PLANT), str(Role.LEADER), *followers]
 
 
 def agent_of(name: str) -> int | None:

@@ -10,7 +10,7 @@ several times slower per frame, and every node encodes or decodes every frame it
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import can
 from cantools.database.can import Database, Message
@@ -26,8 +26,12 @@ from canconsensus.network.ids import (
     SYNC_COUNTER_BITS,
     SYNC_ID,
     MessageClass,
+    sender_of,
 )
 from canconsensus.scenario.model import Scenario
+
+if TYPE_CHECKING:  # the SecOC module (and cryptography) only where frames are signed
+    from canconsensus.network.secoc import SecocSender
 
 __all__ = ["CatalogueEntry", "Decoded", "FrameCodec", "SignalField", "SignalPacking"]
 
@@ -167,6 +171,14 @@ class FrameCodec:
                 cnt = m.get_signal_by_name(f"{m.name}_CNT")
                 if (cnt.start, cnt.length, cnt.byte_order) == (8, COUNTER_BITS, "little_endian"):
                     self._crc[m.frame_id] = e2e_crc_for(m.frame_id)
+        # SecOC: frame ID -> the payload's length (the authenticator follows it), and the
+        # signers (one per sending node) once keys are given (sign_with)
+        self._payload_len: dict[int, int] = {}
+        for frame_id, entry in self._by_id.items():
+            if "MAC" in entry.short.values():
+                fv = entry.message.get_signal_by_name(f"{entry.message.name}_FV")
+                self._payload_len[frame_id] = fv.start // 8
+        self._signers: dict[str, SecocSender] | None = None
         self._float_states = scenario.state_coding == "float32"
         # CAN FD frames (the DBC marks them so; the scenario says whether BRS is set)
         self._fd = any(m.is_fd for m in db.messages)
@@ -174,10 +186,53 @@ class FrameCodec:
         self._recent: dict[tuple[int, bytes], Decoded] = {}
 
     def _crc_of(self, frame_id: int, data: bytes, counter: int) -> int:
+        # over the payload after the CRC byte (an authenticator after it is not covered:
+        # it is computed over the payload, CRC included)
+        body = data[1:self._payload_len.get(frame_id, len(data))]
         fast = self._crc.get(frame_id)
         if fast is not None:
-            return int(fast(data[1:]))
-        return e2e_crc(frame_id, data[1:], counter)
+            return int(fast(body))
+        return e2e_crc(frame_id, body, counter)
+
+    # -- SecOC ---------------------------------------------------------------
+    @property
+    def secured(self) -> bool:
+        """Whether the DBC's frames carry a SecOC authenticator (FV and MAC signals)."""
+        return bool(self._payload_len)
+
+    def sign_with(self, keys: Mapping[str, bytes], mac_bits: int, freshness_bits: int) -> None:
+        """Authenticate the frames of every sender in ``keys`` (node name -> AES-128 key);
+        frames of other senders get a zero authenticator (as an attacker's would fail)."""
+        from canconsensus.network.secoc import SecocConfig, SecocSender
+
+        config = SecocConfig(mac_bits=mac_bits, freshness_bits=freshness_bits)
+        self._signers = {node: SecocSender(config, key, node) for node, key in keys.items()}
+
+    def payload_length(self, frame_id: int) -> int | None:
+        """Bytes before a secured frame's authenticator (None: the frame has none)."""
+        return self._payload_len.get(frame_id)
+
+    def authenticator(self, frame_id: int, data: bytes,
+                      values: Mapping[str, Any]) -> tuple[str, bytes, int, int] | None:
+        """(sender, payload, truncated freshness, truncated MAC) of a secured frame of ours,
+        as a receiver verifies it; None for a frame without an authenticator."""
+        length = self._payload_len.get(frame_id)
+        sender = sender_of(frame_id)
+        if length is None or sender is None:
+            return None
+        return sender, data[:length], int(values["FV"]), int(values["MAC"])
+
+    def _authenticate(self, frame_id: int, data: bytes, step: int) -> bytes:
+        """``data`` with its sender's freshness value and MAC written after the payload."""
+        length = self._payload_len[frame_id]
+        sender = sender_of(frame_id)
+        signer = None if self._signers is None or sender is None else self._signers.get(sender)
+        if signer is None:
+            return data
+        fv, mac = signer.authenticate(frame_id, data[:length], step)
+        fb = signer.config.freshness_bits
+        trailer = (fv | (mac << fb)).to_bytes(-(-(fb + signer.config.mac_bits) // 8), "little")
+        return data[:length] + trailer + data[length + len(trailer):]
 
     def _encode(self, frame_id: int, values: dict[str, Any]) -> bytes:
         packing = self._packing.get(frame_id)
@@ -188,8 +243,12 @@ class FrameCodec:
         return bytes(m.encode({full[k]: v for k, v in values.items()}, scaling=False,
                               padding=False, strict=False))
 
-    def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float) -> can.Message:
-        """A frame of raw values by short signal name (the CRC, if any, is filled in)."""
+    def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float,
+               step: int = 0) -> can.Message:
+        """A frame of raw values by short signal name (the CRC, if any, is filled in, and
+        the SecOC authenticator of ``step``'s next frame of its sender)."""
+        if frame_id in self._payload_len:
+            values["FV"] = values["MAC"] = 0
         if frame_id in self._protected:
             values["CRC"] = 0
             data = self._encode(frame_id, values)
@@ -203,6 +262,8 @@ class FrameCodec:
                 data = self._encode(frame_id, values)
         else:
             data = self._encode(frame_id, values)
+        if self._signers is not None and frame_id in self._payload_len:
+            data = self._authenticate(frame_id, data, step)
         if self._fd:
             return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
                                timestamp=timestamp, is_fd=True, bitrate_switch=self._brs)
@@ -212,7 +273,8 @@ class FrameCodec:
 
     def sync(self, step: int, beta: int, timestamp: float) -> can.Message:
         return self._frame(
-            SYNC_ID, {"COUNTER": step % (1 << SYNC_COUNTER_BITS), "BETA": beta}, timestamp
+            SYNC_ID, {"COUNTER": step % (1 << SYNC_COUNTER_BITS), "BETA": beta}, timestamp,
+            step,
         )
 
     def state(
@@ -225,7 +287,7 @@ class FrameCodec:
         else:
             values = {"BETA": beta, "SAT": int(saturated), "CNT": step % COUNTER_MOD,
                       "POS": int(c1), "VEL": int(c2)}
-        return self._frame(STATE_BASE + agent, values, timestamp)
+        return self._frame(STATE_BASE + agent, values, timestamp, step)
 
     def refresh(
         self, agent: int, step: int, raw_position: int, raw_velocity: int, timestamp: float
@@ -238,7 +300,7 @@ class FrameCodec:
         """A REFRESH or SENSOR frame: counter and absolute position and velocity (raw)."""
         return self._frame(
             frame_id, {"CNT": step % COUNTER_MOD, "POS": raw_position, "VEL": raw_velocity},
-            timestamp,
+            timestamp, step,
         )
 
     def cmd(
@@ -247,7 +309,7 @@ class FrameCodec:
         return self._frame(
             CMD_BASE + agent,
             {"BETA": beta, "SAT": int(saturated), "CNT": step % COUNTER_MOD, "Q": index},
-            timestamp,
+            timestamp, step,
         )
 
     def sensor(

@@ -239,6 +239,8 @@ def build_database(scenario: Scenario) -> Database:
                                 comment=f"Measurement of hanging point {i} (plant I/O)."))
 
     for m in messages:
+        if s.secoc is not None:
+            _add_authenticator(m, s.secoc.freshness_bits, s.secoc.mac_bits)
         if s.fd:
             m.is_fd = True
             m.length = next(n for n in FD_LENGTHS if n >= m.length)
@@ -248,6 +250,22 @@ def build_database(scenario: Scenario) -> Database:
                   dbc_specifics=_fd_specifics(s.brs) if s.fd else None)
     db.refresh()
     return db
+
+
+def _add_authenticator(m: Message, freshness_bits: int, mac_bits: int) -> None:
+    """SecOC: the truncated freshness value and MAC after the payload's last byte (both
+    little endian, as every other signal), the message grown to hold them. They are
+    signals of the DBC like any other, so every wire figure counts them."""
+    start = 8 * m.length
+    rx = sorted({r for sig in m.signals for r in sig.receivers})
+    m.signals.append(Signal(f"{m.name}_FV", start, freshness_bits, is_signed=False,
+                            receivers=rx, comment="SecOC freshness value, its low bits "
+                            "(the full value: SYNC step and the sender's frame counter)."))
+    m.signals.append(Signal(f"{m.name}_MAC", start + freshness_bits, mac_bits,
+                            is_signed=False, receivers=rx, comment="SecOC authenticator: "
+                            "AES-128-CMAC over data ID, payload and full freshness, "
+                            "truncated."))
+    m.length += -(-(freshness_bits + mac_bits) // 8)
 
 
 def dbc_text(scenario: Scenario) -> str:

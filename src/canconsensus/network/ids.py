@@ -27,7 +27,7 @@ from enum import StrEnum
 __all__ = [
     "BACKBONE_CLASSES", "BETA_BITS", "CMD_BASE", "COUNTER_BITS", "COUNTER_MOD", "LEADER",
     "LOGGER", "PLANT", "REFRESH_BASE", "SENSOR_BASE", "STATE_BASE", "SYNC_COUNTER_BITS",
-    "SYNC_ID", "MessageClass", "agent_node", "message_class",
+    "SYNC_ID", "MessageClass", "agent_node", "message_class", "sender_of",
 ]
 
 SYNC_ID = 0x080
@@ -73,6 +73,18 @@ _RANGES = (
 
 def agent_node(i: int) -> str:
     return LEADER if i == 0 else f"FOLLOWER_{i}"
+
+
+def sender_of(arbitration_id: int) -> str | None:
+    """The node (by its run-time name: plant, leader, follower_i) that sends a frame of ours:
+    the plant SYNC and SENSOR, agent i STATE_i, REFRESH_i and CMD_i; None for other IDs."""
+    if arbitration_id == SYNC_ID or SENSOR_BASE <= arbitration_id < SENSOR_BASE + 0x100:
+        return "plant"
+    for base in (STATE_BASE, REFRESH_BASE, CMD_BASE):
+        if base <= arbitration_id < base + 0x80:
+            agent = arbitration_id - base
+            return "leader" if agent == 0 else f"follower_{agent}"
+    return None
 
 
 def message_class(arbitration_id: int) -> MessageClass:

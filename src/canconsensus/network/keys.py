@@ -38,6 +38,7 @@ import tomllib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 
+from canconsensus.consensus.roles import sending_nodes
 from canconsensus.errors import KeyFileError, ParameterError, first_line
 
 __all__ = [
@@ -47,6 +48,7 @@ __all__ = [
     "KeyRing",
     "generate_keys",
     "load_key_file",
+    "load_run_keys",
     "write_key_file",
 ]
 
@@ -314,3 +316,9 @@ def load_key_file(path: str | os.PathLike[str]) -> KeyRing:
         LOG.warning("%s: key file has mode %04o, so group or others may read it "
                     "(chmod 600 %s)", source, mode, source)
     return ring
+
+
+def load_run_keys(path: str | os.PathLike[str], n_agents: int) -> dict[str, bytes]:
+    """The keys of every node a run of ``n_agents`` agents signs with (plant, leader,
+    followers), from the key file at ``path``; one-line KeyFileErrors."""
+    return load_key_file(path).keys_for(sending_nodes(n_agents))

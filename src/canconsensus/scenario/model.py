@@ -24,6 +24,15 @@ from canconsensus.consensus.roles import Role, node_name
 from canconsensus.consensus.statecodec import DifferentialCoding
 from canconsensus.consensus.zoom import ZoomSchedule
 from canconsensus.errors import CanConsensusError, ScenarioError, first_line
+from canconsensus.scenario.attacks import (
+    SPOOFABLE,
+    AttackPlan,
+    Masquerade,
+    ReplayAttack,
+    SecocParams,
+    Spoof,
+    Strategy,
+)
 from canconsensus.scenario.faults import BusFault, FaultPlan, SilentInterval
 from canconsensus.scenario.sections import KEYS, defaults
 
@@ -179,6 +188,8 @@ class Scenario:
     refresh_steps: int
     timeout_steps: int
     faults: FaultPlan
+    secoc: SecocParams | None
+    attacks: AttackPlan
 
     # -- construction ---------------------------------------------------
     @classmethod
@@ -335,6 +346,8 @@ class Scenario:
             raise c.fail("protection.refresh_steps", "float32 states are absolute already")
         timeout = c.integer("protection", "timeout_steps", 1, 65535)
         faults = _fault_plan(c, n, duration)
+        secoc = _secoc(c, fd)
+        attacks = _attack_plan(c, n)
 
         scenario = cls(
             data=data, source=source, name=name, duration_s=duration, control_period_s=period,
@@ -348,6 +361,7 @@ class Scenario:
             bitrate=bitrate, plant_io=plant_io, fd=fd, data_bitrate=data_bitrate, brs=brs,
             settling_tolerance=tol,
             e2e=e2e, refresh_steps=refresh, timeout_steps=timeout, faults=faults,
+            secoc=secoc, attacks=attacks,
         )
         if enabled:
             scenario.zoom_design  # noqa: B018 - validate the design eagerly
@@ -448,6 +462,85 @@ def _check_sensor_range(
             f"{bits} bits at {resolution:g} cover only +-{full:g}, but {of} reach {reach:g} "
             f"(raise sensor.{what}_bits or the resolution)",
         )
+
+
+def _secoc(c: _Checker, fd: bool) -> SecocParams | None:
+    raw = c.get("protection", "secoc")
+    if raw is False:
+        return None
+    where = "protection.secoc"
+    if raw is True:
+        raw = {}
+    if not isinstance(raw, Mapping) or not set(raw) <= {"mac_bits", "freshness_bits"}:
+        raise c.fail(where, "must be false or a table {mac_bits, freshness_bits}")
+    params = SecocParams(**dict(raw.items()))
+    for key, lo, hi in (("mac_bits", 8, 128), ("freshness_bits", 4, 32)):
+        value = getattr(params, key)
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise c.fail(f"{where}.{key}", f"must be an integer in {lo}..{hi}, got {value!r}")
+    if not fd:
+        raise c.fail(where, f"needs can.fd = true: a {params.mac_bits}-bit MAC and "
+                     f"{params.freshness_bits}-bit freshness do not fit beside the fields "
+                     "of a classic 8-byte frame (--secoc sets both)")
+    return params
+
+
+def _attack_plan(c: _Checker, n_followers: int) -> AttackPlan:
+    c.section("attacks")
+    agents = {Role.LEADER, *[node_name(Role.FOLLOWER, i) for i in range(1, n_followers + 1)]}
+
+    def tables(key: str, keys: set[str], optional: frozenset[str] = frozenset()) -> list[Any]:
+        entries = c.get("attacks", key)
+        if not isinstance(entries, list):
+            raise c.fail(f"attacks.{key}", f"must be a list of {{{', '.join(sorted(keys))}}} "
+                         "tables")
+        for k, entry in enumerate(entries):
+            if not isinstance(entry, Mapping) or not keys <= set(entry) <= keys | optional:
+                raise c.fail(f"attacks.{key}[{k}]", f"must be a table with "
+                             f"{', '.join(sorted(keys))}")
+        return entries
+
+    spoofs = []
+    for k, e in enumerate(tables("spoof", {"class", "node", "start_s", "duration_s"},
+                                 frozenset({"strategy", "bias"}))):
+        where = f"attacks.spoof[{k}]"
+        if e["class"] not in SPOOFABLE:
+            raise c.fail(f"{where}.class", f"must be one of {', '.join(SPOOFABLE)}")
+        # whose identifier: SYNC the plant's; CMD a follower's; STATE, REFRESH and SENSOR
+        # (the plant's measurement of that hanging point) an agent's
+        owners = ({"plant"} if e["class"] == "SYNC" else
+                  agents - {Role.LEADER} if e["class"] == "CMD" else agents)
+        if e["node"] not in owners:
+            raise c.fail(f"{where}.node", f"{e['class']} frames are sent under the ID of "
+                         f"{', '.join(sorted(owners))}")
+        for key in ("start_s", "duration_s"):
+            c.check_number(f"{where}.{key}", e[key], minimum=0.0)
+        strategy = e.get("strategy", Strategy.BIAS)
+        if strategy not in tuple(Strategy):
+            raise c.fail(f"{where}.strategy", f"must be one of {', '.join(Strategy)}")
+        bias = e.get("bias")
+        if bias is not None:
+            bias = c.check_number(f"{where}.bias", bias)
+        spoofs.append(Spoof(str(e["class"]), str(e["node"]), float(e["start_s"]),
+                            float(e["duration_s"]), Strategy(strategy), bias))
+    replays = []
+    for k, e in enumerate(tables("replay", {"start_s", "duration_s", "at_s"})):
+        where = f"attacks.replay[{k}]"
+        for key in ("start_s", "duration_s", "at_s"):
+            c.check_number(f"{where}.{key}", e[key], minimum=0.0)
+        if float(e["at_s"]) < float(e["start_s"]) + float(e["duration_s"]):
+            raise c.fail(f"{where}.at_s", "frames are sent again after they were captured: "
+                         "at_s must be >= start_s + duration_s")
+        replays.append(ReplayAttack(float(e["start_s"]), float(e["duration_s"]),
+                                    float(e["at_s"])))
+    masquerades = []
+    for k, e in enumerate(tables("masquerade", {"node", "start_s"})):
+        where = f"attacks.masquerade[{k}]"
+        if e["node"] not in agents - {Role.LEADER}:
+            raise c.fail(f"{where}.node", "must be a follower (follower_1, ...)")
+        c.check_number(f"{where}.start_s", e["start_s"], minimum=0.0)
+        masquerades.append(Masquerade(str(e["node"]), float(e["start_s"])))
+    return AttackPlan(tuple(spoofs), tuple(replays), tuple(masquerades))
 
 
 def _fault_plan(c: _Checker, n_followers: int, run_s: float = math.inf) -> FaultPlan:

@@ -144,6 +144,8 @@ class ProtectionSection:
     e2e: bool = False
     refresh_steps: int = 0
     timeout_steps: int = 3
+    #: false, or {mac_bits, freshness_bits}: SecOC-authenticated frames (needs can.fd)
+    secoc: Any = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -166,6 +168,15 @@ class FaultsSection:
 
 
 @dataclass(frozen=True, kw_only=True)
+class AttacksSection:
+    """``[attacks]``: what a rogue node does (see :mod:`canconsensus.scenario.attacks`)."""
+
+    spoof: list[dict[str, Any]] = field(default_factory=list)
+    replay: list[dict[str, Any]] = field(default_factory=list)
+    masquerade: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass(frozen=True, kw_only=True)
 class ScenarioFile:
     """The whole file: the top-level keys, then the sections."""
 
@@ -185,6 +196,7 @@ class ScenarioFile:
     metrics: MetricsSection = field(default_factory=MetricsSection)
     protection: ProtectionSection = field(default_factory=ProtectionSection)
     faults: FaultsSection = field(default_factory=FaultsSection)
+    attacks: AttacksSection = field(default_factory=AttacksSection)
 
 
 def _sections(cls: type) -> dict[str, type]:

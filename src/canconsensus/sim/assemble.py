@@ -41,7 +41,7 @@ def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode:
     agents = [results[Role.LEADER]] + [
         results[node_name(Role.FOLLOWER, i)] for i in range(1, n_agents)
     ]
-    counters = {
+    counters: dict[str, Any] = {
         "saturated_steps": int(plant.get("saturated_steps", 0)),
         "state_saturations": sum(int(a["state_saturations"]) for a in agents),
         "states_suppressed": sum(int(a["states_suppressed"]) for a in agents),
@@ -56,7 +56,48 @@ def assemble(scenario: Scenario, results: Mapping[str, Mapping[str, Any]], mode:
     if "timing" in plant:
         counters["timing"] = plant["timing"]
     counters.update(fault_counters(scenario, results))
+    if scenario.secoc is not None:
+        rejected: dict[str, int] = {}
+        for r in results.values():
+            for status, n in r.get("secoc_rejected", {}).items():
+                rejected[status] = rejected.get(status, 0) + int(n)
+        counters["secoc_rejected"] = dict(sorted(rejected.items()))
+    if scenario.attacks.active:
+        counters.update(attack_counters(scenario, results, traj))
     return SimResult(scenario, mode, traj, counters)
+
+
+def attack_counters(
+    scenario: Scenario, results: Mapping[str, Mapping[str, Any]], traj: Trajectory
+) -> dict[str, Any]:
+    """What the attacker sent, what the nodes acted on, and the damage while it lasted.
+
+    A forged or replayed frame is accepted when some node filed it (at the step it was
+    sent in or later: a replayed frame's original was filed before) and acted on it.
+    """
+    attacker = results.get("attacker", {})
+    forged = [(int(aid), bytes.fromhex(data) if isinstance(data, str) else bytes(data),
+               int(n)) for aid, data, n in attacker.get("forged", [])]
+    applied: dict[tuple[int, bytes], list[int]] = {}
+    for name, r in results.items():
+        if name == "attacker":
+            continue
+        for aid, data, step in r.get("applied") or []:
+            key = (int(aid), bytes.fromhex(data) if isinstance(data, str) else bytes(data))
+            applied.setdefault(key, []).append(int(step))
+    accepted = sum(any(s >= n for s in applied.get((aid, data), ())) for aid, data, n in forged)
+    worst = 0.0
+    for start, end in scenario.attacks.windows(scenario.duration_s):
+        rows = (traj.t >= start - 1e-9) & (traj.t <= end + 1e-9)
+        if rows.any():
+            x1 = traj.x1[rows]
+            worst = max(worst, float(np.max(x1.max(axis=1) - x1.min(axis=1))))
+    return {
+        "attack_frames_sent": len(forged),
+        "attack_frames_accepted": int(accepted),
+        "attack_frames_rejected": len(forged) - int(accepted),
+        "attack_max_spread_m": worst,
+    }
 
 
 def fault_counters(

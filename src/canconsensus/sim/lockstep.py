@@ -21,6 +21,7 @@ from canconsensus.network.traffic import Clock
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.assemble import assemble
 from canconsensus.sim.buses import BusConfig
+from canconsensus.sim.nodes.attacker import AttackerNode
 from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.nodes.controller import make_agent_node
 from canconsensus.sim.nodes.logger import LoggerNode
@@ -28,7 +29,21 @@ from canconsensus.sim.nodes.plant import PlantNode
 from canconsensus.sim.reference import SimResult
 from canconsensus.sim.timed_lockstep import BusFaults, drive_timed, segments_of, timing_summary
 
-__all__ = ["make_node", "run_cosim"]
+__all__ = ["make_node", "run_cosim", "secoc_keys"]
+
+
+def secoc_keys(
+    scenario: Scenario, codec: FrameCodec, keys: Mapping[str, bytes] | None
+) -> Mapping[str, bytes] | None:
+    """The keys a run uses (None without SecOC), given to ``codec`` to sign frames with;
+    one line if SecOC has none."""
+    if scenario.secoc is None:
+        return None
+    if keys is None:
+        raise CanConsensusError("SecOC needs the nodes' keys: --keys FILE (made by "
+                                "canconsensus keys SCENARIO -o FILE)")
+    codec.sign_with(keys, scenario.secoc.mac_bits, scenario.secoc.freshness_bits)
+    return keys
 
 
 def make_node(
@@ -44,8 +59,17 @@ def make_node(
     clocked: bool = False,
     writer_process: bool = False,
     clock: Clock = Clock.TIMESTAMPS,
+    keys: Mapping[str, bytes] | None = None,
 ) -> Node:
+    """Any role's node on its buses; with ``keys`` (SecOC), a node that acts on frames
+    checks every frame's authenticator (the codec signs what it sends)."""
     node: Node
+    if role == "attacker":
+        # its own codec: the network's DBC, and no key to sign with
+        node = AttackerNode(scenario, FrameCodec(codec.db, scenario), buses,
+                            realtime=realtime, clocked=clocked)
+        node.install_filters()
+        return node
     if role == "plant":
         node = PlantNode(scenario, codec, buses, realtime=realtime, clocked=clocked)
     elif role == "leader":
@@ -64,13 +88,18 @@ def make_node(
         )
     else:
         raise CanConsensusError(f"unknown node role {role!r}: plant, leader, follower or logger")
+    if keys is not None:
+        node.verify_with(keys)
     node.install_filters()
     return node
 
 
 def _node_roles(scenario: Scenario) -> list[tuple[str, int | None]]:
+    # The attacker is polled right after the plant: it hears each SYNC first.
+    attacker = [("attacker", None)] if scenario.attacks.active else []
     return [
         ("plant", None),
+        *attacker,
         ("leader", None),
         *[("follower", i) for i in range(1, scenario.n_followers + 1)],
         ("logger", None),
@@ -84,12 +113,18 @@ def run_cosim(
     realtime: bool = False,
     log_paths: Sequence[Path] = (),
     max_idle_rounds: int = 1000,
+    keys: Mapping[str, bytes] | None = None,
 ) -> tuple[SimResult, dict[str, Any]]:
-    """Every node in this process, in deterministic lockstep; (result, node results)."""
+    """Every node in this process, in deterministic lockstep; (result, node results).
+
+    ``keys`` (node name -> AES-128 key) are the SecOC keys of a scenario with
+    ``[protection] secoc``: each node signs its frames with its own and checks every
+    frame it acts on with its sender's."""
     config, scenario = (bus or BusConfig()).agreed(scenario)
     config = config.resolved(scenario)
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
+    keys = secoc_keys(scenario, codec, keys)
     text = str(db.as_dbc_string())
     nodes: list[Node] = []
     try:
@@ -101,7 +136,8 @@ def run_cosim(
             try:
                 node = make_node(role, agent, scenario, codec, buses, realtime=realtime,
                                  log_paths=log_paths, dbc_text=text, clocked=timed,
-                                 writer_process=True, clock=config.clock(realtime))
+                                 writer_process=True, clock=config.clock(realtime),
+                                 keys=keys)
             except BaseException:
                 for opened in {id(b): b for b in buses.values()}.values():
                     opened.shutdown()
@@ -109,6 +145,9 @@ def run_cosim(
             nodes.append(node)
         bus_faults = None
         f = scenario.faults
+        if scenario.attacks.masquerade and not timed:
+            raise CanConsensusError(
+                "a masquerade drives its victim bus-off: it needs the timed bus (--bus timed)")
         if (f.bus or f.delay_s or f.jitter_s) and not timed:
             raise CanConsensusError(
                 "delay, jitter, babbling and bus-off faults need the timed bus (--bus timed): "
@@ -128,9 +167,12 @@ def run_cosim(
         if bus_faults is not None:
             results["plant"]["fault_events"].extend(bus_faults.events)
         events = [e for r in results.values() for e in r.get("fault_events", [])]
+        attacks = [e for r in results.values() for e in r.get("attack_events", [])]
         for node in nodes:
             if isinstance(node, LoggerNode) and events:
                 node.record_faults(events)
+            if isinstance(node, LoggerNode) and attacks:
+                node.record_faults(attacks, channel="/attacks")
         if segments:
             results["plant"]["timing"] = timing_summary(segments, scenario)
     finally:

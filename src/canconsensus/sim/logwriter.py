@@ -106,9 +106,10 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                     for writer in writers:
                         writer.on_message_received(msg)
             elif kind == "faults":
+                channel, events = payload
                 for writer in writers:
                     if isinstance(writer, McapWriter):
-                        writer.write_events("/faults", payload)
+                        writer.write_events(channel, events)
     except Exception as exc:  # reported to the parent as one line
         error = f"{type(exc).__name__}: {exc}"
     finally:
@@ -187,9 +188,10 @@ class LogWriterProcess:
             self._send(("frames", self._batch))
             self._batch = []
 
-    def faults(self, events: list[dict[str, Any]]) -> None:
+    def faults(self, events: list[dict[str, Any]], channel: str = "/faults") -> None:
+        """Events for the MCAP log's ``/can`` + ``channel`` (faults, an attacker's frames)."""
         self.flush()
-        self._send(("faults", events))
+        self._send(("faults", (channel, events)))
 
     def close(self, timeout: float = 300.0) -> None:
         """Wait until every frame is written and the files are closed."""

@@ -72,7 +72,7 @@ def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
 def _node_command(
     role: str, agent: int | None, scenario_file: Path, bus: BusConfig, out: Path,
     realtime: bool, log_paths: Sequence[Path], step_timeout: float | None = None,
-    go: Path | None = None, start_timeout: float = 300.0,
+    go: Path | None = None, start_timeout: float = 300.0, key_file: Path | None = None,
 ) -> tuple[list[str], Path, Path]:
     name = node_name(role, agent)
     result = out / f"{name}.json"
@@ -92,6 +92,8 @@ def _node_command(
         cmd.append("--realtime")
     if step_timeout is not None:
         cmd += ["--step-timeout", repr(step_timeout)]
+    if key_file is not None and role not in ("logger", "attacker"):  # the attacker has none
+        cmd += ["--keys", str(key_file)]
     for p in log_paths if role == "logger" else ():
         cmd += ["--log", str(p)]
     if role == "logger" and log_paths:
@@ -109,8 +111,11 @@ def run_processes(
     timeout: float = 600.0,
     step_timeout: float | None = None,
     start_timeout: float = 300.0,
+    key_file: Path | None = None,
 ) -> tuple[SimResult, dict[str, Any]]:
     """Run every node as its own OS process; (result, node results).
+
+    ``key_file`` holds the SecOC keys (each node but the logger reads it).
 
     ``start_timeout`` bounds how long the nodes may take to open their buses; ``timeout``
     how long the run may take after that.
@@ -136,8 +141,12 @@ def run_processes(
             config = BusConfig("remote", url, plant_url, config.bitrate, dict(config.kwargs))
         elif scenario.plant_io == "separate" and config.plant_channel is None:
             raise CanConsensusError("plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
+        if scenario.secoc is not None and key_file is None:
+            raise CanConsensusError("SecOC needs the nodes' keys: --keys FILE (made by "
+                                    "canconsensus keys SCENARIO -o FILE)")
+        attacker = [("attacker", None)] if scenario.attacks.active else []
         roles: list[tuple[str, int | None]] = [
-            ("plant", None), ("leader", None),
+            ("plant", None), *attacker, ("leader", None),
             *[("follower", i) for i in range(1, scenario.n_followers + 1)], ("logger", None),
         ]
         procs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
@@ -153,7 +162,7 @@ def run_processes(
         def spawn(role: str, agent: int | None) -> None:
             cmd, result, ready = _node_command(
                 role, agent, scenario_file, config, nodes_dir, realtime, log_paths,
-                step_timeout, go if role == "plant" else None, start_timeout,
+                step_timeout, go if role == "plant" else None, start_timeout, key_file,
             )
             name = result.stem
             for stale in (result, ready):

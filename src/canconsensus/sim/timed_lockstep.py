@@ -14,6 +14,7 @@ import can
 
 from canconsensus.errors import NodeTimeoutError
 from canconsensus.network.ids import message_class
+from canconsensus.scenario.faults import BusFault
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.nodes.base import BACKBONE, Node
@@ -48,13 +49,20 @@ class BusFaults:
     """Faults of the bus itself on the timed bus: babbling and bus-off, at their times."""
 
     def __init__(self, scenario: Scenario, nodes: Sequence[Node], channel: str) -> None:
-        self.pending = sorted(scenario.faults.bus, key=lambda f: f.start_s)
+        # A masquerade holds its victim bus-off: its error frames come again every period
+        # (a victim recovers after 128 x 11 recessive bits, a few milliseconds).
+        h = scenario.control_period_s
+        held = [BusFault("masquerade", m.node, m.start_s + k * h)
+                for m in scenario.attacks.masquerade
+                for k in range(max(0, math.ceil((scenario.duration_s - m.start_s) / h)))]
+        self.pending = sorted([*scenario.faults.bus, *held], key=lambda f: f.start_s)
         self.nodes = {n.name: n for n in nodes}
         self.channel = channel
         self.events: list[dict[str, Any]] = []
         self.babbler: can.BusABC | None = None
         self.done = not self.pending
         self.deadline_rank = 0
+        self._held: set[str] = set()
 
     def next_wakeup(self) -> float | None:
         return self.pending[0].start_s if self.pending else None
@@ -83,6 +91,13 @@ class BusFaults:
                 for _ in range(BUS_OFF_ERRORS):
                     bus.segment.inject_error(bus, transmit=True)  # type: ignore[attr-defined]
                 recovery = bus.segment.recovery_time(bus)  # type: ignore[attr-defined]
+                if fault.kind == "masquerade":
+                    if fault.node not in self._held:  # one event: the victim taken off
+                        self._held.add(fault.node)
+                        self.events.append({"t": t, "node": fault.node, "kind": "masquerade",
+                                            "id": -1, "detail": "held bus-off by error "
+                                            "frames; the attacker speaks in its place"})
+                    continue
                 self.events.append({"t": t, "node": fault.node, "kind": "bus_off", "id": -1,
                                     "detail": f"TEC > 255, recovers at {recovery:.6f} s"})
         self.done = not self.pending

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -28,6 +28,9 @@ from canconsensus.network.ids import (
     message_class,
 )
 from canconsensus.scenario.model import Scenario
+
+if TYPE_CHECKING:  # cryptography only where frames are verified
+    from canconsensus.network.secoc import SecocReceiver
 
 __all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
 
@@ -85,6 +88,26 @@ class Node:
         self.frames_late = 0
         self.frames_missing = 0
         self.frames_unknown = 0
+        #: a second frame of one source for one step (the first one filed wins)
+        self.frames_repeated = 0
+        #: SecOC: the verifier of received frames (verify_with), and its rejections
+        self.secoc: SecocReceiver | None = None
+        self.secoc_rejected: Counter[str] = Counter()
+        #: under attack: (ID, data, step) of every frame this node filed, so that the run
+        #: can tell which forged frames were acted on (None: not recorded)
+        self.applied: list[tuple[int, bytes, int]] | None = (
+            [] if scenario.attacks.active else None)
+
+    def verify_with(self, keys: Mapping[str, bytes]) -> None:
+        """Check every received frame's SecOC authenticator against its sender's key."""
+        from canconsensus.network.secoc import SecocConfig, SecocReceiver, SecocStatus
+
+        self._accepted = SecocStatus.ACCEPTED
+        params = self.scenario.secoc
+        if params is None:
+            raise ValueError("the scenario has no [protection] secoc")
+        self.secoc = SecocReceiver(
+            SecocConfig(mac_bits=params.mac_bits, freshness_bits=params.freshness_bits), keys)
 
     # -- bus side ---------------------------------------------------------
     def unique_buses(self) -> list[can.BusABC]:
@@ -191,6 +214,13 @@ class Node:
             self.frames_unknown += 1
             return
         kind, agent, values, crc_ok = decoded
+        if self.secoc is not None:
+            auth = self.codec.authenticator(aid, bytes(msg.data), values)
+            if auth is not None:
+                status = self.secoc.verify(auth[0], aid, auth[1], auth[2], auth[3], self.step)
+                if status is not self._accepted:  # never act on it: as if it were lost
+                    self.secoc_rejected[status.name] += 1
+                    return
         if crc_ok is not None:
             if not crc_ok:  # never apply a corrupted value
                 self.crc_rejected.append((aid, round(float(msg.timestamp), 9)))
@@ -223,7 +253,13 @@ class Node:
             self.frames_late += 1
             self.late(decoded, None if step is None else step)
             return
-        self._pending[(kind, agent, step)] = values
+        key = (kind, agent, step)
+        if key in self._pending:  # the first frame filed for a step wins
+            self.frames_repeated += 1
+            return
+        self._pending[key] = values
+        if self.applied is not None:
+            self.applied.append((aid, bytes(msg.data), step))
         self.advance()
 
     def take(self, kind: str, agent: int, step: int | None = None) -> dict[str, Any] | None:
@@ -285,6 +321,10 @@ class Node:
             "frames_late": self.frames_late,
             "frames_missing": self.frames_missing,
             "frames_unknown": self.frames_unknown,
+            "frames_repeated": self.frames_repeated,
+            "secoc_rejected": dict(self.secoc_rejected),
+            "applied": (None if self.applied is None else
+                        [(aid, data.hex(), step) for aid, data, step in self.applied]),
         }
 
     def shutdown(self) -> None:

@@ -97,14 +97,15 @@ class LoggerNode(Node):
     def waiting(self) -> bool:
         return False
 
-    def record_faults(self, events: list[dict[str, Any]]) -> None:
-        """Injected faults (known to the transmitters) into the MCAP log, channel /can/faults."""
+    def record_faults(self, events: list[dict[str, Any]], channel: str = "/faults") -> None:
+        """Injected faults (known to the transmitters) into the MCAP log, channel /can/faults
+        (an attacker's frames: /can/attacks)."""
         ordered = sorted(events, key=lambda e: (e["t"], e["id"], e["node"]))
         if self.writer_process is not None:
-            self.writer_process.faults(ordered)
+            self.writer_process.faults(ordered, channel)
         for writer in self.writers:
             if isinstance(writer, McapWriter):
-                writer.write_events("/faults", ordered)
+                writer.write_events(channel, ordered)
 
     def stop_writers(self) -> None:
         """Close every log file (waiting for the writer process, if there is one)."""
