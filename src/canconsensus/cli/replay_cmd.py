@@ -13,7 +13,7 @@ import can.cli
 from canconsensus.cli.bus_args import bus_config, open_bus
 from canconsensus.cli.common import positive_float
 from canconsensus.files import write_json
-from canconsensus.studies.replay import LOG_SUFFIXES, play, replay
+from canconsensus.studies.replay import LOG_SUFFIXES, UNKNOWN, play, replay
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -23,12 +23,16 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         description="Read a traffic log (" + ", ".join(LOG_SUFFIXES) + "), decode every frame "
         "through the DBC and report bits on the wire, bus load and the consensus accuracy of "
         "the SENSOR frames, exactly as the live logger node measures a run. A damaged log "
-        "gives the figures of the frames before the damage and says where it is. With --play "
-        "the frames are sent on a python-can bus (default: virtual) with their original timing.",
+        "gives the figures of the frames before the damage and says where it is. --dbc may be "
+        "any DBC (a site's): it adds the wire figures per message and per sender, and one "
+        "without our messages gives those alone. -b/--bitrate and --data-bitrate give the "
+        "bus the log was captured on (default: the scenario's). With --play the frames are "
+        "sent on a python-can bus (default: virtual) with their original timing.",
     )
     p.add_argument("file", type=Path, metavar="FILE", help="the log to replay")
     p.add_argument("--dbc", type=Path, metavar="DBC",
-                   help="DBC to decode with (default: the log's attached network.dbc, else the "
+                   help="DBC to decode with, any DBC: also prints the wire figures per sender "
+                   "and message (default: the log's attached network.dbc, else the "
                    "scenario's own)")
     p.add_argument("--scenario", metavar="SCENARIO",
                    help="built-in scenario or TOML file, for logs without an attached "
@@ -61,6 +65,8 @@ def headline(summary: dict[str, Any]) -> str:
             f"final error {summary['final_position_error']:.4g} m, "
             f"{summary['final_velocity_error']:.4g} m/s"
         )
+    elif summary.get("foreign_dbc"):
+        parts.append("none of our messages in the DBC, no accuracy figures")
     else:
         parts.append("no SENSOR frames, no accuracy figures")
     if summary.get("unknown_frames"):
@@ -75,6 +81,58 @@ def headline(summary: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
+def _rate(x: Any) -> str:
+    return f"{x:,.0f}" if isinstance(x, float) and math.isfinite(x) else "n/a"
+
+
+def _table(rows: list[tuple[str, ...]]) -> list[str]:
+    """Rows of cells: the first column left-aligned, the numbers right-aligned, the
+    last (a list of names) left-aligned."""
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    out = []
+    for row in rows:
+        cells = [row[0].ljust(widths[0]), *(c.rjust(w) for c, w in zip(
+            row[1:-1], widths[1:-1], strict=True)), row[-1]]
+        out.append("  " + "  ".join(cells).rstrip())
+    return out
+
+
+def breakdown_lines(summary: dict[str, Any]) -> list[str]:
+    """The wire figures per sender and per DBC message (those on the bus), as two tables."""
+    by_message: dict[str, dict[str, Any]] = summary.get("by_message") or {}
+    by_sender: dict[str, dict[str, Any]] = summary.get("by_sender") or {}
+    if not by_message:
+        return []
+    senders: list[tuple[str, ...]] = [("sender", "frames", "bit/s", "bus load", "messages")]
+    senders += [
+        (name, str(r["frames"]), _rate(r["bits_per_second"]), _percent(r["bus_load"]),
+         "" if r["messages"] == [name]  # a bucket: (unknown), (error frames)
+         else ", ".join(m for m in r["messages"] if by_message[m]["frames"]))
+        for name, r in by_sender.items() if r["frames"]
+    ]
+    messages: list[tuple[str, ...]] = [("message", "ID", "frames", "bit/s", "bus load", "sender")]
+    for name, r in by_message.items():
+        if not r["frames"]:
+            continue
+        if name == UNKNOWN:
+            ids = summary.get("unknown_frame_ids") or []
+            frame_id = f"{len(ids)} ID{'s' if len(ids) != 1 else ''}"
+        elif r["frame_id"] is None:
+            frame_id = ""
+        else:
+            width = 8 if r["extended"] else 3
+            frame_id = f"0x{r['frame_id']:0{width}X}"
+        messages.append((name, frame_id, str(r["frames"]), _rate(r["bits_per_second"]),
+                         _percent(r["bus_load"]), ", ".join(r["senders"])))
+    lines = [f"by sender ({summary['dbc_source']}):", *_table(senders),
+             "by message:", *_table(messages)]
+    silent = sum(1 for r in by_message.values()
+                 if r["frame_id"] is not None and not r["frames"])
+    if silent:
+        lines.append(f"  ({silent} of the DBC's messages not in the log)")
+    return lines
+
+
 def run(args: argparse.Namespace) -> int:
     summary = replay(
         args.file,
@@ -82,8 +140,13 @@ def run(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         out_dir=args.out,
         plots=not args.no_plots,
+        bitrate=getattr(args, "bitrate", None),
+        data_bitrate=getattr(args, "data_bitrate", None),
     )
     print(headline(summary))
+    lines = breakdown_lines(summary) if args.dbc is not None else []
+    if lines:  # only for a DBC given: without one the line above is all, as scripts expect
+        print("\n".join(lines))
     if not args.play:
         return 0
     bus = open_bus(bus_config(args), "--play: ")

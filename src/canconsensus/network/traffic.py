@@ -26,7 +26,7 @@ from canconsensus.network.ids import BACKBONE_CLASSES, COUNTER_MOD, MessageClass
 from canconsensus.network.wire import data_frame_bits, message_frame_bits, windowed_bits
 from canconsensus.scenario.model import Scenario
 
-__all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter"]
+__all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter", "as_sent"]
 
 _OTHER = MessageClass.OTHER  # per frame: a module global is cheaper than the enum's attribute
 _SYNC = MessageClass.SYNC
@@ -57,7 +57,7 @@ class _Known:
     decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
 
 
-def _as_sent(msg: can.Message) -> can.Message:
+def as_sent(msg: can.Message) -> can.Message:
     """The frame a log line stands for, where the line cannot be taken literally.
 
     * An identifier wider than 11 bits marked standard (python-can's own BLF test logs
@@ -194,7 +194,7 @@ class TrafficMeter:
         """Any frame, through :func:`message_frame_bits` and :meth:`FrameCodec.decode`."""
         self.flush()
         self.frames += 1
-        sent = _as_sent(msg)
+        sent = as_sent(msg)
         try:
             phases = message_frame_bits(sent)
         except ValueError:
