@@ -68,7 +68,7 @@ def make_bus() -> Iterator[BusFactory]:
     default = fresh_channel()
 
     def factory(channel: str | None = None, **kwargs: object) -> TimedBus:
-        bus = TimedBus(channel=default if channel is None else channel, **kwargs)
+        bus = TimedBus(channel=default if channel is None else channel, clock="virtual", **kwargs)
         made.append(bus)
         return bus
 
@@ -183,7 +183,8 @@ ARBITRATION_ORDER = [6, 5, 4, 1, 2, 3, 0, 7]
 @given(st.permutations(range(len(ARBITRATION_CASES))))
 def test_arbitration_order_does_not_depend_on_send_order(send_order: list[int]) -> None:
     channel = fresh_channel()
-    buses = [TimedBus(channel=channel, bitrate=500_000) for _ in range(len(ARBITRATION_CASES))]
+    buses = [TimedBus(channel=channel, bitrate=500_000, clock="virtual")
+             for _ in range(len(ARBITRATION_CASES))]
     listener = TimedBus(channel=channel)
     try:
         for index in send_order:  # every frame from its own node, all at time 0
@@ -518,7 +519,7 @@ def test_fd_frames_need_an_fd_bus_and_segment(make_bus: BusFactory) -> None:
 def test_can_bus_opens_an_fd_timed_bus_as_python_can_users_expect() -> None:
     channel = fresh_channel()
     with can.Bus(interface="timed", channel=channel, fd=True, bitrate=500_000,
-                 data_bitrate=2_000_000) as a, \
+                 data_bitrate=2_000_000, clock="virtual") as a, \
             can.Bus(interface="timed", channel=channel, fd=True) as b:
         a.send(can.Message(arbitration_id=0x10, data=bytes(64), is_fd=True,
                            is_extended_id=False))
@@ -556,7 +557,7 @@ def test_flush_tx_buffer_keeps_the_frame_on_the_wire(make_bus: BusFactory) -> No
 
 def test_segment_registry_is_shared_and_cleaned_up() -> None:
     channel = fresh_channel()
-    a = TimedBus(channel=channel, bitrate=250_000)
+    a = TimedBus(channel=channel, bitrate=250_000, clock="virtual")
     b = TimedBus(channel=channel, bitrate=None)  # adopts the segment's bitrate
     segment = get_segment(channel)
     assert a.segment is b.segment is segment
@@ -573,7 +574,7 @@ def test_segment_registry_is_shared_and_cleaned_up() -> None:
     with pytest.raises(KeyError):
         get_segment(channel)
     assert channel not in timedbus._segments
-    c = TimedBus(channel=channel)
+    c = TimedBus(channel=channel, clock="virtual")
     try:
         assert c.segment is not segment
         assert c.segment.now == 0.0
@@ -604,7 +605,7 @@ def test_can_bus_factory_creates_a_timed_bus(monkeypatch: pytest.MonkeyPatch) ->
         monkeypatch.setattr(can.util, "VALID_INTERFACES", can.util.VALID_INTERFACES | {"timed"})
     channel = fresh_channel()
     with (
-        can.Bus(interface="timed", channel=channel, bitrate=250_000) as a,
+        can.Bus(interface="timed", channel=channel, bitrate=250_000, clock="virtual") as a,
         can.Bus(interface="timed", channel=channel, bitrate=250_000) as b,
     ):
         assert isinstance(a, TimedBus)
@@ -625,7 +626,7 @@ def scripted_run(seed: int) -> list[tuple[int, int, bytes, float, bool]]:
     """A random but seeded mix of periodic sends and reactions; returns every reception."""
     rng = random.Random(seed)
     channel = fresh_channel()
-    buses = [TimedBus(channel=channel, bitrate=125_000) for _ in range(5)]
+    buses = [TimedBus(channel=channel, bitrate=125_000, clock="virtual") for _ in range(5)]
     segment = buses[0].segment
     log: list[tuple[int, int, bytes, float, bool]] = []
     try:
@@ -729,7 +730,7 @@ def test_segment_matches_an_offline_reference_schedule(
 ) -> None:
     bitrate = 500_000
     channel = fresh_channel()
-    buses = [TimedBus(channel=channel, bitrate=bitrate) for _ in range(4)]
+    buses = [TimedBus(channel=channel, bitrate=bitrate, clock="virtual") for _ in range(4)]
     listener = TimedBus(channel=channel)
     segment = listener.segment
     try:

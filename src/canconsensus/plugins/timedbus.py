@@ -1,4 +1,4 @@
-"""A python-can interface that models one CAN segment (classic or CAN FD) in virtual time.
+"""A python-can interface that models one CAN segment (classic or CAN FD) in virtual or wall time.
 
 python-can's ``virtual`` interface hands every sent message to every other bus
 at once: it has no bitrate, no arbitration and no notion of a busy bus, so it
@@ -15,31 +15,98 @@ BRS, CRC delimiter to IFS) at the bitrate and its data phase (ESI to the CRC's
 last bit, when BRS is set) at the data bitrate (:func:`~canconsensus.network.
 wire.fd_frame_bits`); classic and FD frames arbitrate alike.
 
-Usage::
+Usage, as any python-can bus (on the wall clock, the default for a new channel)::
 
-    bus_a = TimedBus(channel="seg0", bitrate=500_000)
-    bus_b = TimedBus(channel="seg0", bitrate=500_000)   # same channel: same segment
+    bus_a = can.Bus(interface="timed", channel="seg0", bitrate=500_000)
+    bus_b = can.Bus(interface="timed", channel="seg0", bitrate=500_000)  # the same segment
+    bus_a.send(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False))
+    bus_b.recv(timeout=1.0)  # the frame, once its 126 bits (252 us) have passed on the
+                             # wall clock; timestamp on time.time()'s clock, is_rx True
+
+Usage in virtual time, the segment driven by hand (or by the lockstep driver)::
+
+    bus_a = TimedBus(channel="seg1", bitrate=500_000, clock="virtual")
+    bus_b = TimedBus(channel="seg1")   # clock=None (the default) adopts the segment's
     seg = bus_a.segment
     bus_a.send(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False))
     seg.advance()            # -> True; seg.now == 252e-6 (126 bits at 500 kbit/s)
-    bus_b.recv(0)            # the frame, timestamp 252e-6, is_rx True, channel "seg0"
+    bus_b.recv(0)            # the frame, timestamp 252e-6, is_rx True, channel "seg1"
 
-Once the entry point ``[project.entry-points."can.interface"] timed =
-"canconsensus.plugins.timedbus:TimedBus"`` is installed, ``can.Bus(interface="timed",
-channel="seg0", bitrate=500000)`` does the same.
+The entry point ``[project.entry-points."can.interface"] timed =
+"canconsensus.plugins.timedbus:TimedBus"`` makes ``can.Bus(interface="timed", ...)``
+construct a :class:`TimedBus` with the same keywords.
+
+Clocks
+------
+Every segment runs on one of two clocks, chosen by the first bus on its channel (the
+``clock`` keyword of :class:`TimedBus`: ``"wall"`` or ``"virtual"``; ``None``, the
+default, adopts the clock of the channel's segment, and gives a new segment the wall
+clock).  A later bus that names the other clock is refused with :class:`ValueError`.
+Arbitration, wire times, delivery, filters and fault confinement follow the same rules
+(and the same code) on both; only what moves time differs.
+
+``clock="virtual"`` (:class:`Segment`): a driver owns the time.
+    Time moves only when someone calls :meth:`Segment.advance`,
+    :meth:`~Segment.advance_until`, :meth:`~Segment.set_time` or
+    :meth:`~Segment.advance_through`; ``recv`` never waits; timestamps are
+    virtual seconds from 0; every receiver shares one copy of a frame.  Nothing
+    reads the wall clock and nothing takes a lock: this is the deterministic,
+    fast path the project's lockstep co-simulation drives (it opens its buses
+    with ``clock="virtual"``).
+
+``clock="wall"`` (:class:`WallSegment`): the segment runs by itself.
+    Segment time is ``time.monotonic()`` since the segment was created, in the
+    same integer ticks (read with ``time.monotonic_ns()``, so still exact).  The
+    segment catches up with the wall clock whenever it is used (``send``,
+    ``recv``, ``pending``, ``stats``, the error counters, ...): every frame whose
+    end time has passed is delivered then, in arbitration order, each at its own
+    end time.  ``send`` queues the frame at the current wall time and returns.
+    ``recv(timeout)`` waits (on a condition variable, without polling) until a
+    frame reaches this bus's inbox or the timeout expires (``None``: for ever;
+    0: no wait), waking by itself when the next transmission ends, so a frame
+    is received no earlier than its wire time after it was sent (and, on a busy
+    segment, after the frames ahead of it).  A delivered frame's ``timestamp``
+    is ``segment.time_origin`` (``time.time()`` when the segment was created)
+    plus its end time: on the clock python-can's other interfaces stamp
+    (``virtual`` and SocketCAN use ``time.time()``), and exact to the tick
+    however late a reader looks.  Each receiver gets its own copy (as from
+    python-can's ``virtual`` bus: mutating it is fine).  A re-entrant lock per
+    segment guards it, so python-can's threads work on it:
+    :meth:`~can.BusABC.send_periodic` (a thread calls ``send``), a
+    :class:`can.Notifier` (a thread calls ``recv(timeout)``) with any listener
+    (:class:`can.BufferedReader`, :class:`can.Logger`, ...), and iterating over
+    a bus, which blocks for the next frame as on any python-can bus.  Acceptance
+    filters, ``receive_own_messages``, CAN FD, the error counters, bus-off and
+    its recovery work as in virtual time, at wall-clock times.  The driver's
+    methods (:meth:`~Segment.advance` and the like) raise :class:`RuntimeError`:
+    nobody can move the wall clock.
+
+What the wall clock does not do.
+    It does not make the host real-time: a reader sees a frame when its thread
+    runs again after the frame's end time (the timestamp is still the exact end
+    time).  ``send`` never blocks and its ``timeout`` is ignored: a sender that
+    offers more than the bitrate carries builds an unbounded backlog, whose
+    frames arrive ever later (the statistics' queue delays show it).  A bus
+    that joins a segment receives the frames that end after it joined.  Bus-off
+    recovery counts ``128 * 11`` bit times of segment time, busy or idle, as in
+    virtual time; the virtual-time lockstep's hint ``last_receivers`` is not
+    kept up for readers on other threads.  A segment lives in one process: buses
+    in other processes cannot join it.  ``time_origin`` is read once, so
+    timestamps follow the monotonic clock if the system clock is stepped later.
 
 Semantics
 ---------
-Virtual time.
+Segment time.
     Each segment has its own clock, ``segment.now`` (float seconds, starting at
-    0).  Internally the clock is an integer count of *ticks*,
+    0 when the segment is created).  Internally the clock is an integer count of *ticks*,
     ``ticks_per_second = lcm(10**9, bitrate[, data_bitrate])`` (1 ns for every bitrate that
     divides 1 GHz, e.g. 1 M, 500 k, 250 k, 125 k, 50 k, 10 k bit/s), so a bit
     time is a whole number of ticks and every start, end and delay is exact and
     deterministic; floats are made only for display (``now``, timestamps,
-    statistics).  Time moves only when asked: :meth:`Segment.advance`,
-    :meth:`Segment.advance_until` and :meth:`Segment.set_time`.  Nothing here
-    reads the wall clock.
+    statistics).  In virtual time the clock moves only when asked:
+    :meth:`Segment.advance`, :meth:`Segment.advance_until` and
+    :meth:`Segment.set_time`, and nothing reads the wall clock.  On the wall
+    clock it follows ``time.monotonic()`` (see Clocks).
 
 Sending.
     :meth:`TimedBus.send` queues the frame at ``segment.now`` (its *queue
@@ -67,9 +134,11 @@ Delivery.
     a CAN controller's hardware filters would (and of the sender too if it has
     ``receive_own_messages``) with ``timestamp = end``, ``is_rx = True`` and
     ``channel`` = the segment's channel.  The sender's own echo is a separate
-    copy with ``is_rx = False`` (python-can's convention for echoes).  All
-    receivers share *the same* :class:`can.Message` object: **receivers must
-    not mutate delivered messages** (copy first if needed).
+    copy with ``is_rx = False`` (python-can's convention for echoes).  In
+    virtual time all receivers share *the same* :class:`can.Message` object:
+    **receivers must not mutate delivered messages** (copy first if needed).
+    (On the wall clock each receiver has its own copy, stamped on
+    ``time.time()``'s clock: ``segment.time_origin + end``.)
 
 Reactions.
     A frame a node sends after it has received a delivered frame is queued at
@@ -93,13 +162,15 @@ Moving time.
     beyond the period's end; the backlog carries over.
 
 Receiving.
-    :meth:`TimedBus.recv` never waits: it returns the next frame in the inbox,
-    or ``None`` when the inbox is empty, whatever the timeout (in a
-    single-threaded lockstep nobody could advance time while it waited, so
-    waiting would only stall; ``timeout=None`` does not block either).
-    Iterating over a bus drains its inbox and stops.  For the same reason a
-    :class:`can.Notifier` thread would spin on this bus, and ``send_periodic``
-    (threads on the wall clock) is meaningless here; drive it in lockstep.
+    In virtual time :meth:`TimedBus.recv` never waits: it returns the next
+    frame in the inbox, or ``None`` when the inbox is empty, whatever the
+    timeout (in a single-threaded lockstep nobody could advance time while it
+    waited, so waiting would only stall; ``timeout=None`` does not block
+    either).  Iterating over a bus drains its inbox and stops.  For the same
+    reason a :class:`can.Notifier` thread would spin on a virtual-time bus, and
+    ``send_periodic`` (a thread on the wall clock) cannot work there: use the
+    wall clock for those (see Clocks), where ``recv`` waits as on python-can's
+    other buses.
 
 Statistics.
     :meth:`Segment.stats` reports frames, bits, busy time, utilisation and,
@@ -123,27 +194,29 @@ Error confinement (a hook; no error frames are put on the wire).
 
 Concurrency.
     The segment registry is protected by a lock, as in python-can's
-    ``virtual`` interface, but a segment and its buses are meant to be driven
-    from one thread and are not thread-safe.
+    ``virtual`` interface.  A virtual-time segment and its buses are meant to
+    be driven from one thread and are not thread-safe (no lock on that path);
+    a wall-clock segment is guarded by a lock of its own (see Clocks).
 
 Registry.
     Buses with the same ``channel`` (any hashable) share one :class:`Segment`;
     the segment is created by the first bus (with that bus's bitrate; all later
     buses must use the same bitrate or pass ``bitrate=None``) and removed from
     the registry when the last bus on it shuts down.  A later bus on that
-    channel gets a fresh segment at time 0.
+    channel gets a fresh segment at time 0 (on the clock that bus asks for).
 """
 
 from __future__ import annotations
 
 import heapq
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from enum import Enum
 from fractions import Fraction
 from math import lcm
-from typing import Any, Final, NamedTuple
+from typing import Any, ClassVar, Final, NamedTuple
 
 from can import BusABC, BusState, CanOperationError, Message
 from can.bus import CanProtocol
@@ -161,6 +234,7 @@ __all__ = [
     "ErrorState",
     "Segment",
     "TimedBus",
+    "WallSegment",
     "get_segment",
 ]
 
@@ -174,6 +248,8 @@ _CACHE_LIMIT: Final = 16384
 #: The data-phase bitrate of an FD bus opened without one (as python-can's own default
 #: bit timings for CAN FD adapters commonly use).
 DEFAULT_DATA_BITRATE: Final = 2_000_000
+#: The clocks a segment can run on (see the module docstring, "Clocks").
+CLOCKS: Final = ("wall", "virtual")
 
 _heappush = heapq.heappush
 _heappop = heapq.heappop
@@ -252,12 +328,18 @@ class _FrameInfo(NamedTuple):
 
 
 class Segment:
-    """One classic CAN segment in virtual time, shared by the :class:`TimedBus` on a channel.
+    """One CAN segment in virtual time, shared by the :class:`TimedBus` on a channel.
 
     Normally created by the first :class:`TimedBus` on a channel and reached as
     ``bus.segment`` or :func:`get_segment`.  See the module docstring for the
-    timing, arbitration and delivery semantics.
+    timing, arbitration and delivery semantics; :class:`WallSegment` is the same
+    segment on the wall clock.
     """
+
+    #: The clock this segment runs on: "virtual" (a driver moves it) or "wall".
+    clock: ClassVar[str] = "virtual"
+    #: A delivered frame's timestamp is ``time_origin`` + its end time (seconds).
+    time_origin: float = 0.0
 
     _stats_since: int
     _n_frames: int
@@ -618,6 +700,21 @@ class Segment:
             _heappush(arrivals, _Arrival(max(entry.queued, off_until), entry.seq, entry))
         self._arb.clear()
 
+    def _filter_inbox(self, bus: TimedBus) -> None:
+        """``bus``'s acceptance filters changed: apply them to its inbox and to routes."""
+        bus._keep_matching()
+        self._forget_routes()
+
+    def _flush_tx(self, bus: TimedBus) -> None:
+        """:meth:`TimedBus.flush_tx_buffer`: drop ``bus``'s frames not on the wire yet."""
+        selected = self._select()
+        keep = None
+        if selected is not None:
+            entry, start = selected
+            if start < self._now:
+                keep = entry
+        self._drop(lambda entry: entry.bus is bus and entry is not keep)
+
     # ------------------------------------------------------------ membership
 
     def _attach(self, bus: TimedBus) -> None:
@@ -804,6 +901,233 @@ def _copy_message(msg: Message, data: bytes | bytearray, channel: Channel) -> Me
     return copy
 
 
+def _refuse_driving(segment: Segment) -> RuntimeError:
+    return RuntimeError(
+        f"segment {segment.channel!r} runs on the wall clock and advances by itself; "
+        "open its first bus with clock='virtual' to drive its time")
+
+
+class WallSegment(Segment):
+    """A :class:`Segment` on the wall clock: it advances by itself (``time.monotonic``).
+
+    Created by the first :class:`TimedBus` on a channel opened with ``clock="wall"``
+    (or ``clock=None``, the default).  Every public method first delivers the frames
+    whose end time has passed; all of them hold the segment's lock, so buses on it
+    can be used from several threads.  The driver's methods (:meth:`advance`,
+    :meth:`advance_until`, :meth:`set_time`, :meth:`advance_through`) raise
+    :class:`RuntimeError`.  See the module docstring ("Clocks").
+    """
+
+    clock: ClassVar[str] = "wall"
+
+    def __init__(self, channel: Channel, bitrate: int, data_bitrate: int | None = None) -> None:
+        #: Guards everything below; receivers wait on it for deliveries.
+        self._cond = threading.Condition(threading.RLock())
+        self._stamp = 0.0  # the timestamp of the frame being delivered
+        origin_ns = time.time_ns()
+        self._mono0 = time.monotonic_ns()
+        self._ticks_per_ns = 0  # the clock reads 0 until Segment.__init__ sets the tick rate
+        super().__init__(channel, bitrate, data_bitrate)
+        self._ticks_per_ns = self.ticks_per_second // 10**9
+        #: ``time.time()`` at tick 0: a delivered frame's timestamp is this plus its end.
+        self.time_origin = origin_ns / 10**9
+        self._epoch_ticks: Final = origin_ns * self._ticks_per_ns
+
+    def __repr__(self) -> str:
+        return super().__repr__()[:-1] + ", clock='wall')"
+
+    # ------------------------------------------------------------ the clock
+
+    def _wall_ticks(self) -> int:
+        return (time.monotonic_ns() - self._mono0) * self._ticks_per_ns
+
+    def _sync(self) -> None:
+        """Catch up with the wall clock: deliver every frame that has ended by now.
+
+        The caller holds the lock."""
+        if self._advance_until_ticks(self._wall_ticks()):
+            self._cond.notify_all()
+
+    def _deliver(self, entry: _Entry, start: int) -> None:
+        stamp = (start + entry.ticks + self._epoch_ticks) / self.ticks_per_second
+        self._stamp = stamp  # read by the receivers' copying appends (see _route)
+        super()._deliver(entry, start)
+        entry.msg.timestamp = stamp
+        bus = entry.bus
+        if bus.receive_own_messages:
+            bus.inbox[-1].timestamp = stamp  # the echo, appended last
+
+    def _route(self, sender: TimedBus, msg: Message) -> _Route:
+        """As :meth:`Segment._route`, but each receiver gets a private copy."""
+        route = super()._route(sender, msg)
+        route = _Route(tuple(self._copying_append(b) for b in route.receivers),
+                       route.receivers)
+        aid = msg.arbitration_id
+        sender._routes[aid if not msg.is_extended_id else ~aid] = route
+        return route
+
+    def _copying_append(self, bus: TimedBus) -> Callable[[Message], None]:
+        append = bus.inbox.append
+        channel = self.channel
+
+        def deliver(msg: Message) -> None:
+            copy = _copy_message(msg, msg.data, channel)
+            copy.timestamp = self._stamp
+            append(copy)
+
+        return deliver
+
+    # ------------------------------------------------------ what buses call
+
+    def _send(self, bus: TimedBus, msg: Message) -> None:
+        """:meth:`TimedBus.send` on the wall clock: queue ``msg`` now, wake the receivers."""
+        with self._cond:
+            if not bus._open:
+                raise CanOperationError("Cannot operate on a closed bus")
+            self._sync()
+            if bus._off_until != _NOT_OFF and (
+                    Segment.error_state(self, bus) is ErrorState.BUS_OFF):
+                raise CanOperationError(f"{bus!r} is bus-off")
+            self._enqueue(bus, msg)
+            self._cond.notify_all()  # a waiting receiver must look at the new next end
+
+    def _receive(self, bus: TimedBus, timeout: float | None) -> Message | None:
+        """:meth:`TimedBus.recv` on the wall clock: wait up to ``timeout`` for a frame."""
+        cond = self._cond
+        with cond:
+            if not bus._open:
+                raise CanOperationError("Cannot operate on a closed bus")
+            inbox = bus.inbox
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while True:
+                self._sync()
+                if inbox:
+                    return inbox.popleft()
+                if not bus._open:  # shut down while this thread waited
+                    return None
+                wait = None
+                if deadline is not None:
+                    wait = deadline - time.monotonic()
+                    if wait <= 0:
+                        return None
+                end = Segment.next_delivery_ticks(self)
+                if end is not None:  # wake when the next transmission ends
+                    until = max(end - self._wall_ticks(), 0) / self.ticks_per_second
+                    if wait is None or until < wait:
+                        wait = until
+                cond.wait(wait)
+
+    def _filter_inbox(self, bus: TimedBus) -> None:
+        with self._cond:
+            super()._filter_inbox(bus)
+
+    def _flush_tx(self, bus: TimedBus) -> None:
+        with self._cond:
+            self._sync()
+            super()._flush_tx(bus)
+
+    def _attach(self, bus: TimedBus) -> None:
+        with self._cond:
+            self._sync()  # the frames that ended before it joined are not for it
+            super()._attach(bus)
+
+    def _detach(self, bus: TimedBus) -> None:
+        with self._cond:
+            self._sync()
+            super()._detach(bus)
+            bus.inbox.clear()
+            self._cond.notify_all()  # a thread waiting in its recv returns
+
+    # ------------------------------------------- the public API, under the lock
+
+    @property
+    def now(self) -> float:
+        """Current segment time in seconds: ``time.monotonic()`` since the segment's creation."""
+        with self._cond:
+            self._sync()
+            return self._now / self.ticks_per_second
+
+    @property
+    def now_ticks(self) -> int:
+        """Current segment time in ticks."""
+        with self._cond:
+            self._sync()
+            return self._now
+
+    @property
+    def idle_since(self) -> float:
+        """End of the last completed transmission, in seconds."""
+        with self._cond:
+            self._sync()
+            return self._idle / self.ticks_per_second
+
+    @property
+    def buses(self) -> tuple[TimedBus, ...]:
+        """The open buses on this segment, in the order they joined."""
+        with self._cond:
+            return tuple(self._buses)
+
+    def pending(self) -> int:
+        """Number of frames queued and not yet delivered (the one on the wire included)."""
+        with self._cond:
+            self._sync()
+            return super().pending()
+
+    def next_delivery_ticks(self) -> int | None:
+        """End time, in ticks, of the next transmission, or ``None`` if nothing is pending."""
+        with self._cond:
+            self._sync()
+            return super().next_delivery_ticks()
+
+    def error_state(self, bus: TimedBus) -> ErrorState:
+        """Fault-confinement state of ``bus`` now."""
+        with self._cond:
+            self._sync()
+            return super().error_state(bus)
+
+    def inject_error(self, bus: TimedBus, transmit: bool = True) -> ErrorState:
+        """As :meth:`Segment.inject_error`, now; held frames wait for the recovery."""
+        with self._cond:
+            self._sync()
+            state = super().inject_error(bus, transmit)
+            self._cond.notify_all()  # the next delivery may have moved
+            return state
+
+    def recovery_time(self, bus: TimedBus) -> float | None:
+        """When a bus-off ``bus`` recovers (segment seconds), or ``None`` if it is not bus-off."""
+        with self._cond:
+            self._sync()
+            return super().recovery_time(bus)
+
+    def reset_stats(self) -> None:
+        """Forget the statistics gathered so far (the clock and queued frames are kept)."""
+        with self._cond:
+            self._sync()
+            super().reset_stats()
+
+    def stats(self) -> dict[str, Any]:
+        """As :meth:`Segment.stats`, up to now (``now`` and ``elapsed`` in segment seconds)."""
+        with self._cond:
+            self._sync()
+            return super().stats()
+
+    def advance(self) -> bool:
+        """Refused: the wall clock advances by itself (:class:`RuntimeError`)."""
+        raise _refuse_driving(self)
+
+    def advance_until(self, t: float) -> int:
+        """Refused: the wall clock advances by itself (:class:`RuntimeError`)."""
+        raise _refuse_driving(self)
+
+    def set_time(self, t: float) -> int:
+        """Refused: the wall clock advances by itself (:class:`RuntimeError`)."""
+        raise _refuse_driving(self)
+
+    def advance_through(self, t: float) -> bool:
+        """Refused: the wall clock advances by itself (:class:`RuntimeError`)."""
+        raise _refuse_driving(self)
+
+
 def get_segment(channel: Channel) -> Segment:
     """The segment currently shared by the open buses on ``channel`` (KeyError if none)."""
     with _segments_lock:
@@ -811,7 +1135,7 @@ def get_segment(channel: Channel) -> Segment:
 
 
 class TimedBus(BusABC):
-    """A python-can bus on a :class:`Segment`: bitrate, arbitration and busy time in virtual time.
+    """A python-can bus on a :class:`Segment`: bitrate, arbitration and busy time.
 
     :param channel: any hashable; buses with the same channel share a segment.
     :param bitrate: bit/s.  The first bus on a channel sets the segment's
@@ -827,9 +1151,17 @@ class TimedBus(BusABC):
         by a bus opened without ``fd=True``, raises :class:`ValueError`.
     :param data_bitrate: the FD data phase's bit/s (needs ``fd=True``; default
         2 Mbit/s for a new segment, the segment's for a later bus).
+    :param clock: ``"wall"``: the segment runs on the wall clock by itself
+        (:class:`WallSegment`), and the bus behaves as python-can's other buses
+        (``recv(timeout)`` waits, ``send_periodic``, :class:`can.Notifier`).
+        ``"virtual"``: a driver moves the segment's time (:class:`Segment`).
+        The first bus on a channel sets the segment's clock; a later bus naming
+        the other one raises :class:`ValueError`; ``None`` (the default) adopts
+        the segment's clock, and gives a new segment the wall clock.
 
-    ``send`` queues the frame at ``segment.now``; ``recv`` never waits.  See
-    the module docstring for the full semantics.
+    ``send`` queues the frame at ``segment.now``; ``recv`` waits on the wall
+    clock and never waits in virtual time.  See the module docstring for the
+    full semantics.
     """
 
     def __init__(
@@ -840,8 +1172,11 @@ class TimedBus(BusABC):
         can_filters: Any = None,
         fd: bool = False,
         data_bitrate: int | None = None,
+        clock: str | None = None,
         **kwargs: Any,
     ) -> None:
+        if clock is not None and clock not in CLOCKS:
+            raise ValueError(f"clock must be 'wall' or 'virtual' (or None), got {clock!r}")
         if bitrate is not None:
             bitrate = _check_bitrate(bitrate)
         self._fd = bool(fd)
@@ -850,6 +1185,11 @@ class TimedBus(BusABC):
                 raise ValueError("data_bitrate is the CAN FD data phase's: give fd=True too")
             data_bitrate = _check_bitrate(data_bitrate)
         self._open = False
+        # open and in virtual time: send and recv take the fast path (one test, as
+        # the check for a closed bus it replaces)
+        self._fast = False
+        #: The wall-clock segment this bus is on, or None in virtual time.
+        self._wall: WallSegment | None = None
         #: Frames delivered to this bus and not yet received, oldest first. A lockstep
         #: driver may look at it to see who has frames; take them with :meth:`recv`.
         self.inbox: deque[Message] = deque()
@@ -867,9 +1207,14 @@ class TimedBus(BusABC):
             if segment is None:
                 if self._fd and data_bitrate is None:
                     data_bitrate = DEFAULT_DATA_BITRATE
-                segment = Segment(channel, 500_000 if bitrate is None else bitrate,
-                                  data_bitrate)
+                kind = Segment if clock == "virtual" else WallSegment
+                segment = kind(channel, 500_000 if bitrate is None else bitrate, data_bitrate)
                 _segments[channel] = segment
+            elif clock is not None and clock != segment.clock:
+                raise ValueError(
+                    f"segment {channel!r} runs on the {segment.clock} clock; cannot join it "
+                    f"with clock={clock!r} (the first bus on a channel sets its clock; "
+                    "clock=None adopts it)")
             elif bitrate is not None and bitrate != segment.bitrate:
                 raise ValueError(
                     f"segment {channel!r} runs at {segment.bitrate} bit/s; "
@@ -883,8 +1228,11 @@ class TimedBus(BusABC):
                     f"segment {channel!r} has its data phase at {segment.data_bitrate} "
                     f"bit/s; cannot join it at {data_bitrate} bit/s")
             self.segment: Segment = segment
+            if isinstance(segment, WallSegment):
+                self._wall = segment
             segment._attach(self)
             self._open = True
+            self._fast = self._wall is None
         self.channel_info = f"Timed CAN segment {channel!r} at {segment.bitrate} bit/s" + (
             f", CAN FD data phase at {segment.data_bitrate} bit/s" if segment.data_bitrate
             else "")
@@ -901,47 +1249,71 @@ class TimedBus(BusABC):
         if not self._open:
             raise CanOperationError("Cannot operate on a closed bus")
 
+    def _wall_segment(self) -> WallSegment:
+        """The wall-clock segment of a bus off the fast path (raises if the bus is closed)."""
+        wall = self._wall
+        if not self._open or wall is None:
+            raise CanOperationError("Cannot operate on a closed bus")
+        return wall
+
     def send(self, msg: Message, timeout: float | None = None) -> None:
-        """Queue ``msg`` (copied) at ``segment.now``; it is delivered when the segment advances.
+        """Queue ``msg`` (copied) at ``segment.now``; it is delivered when the segment advances
+        (on the wall clock: by itself, once its wire time has passed).
 
         Raises :class:`can.CanOperationError` if the bus is closed or bus-off,
         :class:`ValueError` for CAN FD, error frames, or an invalid ID/DLC/payload.
         ``timeout`` is ignored: the transmit queue is unbounded.
         """
-        if not self._open:
-            raise CanOperationError("Cannot operate on a closed bus")
+        if not self._fast:  # closed, or on the wall clock
+            self._wall_segment()._send(self, msg)
+            return
         if self._off_until != _NOT_OFF and self.error_state is ErrorState.BUS_OFF:
             raise CanOperationError(f"{self!r} is bus-off")
         self.segment._enqueue(self, msg)
 
     def recv(self, timeout: float | None = None) -> Message | None:
-        """The next delivered frame, or ``None``; never waits.
+        """The next delivered frame, or ``None``.
 
+        In virtual time it never waits.  On the wall clock it waits up to
+        ``timeout`` seconds (``None``: for ever) for a frame to be delivered.
         Acceptance filters (``can_filters``, :meth:`set_filters`) act on
         delivery, as a CAN controller's hardware filters do, so the inbox holds
-        only frames that pass them. The returned message is shared with the
-        other receivers: do not mutate it.
+        only frames that pass them. In virtual time the returned message is
+        shared with the other receivers: do not mutate it.
         """
-        if not self._open:
-            raise CanOperationError("Cannot operate on a closed bus")
+        if not self._fast:  # closed, or on the wall clock
+            return self._wall_segment()._receive(self, timeout)
         inbox = self.inbox
         return inbox.popleft() if inbox else None
 
     def _apply_filters(self, filters: Any) -> None:
         """Filters in "hardware": applied when the segment delivers (and to the inbox now)."""
+        if self._open:
+            self.segment._filter_inbox(self)
+        else:
+            self._keep_matching()
+
+    def _keep_matching(self) -> None:
+        """Drop the frames in the inbox that the acceptance filters do not pass."""
         if self._filters is not None and self.inbox:
             kept = [m for m in self.inbox if self._matches_filters(m)]
             self.inbox.clear()
             self.inbox.extend(kept)
-        if self._open:
-            self.segment._forget_routes()
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
-        self._check_if_open()
+        if not self._fast:
+            return self._wall_segment()._receive(self, timeout), True
         return (self.inbox.popleft() if self.inbox else None), True  # filtered on delivery
 
     def __iter__(self) -> Iterator[Message]:
-        """Drain the inbox (frames passing the filters), then stop."""
+        """Virtual time: drain the inbox (frames passing the filters), then stop.
+
+        On the wall clock: yield frames as they arrive, for ever (as python-can's
+        buses do).
+        """
+        if self._wall is not None:
+            yield from super().__iter__()
+            return
         while True:
             msg = self.recv(0)
             if msg is None:
@@ -949,7 +1321,14 @@ class TimedBus(BusABC):
             yield msg
 
     def pending_rx(self) -> int:
-        """Frames waiting in this bus's inbox (they passed the acceptance filters)."""
+        """Frames waiting in this bus's inbox (they passed the acceptance filters).
+
+        On the wall clock the segment first delivers the frames that have ended by now."""
+        wall = self._wall
+        if wall is not None and self._open:
+            with wall._cond:
+                wall._sync()
+                return len(self.inbox)
         return len(self.inbox)
 
     def flush_tx_buffer(self) -> None:
@@ -958,14 +1337,7 @@ class TimedBus(BusABC):
         A frame whose transmission started before ``segment.now`` stays.
         """
         self._check_if_open()
-        segment = self.segment
-        selected = segment._select()
-        keep = None
-        if selected is not None:
-            entry, start = selected
-            if start < segment._now:
-                keep = entry
-        segment._drop(lambda entry: entry.bus is self and entry is not keep)
+        self.segment._flush_tx(self)
 
     # ------------------------------------------------------ fault confinement
 
@@ -1013,6 +1385,7 @@ class TimedBus(BusABC):
         if not self._open:
             return
         self._open = False
+        self._fast = False
         segment = self.segment
         with _segments_lock:
             segment._detach(self)

@@ -81,6 +81,8 @@ class BusConfig:
         gave them (a node's step time) instead of the time of sending.
         """
         kwargs: dict[str, Any] = dict(self.kwargs)
+        if self.interface == "timed":
+            kwargs.setdefault("clock", "virtual")  # the lockstep driver owns the segment's time
         if virtual_time and self.interface in ("virtual", "remote"):
             # Virtual time: frames keep the step time their sender stamped
             # (a remote server hands this on to its virtual bus).

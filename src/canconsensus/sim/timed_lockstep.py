@@ -62,7 +62,8 @@ class BusFaults:
         self.babbler: can.BusABC | None = None
         self.done = not self.pending
         self.deadline_rank = 0
-        self._held: set[str] = set()
+        #: the nodes a masquerade holds bus-off
+        self.held: set[str] = set()
 
     def next_wakeup(self) -> float | None:
         return self.pending[0].start_s if self.pending else None
@@ -75,7 +76,10 @@ class BusFaults:
             fault = self.pending.pop(0)
             if fault.kind == "babble":
                 if self.babbler is None:
-                    self.babbler = BusConfig("timed", self.channel).open(self.channel)
+                    # it adopts the segment's bitrate (a babble at 250 kbit/s failed to
+                    # join at the timed bus's default 500 kbit/s)
+                    self.babbler = BusConfig("timed", self.channel, kwargs={"bitrate": None}
+                                             ).open(self.channel)
                 data = bytes([0x55] * 8)
                 bits = data_frame_bits(BABBLE_ID, data)
                 bitrate = self.babbler.segment.bitrate  # type: ignore[attr-defined]
@@ -92,8 +96,8 @@ class BusFaults:
                     bus.segment.inject_error(bus, transmit=True)  # type: ignore[attr-defined]
                 recovery = bus.segment.recovery_time(bus)  # type: ignore[attr-defined]
                 if fault.kind == "masquerade":
-                    if fault.node not in self._held:  # one event: the victim taken off
-                        self._held.add(fault.node)
+                    if fault.node not in self.held:  # one event: the victim taken off
+                        self.held.add(fault.node)
                         self.events.append({"t": t, "node": fault.node, "kind": "masquerade",
                                             "id": -1, "detail": "held bus-off by error "
                                             "frames; the attacker speaks in its place"})
@@ -214,7 +218,15 @@ def drive_timed(
                 poll_all = True
                 continue
         if t_wake == inf:
-            waiting = ", ".join(n.name for n in workers if not n.done)
+            stuck = [n for n in workers if not n.done]
+            held = bus_faults.held if bus_faults is not None else set()
+            if plant.done and stuck and all(n.name in held for n in stuck):
+                # A masquerade's victim, held bus-off, heard neither the last SYNC frames
+                # nor the end of the run: it ends where it was cut off.
+                for node in stuck:
+                    node.done = True
+                continue
+            waiting = ", ".join(n.name for n in stuck)
             raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
         for seg in segments:
             seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock

@@ -133,7 +133,7 @@ class AttackerNode(Node):
 
     def _value(self, aid: int, signal: str, raw: float) -> int:
         low, high = self._ranges[(aid, signal)]
-        return int(min(max(round(raw), low), high))
+        return round(min(max(raw, low), high))  # inf: the signal's largest value
 
     def _spoof(self, spoof: Spoof, n: int, target: int, kind: str) -> None:
         cls = spoof.cls
