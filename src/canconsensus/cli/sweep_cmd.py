@@ -10,10 +10,14 @@ from typing import Any, TypeVar
 
 from canconsensus.cli.common import check_out_dir, positive_float, probability
 from canconsensus.studies.sweep import (
+    CAN_MODES,
+    DATA_BITRATE_RANGE,
     DEFAULT_BUS,
     DEFAULT_TARGET_ERROR,
+    DEFAULT_X,
     SWEEP_BUSES,
     SWEEP_KINDS,
+    X_AXES,
     build_grid,
     front_table,
     load_base,
@@ -53,6 +57,25 @@ def _int_at_least(lo: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def _can_mode(text: str) -> str:
+    value = text.lower()
+    if value not in CAN_MODES:
+        raise argparse.ArgumentTypeError(
+            f"unknown CAN mode {text!r}; choose from {', '.join(CAN_MODES)}")
+    return value
+
+
+def _data_bitrate(text: str) -> int:
+    lo, hi = DATA_BITRATE_RANGE
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer bitrate (bit/s): {text!r}") from None
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"must be in {lo}..{hi} bit/s, got {value}")
+    return value
 
 
 def _switch(text: str) -> bool:
@@ -96,6 +119,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="run each point on the timed bus at the scenario's bitrate (default: "
                         "it models arbitration and the bitrate) or on python-can's virtual "
                         "bus")
+    p.add_argument("--x", choices=tuple(X_AXES), default=None, dest="x_axis",
+                   help="the Pareto front's and plot's x axis: bits (bits per second on the "
+                   "wire, the default) or bus-load (the share of time on the wire: with CAN "
+                   "FD's two bitrates bits alone no longer give time)")
     g = p.add_argument_group("axes")
     g.add_argument("--quantizers", type=_list_of(_kind, "quantizer kinds"), metavar="LIST",
                    help=f"from {', '.join(SWEEP_KINDS)} (float32: 32-bit float states with "
@@ -121,6 +148,18 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     g.add_argument("--loss", type=_list_of(probability, "probabilities"), metavar="LIST",
                    help="probabilities that a STATE frame is lost (as run --loss; drawn "
                    "from the seed)")
+    g.add_argument("--can", type=_list_of(_can_mode, "CAN modes"), metavar="LIST",
+                   help="classic, fd or classic,fd: classic CAN or CAN FD frames (the same "
+                   "codewords; FD frames carry a data phase at --data-bitrate)")
+    g.add_argument("--data-bitrate", type=_list_of(_data_bitrate, "bitrates"), metavar="LIST",
+                   help="CAN FD data-phase bitrates (bit/s), e.g. 2000000,5000000; FD points "
+                   "only (classic points run once)")
+    g.add_argument("--secoc", type=_list_of(_switch, "on/off values"), metavar="LIST",
+                   help="SecOC: off, on or off,on. On authenticates every frame (a 24-bit MAC "
+                   "and 8-bit freshness, as run --secoc, or the scenario's own) and so runs "
+                   "CAN FD; without --can on a classic scenario every point runs FD, so that "
+                   "each on point has its off twin. Keys are drawn from each point's seed "
+                   "(study keys, not secret). The cost is printed after the front")
     g.add_argument("--duration", type=positive_float, metavar="S", help="run length (s)")
     p.set_defaults(func=run)
 
@@ -129,19 +168,21 @@ _AXES = (("quantizers", "quantizers"), ("state_bits", "state_bits"), ("period", 
          ("seeds", "seeds"), ("omega", "omegas"), ("input_bits", "input_bits"),
          ("followers", "followers"),
          ("event_triggered", "event_triggered"), ("loss", "loss"),
+         ("can", "can"), ("data_bitrate", "data_bitrate"), ("secoc", "secoc"),
          ("duration", "duration_s"))
 
 
 def run(args: argparse.Namespace) -> int:
     study: dict[str, Any] = load_study(args.study) if args.study else {}
     base = load_base(args.scenario, study)
-    axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error")}
+    axes = {k: v for k, v in study.items() if k not in ("scenario", "target_error", "x")}
     for flag, name in _AXES:
         value = getattr(args, flag, None)
         if value is not None:
             axes[name] = value
     grid = build_grid(base, axes)
     target = args.target_error or study.get("target_error") or DEFAULT_TARGET_ERROR
+    x_axis = args.x_axis or study.get("x") or DEFAULT_X
     out: Path = args.out or Path("canconsensus-out") / f"sweep-{base.name}"
     check_out_dir(out)  # run_sweep makes it, once the points are valid
     if args.scheduler:
@@ -152,11 +193,11 @@ def run(args: argparse.Namespace) -> int:
     # or prints this: a bad point or no cluster is the one line on stderr.
     outcome = run_sweep(
         base, grid, out, jobs=args.jobs, scheduler=args.scheduler, target_error=target,
-        progress=sys.stderr, plots=not args.no_plots, bus=args.bus,
+        progress=sys.stderr, plots=not args.no_plots, bus=args.bus, x=x_axis,
         banner=(f"sweep: {base.name}: {len(grid.points())} grid entries on the {args.bus} bus "
                 f"{where} -> {out}"),
     )
-    print(front_table(outcome.rows, outcome.headline), end="")
+    print(front_table(outcome.rows, outcome.headline, x=x_axis), end="")
     print(f"{outcome.total} points: {outcome.ran} ran, {outcome.skipped} resumed, "
           f"{len(outcome.failed)} failed, wall time {outcome.wall_time_s:.1f} s -> {out}")
     for failure in outcome.failed:

@@ -9,9 +9,19 @@ from typing import Any
 
 from canconsensus.consensus.quantizers import QUANTIZER_NAMES, omega_for_bits
 from canconsensus.errors import CanConsensusError
-from canconsensus.scenario.model import Scenario, with_followers
+from canconsensus.scenario.attacks import SecocParams
+from canconsensus.scenario.model import MAX_DATA_BITRATE, Scenario, with_followers
 
 FLOAT32 = "float32"
+#: The ``can`` axis: classic CAN, or CAN FD (``[can] fd = true``) at the data bitrates of
+#: the ``data_bitrate`` axis.
+CAN_MODES = ("classic", "fd")
+#: What a scenario accepts as ``can.data_bitrate`` (bit/s).
+DATA_BITRATE_RANGE = (1000, MAX_DATA_BITRATE)
+#: The ``secoc`` axis's "on" on a scenario without SecOC of its own: ``run --secoc``'s
+#: 24-bit MAC and 8-bit freshness (32 bits after every payload).
+SECOC_DEFAULT = {"mac_bits": SecocParams().mac_bits,
+                 "freshness_bits": SecocParams().freshness_bits}
 #: The sweep's kinds: every input quantizer, then the float32 state baseline.
 SWEEP_KINDS = (
     "adaptive", "dynamic-uniform", "logarithmic", "uniform", "hysteresis", FLOAT32,
@@ -32,13 +42,39 @@ class SweepGrid:
     followers: tuple[int | None, ...] = (None,)  # None: the scenario's own graph
     event_triggered: tuple[bool | None, ...] = (None,)  # None: the scenario's own setting
     loss: tuple[float | None, ...] = (None,)  # None: the scenario's own faults
+    can: tuple[str | None, ...] = (None,)  # None: the scenario's own (classic or FD)
+    data_bitrate: tuple[int | None, ...] = (None,)  # None: the scenario's own; FD points only
+    secoc: tuple[bool | None, ...] = (None,)  # None: the scenario's own; on forces FD
     duration_s: float | None = None  # None: the scenario's own duration
 
     def __post_init__(self) -> None:
         for name in ("quantizers", "state_bits", "periods", "seeds", "omegas", "input_bits",
-                     "followers", "event_triggered", "loss"):
+                     "followers", "event_triggered", "loss", "can", "data_bitrate",
+                     "secoc"):
             if not getattr(self, name):
                 raise CanConsensusError(f"sweep: {name}: needs at least one value")
+        for mode in self.can:
+            if mode is not None and mode not in CAN_MODES:
+                raise CanConsensusError(
+                    f"sweep: can: unknown mode {mode!r}; choose from {', '.join(CAN_MODES)}"
+                )
+        for on in self.secoc:
+            if on is not None and not isinstance(on, bool):
+                raise CanConsensusError(f"sweep: secoc: must hold true or false, got {on!r}")
+        if True in self.secoc and set(self.can) == {"classic"}:
+            raise CanConsensusError(
+                "sweep: secoc: SecOC points run CAN FD (the MAC and freshness value do not "
+                "fit beside a classic 8-byte frame's fields), but can holds classic only: "
+                "add fd"
+            )
+        lo, hi = DATA_BITRATE_RANGE
+        for rate in self.data_bitrate:
+            if rate is not None and (isinstance(rate, bool) or not isinstance(rate, int)
+                                     or not lo <= rate <= hi):
+                raise CanConsensusError(
+                    f"sweep: data_bitrate: must hold integers in {lo}..{hi} (bit/s), "
+                    f"got {rate!r}"
+                )
         if any(o is not None for o in self.omegas) and any(
             b is not None for b in self.input_bits
         ):
@@ -55,18 +91,27 @@ class SweepGrid:
 
     def points(self) -> list[SweepPoint]:
         out: list[SweepPoint] = []
-        for kind, bits, event, period, omega, in_bits, followers, loss, seed in product(
-            self.quantizers, self.state_bits, self.event_triggered, self.periods, self.omegas,
-            self.input_bits, self.followers, self.loss, self.seeds,
-        ):
+        # classic CAN has no data phase: one classic setup, however many data bitrates
+        can_setups = list(dict.fromkeys((mode, None if mode == "classic" else rate)
+                                        for mode in self.can for rate in self.data_bitrate))
+        # SecOC needs FD: no classic point with SecOC on (classic-off, fd-off, fd-on)
+        setups = [(mode, rate, on) for mode, rate in can_setups for on in self.secoc
+                  if not (on and mode == "classic")]
+        head = product(self.quantizers, self.state_bits, self.event_triggered, self.periods,
+                       self.omegas, self.input_bits)
+        tail = list(product(self.followers, self.loss, setups, self.seeds))
+        for (kind, bits, event, period, omega, in_bits), (followers, loss, (mode, rate, on),
+                                                          seed) in product(head, tail):
             f32 = kind == FLOAT32
             out.append(SweepPoint(
                 quantizer=kind, state_bits=None if f32 else bits,
                 event_triggered=None if f32 else event, control_period_s=period, seed=seed,
                 omega=omega, input_bits=in_bits, followers=followers,
-                duration_s=self.duration_s, loss=loss,
+                duration_s=self.duration_s, loss=loss, can=mode, data_bitrate=rate,
+                secoc=on,
             ))
-        return list(dict.fromkeys(out))  # float32 ignores bits and events: drop its repeats
+        # float32 ignores bits and events: drop its repeats
+        return list(dict.fromkeys(out))
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -75,7 +120,8 @@ class SweepGrid:
             "omegas": list(self.omegas), "input_bits": list(self.input_bits),
             "followers": list(self.followers),
             "event_triggered": list(self.event_triggered), "loss": list(self.loss),
-            "duration_s": self.duration_s,
+            "can": list(self.can), "data_bitrate": list(self.data_bitrate),
+            "secoc": list(self.secoc), "duration_s": self.duration_s,
         }
 
 
@@ -93,6 +139,9 @@ class SweepPoint:
     event_triggered: bool | None = None
     loss: float | None = None
     input_bits: int | None = None
+    can: str | None = None  # "classic", "fd"; None: the scenario's own
+    data_bitrate: int | None = None  # FD's data phase (bit/s); None: the scenario's own
+    secoc: bool | None = None  # SecOC on (and so FD) or off; None: the scenario's own
 
     def label(self) -> str:
         if self.quantizer == FLOAT32:
@@ -112,8 +161,41 @@ class SweepPoint:
             parts.append(f"N={self.followers}")
         if self.loss is not None:
             parts.append(f"loss={self.loss:g}")
+        if self.can is not None:
+            parts.append(self.can)
+        if self.data_bitrate is not None:
+            parts.append(f"data={rate_text(self.data_bitrate)}bit/s")
+        if self.secoc is not None:
+            parts.append("secoc" if self.secoc else "no-secoc")
         parts.append(f"seed={self.seed}")
         return " ".join(parts)
+
+
+def rate_text(bitrate: float, space: str = "") -> str:
+    """A bitrate, short: 2M, 2.5M, 500k (bit/s); ``space`` goes before the prefix
+    (``rate_text(2e6, " ") + "bit/s"``: 2 Mbit/s)."""
+    if bitrate >= 1e6:
+        return f"{bitrate / 1e6:g}{space}M"
+    if bitrate >= 1e3:
+        return f"{bitrate / 1e3:g}{space}k"
+    return f"{bitrate:g}{space}"
+
+
+def point_is_fd(base: Scenario, point: SweepPoint) -> bool:
+    """Whether a point runs CAN FD: SecOC on, else its ``can`` value, else the base
+    scenario's own."""
+    if point.secoc:
+        return True
+    return point.can == "fd" if point.can is not None else bool(base.fd)
+
+
+def secoc_params(base: Scenario) -> dict[str, int]:
+    """What a SecOC "on" point sets ``protection.secoc`` to: the base scenario's own MAC
+    and freshness widths if it has SecOC, else :data:`SECOC_DEFAULT` (24 and 8 bits)."""
+    own = getattr(base, "secoc", None)
+    if own is None:
+        return dict(SECOC_DEFAULT)
+    return {"mac_bits": own.mac_bits, "freshness_bits": own.freshness_bits}
 
 
 def default_grid(scenario: Scenario) -> SweepGrid:
@@ -177,6 +259,21 @@ def point_scenario(base: Scenario, point: SweepPoint) -> Scenario:
         extra["quantizer"] = {"omega": omega}
     if point.loss is not None:
         extra["faults"] = {"loss_state": point.loss}
+    can: dict[str, Any] = {}
+    if point.can is not None:
+        can["fd"] = point.can == "fd"
+    if point.secoc is not None:
+        if point.secoc and point.can == "classic":
+            raise CanConsensusError(f"sweep point {point.label()}: SecOC needs CAN FD, "
+                                    "not classic CAN")
+        extra["protection"]["secoc"] = secoc_params(base) if point.secoc else False
+        if point.secoc:
+            can["fd"] = True  # the authenticator does not fit a classic frame
+    if point.data_bitrate is not None and point_is_fd(base, point) and base.brs:
+        # classic CAN has no data phase, FD without BRS sends it at can.bitrate: ignored
+        can["data_bitrate"] = point.data_bitrate
+    if can:
+        extra["can"] = can
     try:
         scenario = base.with_overrides(
             quantizer=kind, duration_s=point.duration_s, state_coding=coding, extra=extra
@@ -212,9 +309,35 @@ def build_grid(
     Otherwise each axis given is swept and every other axis keeps the
     scenario's own value (:func:`scenario_grid`): ``--state-bits 4,8``
     alone runs the scenario's quantizer at 4 and 8 bits.
+
+    A data bitrate needs FD points with a bit-rate switch: ``data_bitrate`` with ``can``
+    classic alone, without ``can`` (or SecOC on) on a classic scenario, or on a scenario
+    with ``can.brs = false`` is an error (it would change nothing).
+
+    SecOC on needs CAN FD, so a ``secoc`` point that is on always runs FD: with ``can``
+    classic and fd, ``secoc`` off and on gives classic-off, fd-off and fd-on (no
+    classic-on); with ``can`` classic alone it is an error. Without a ``can`` axis on a
+    classic scenario, ``secoc`` with on runs every point on FD (``can`` = fd), the off
+    points too, so that each on point has its like-for-like off point (the cost of
+    authentication, not of FD's frame format); give ``can`` classic,fd to keep classic
+    points as well.
     """
     fields = SweepGrid.__dataclass_fields__
     chosen = {k: v for k, v in (axes or {}).items() if k in fields and v is not None}
     swept = {k for k in chosen if k != "duration_s"}
     base = scenario_grid(scenario) if swept else default_grid(scenario)
-    return SweepGrid(**{**{k: getattr(base, k) for k in fields}, **chosen})
+    if True in chosen.get("secoc", ()) and "can" not in chosen and not scenario.fd:
+        chosen["can"] = ("fd",)  # like for like: the off points on FD too
+    grid = SweepGrid(**{**{k: getattr(base, k) for k in fields}, **chosen})
+    if any(rate is not None for rate in grid.data_bitrate):
+        if not any(mode == "fd" or (mode is None and scenario.fd) for mode in grid.can):
+            raise CanConsensusError(
+                "sweep: data_bitrate: needs CAN FD points (--can fd or can = [\"fd\"], "
+                "or can.fd = true in the scenario)"
+            )
+        if not scenario.brs:
+            raise CanConsensusError(
+                "sweep: data_bitrate: the scenario has can.brs = false, so FD data phases "
+                "run at can.bitrate and a data bitrate changes nothing"
+            )
+    return grid

@@ -12,10 +12,11 @@ from typing import Any
 
 from canconsensus.files import replace_text, write_json
 from canconsensus.scenario.model import Scenario
-from canconsensus.studies.sweep.front import front_indices, front_table
+from canconsensus.studies.sweep.front import front_indices, front_table, x_costs
 from canconsensus.studies.sweep.grid import SweepGrid
 from canconsensus.studies.sweep.plot import plot_pareto
-from canconsensus.studies.sweep.point import COST_KEY, ERROR_KEY, PARAM_COLUMNS
+from canconsensus.studies.sweep.point import DEFAULT_X, ERROR_KEY, PARAM_COLUMNS
+from canconsensus.studies.sweep.secoc_cost import secoc_cost
 
 
 @dataclass
@@ -29,6 +30,8 @@ class SweepOutcome:
     failed: list[dict[str, Any]] = field(default_factory=list)
     interrupted: bool = False
     headline: dict[str, Any] = field(default_factory=dict)
+    # what SecOC adds, pair by pair (secoc_cost.secoc_cost); None: no point runs SecOC
+    secoc_cost: dict[str, Any] | None = None
     out_dir: Path | None = None
     wall_time_s: float = 0.0
 
@@ -62,12 +65,15 @@ def write_results(
     base: Scenario | None = None,
     grid: SweepGrid | None = None,
     plots: bool = True,
+    x: str = DEFAULT_X,
 ) -> None:
-    """results.csv, results.json, pareto.txt and (with ``plots``) pareto.png."""
+    """results.csv, results.json, pareto.txt and (with ``plots``) pareto.png; the front on
+    ``x`` (``bits`` or ``bus-load``)."""
     rows = outcome.rows
+    cost, _ = x_costs(x)
     write_csv(out_dir / "results.csv", rows)
-    front = [rows[i]["point_id"] for i in front_indices(rows)]
-    table = front_table(rows, outcome.headline)
+    front = [rows[i]["point_id"] for i in front_indices(rows, cost)]
+    table = front_table(rows, outcome.headline, x=x)
     replace_text(out_dir / "pareto.txt", table)
     write_json(out_dir / "results.json", {
         "scenario": base.name if base else None,
@@ -79,12 +85,15 @@ def write_results(
         "failed": outcome.failed,
         "interrupted": outcome.interrupted,
         "wall_time_s": outcome.wall_time_s,
-        "cost": COST_KEY,
+        "x": x,
+        "cost": cost,
         "error": ERROR_KEY,
         "pareto_front": front,
         "headline": outcome.headline,
+        "secoc_cost": secoc_cost(rows, outcome.headline),
         "columns": columns(rows),
         "rows": rows,
     })
     if plots and rows:
-        plot_pareto(rows, out_dir / "pareto.png", target_error=outcome.headline.get("target_error"))
+        plot_pareto(rows, out_dir / "pareto.png",
+                    target_error=outcome.headline.get("target_error"), x=x)

@@ -16,11 +16,13 @@ from canconsensus.studies.sweep.executors import (
     run_pool,
     run_serial,
 )
+from canconsensus.studies.sweep.front import x_costs
 from canconsensus.studies.sweep.grid import SweepGrid, point_scenario
 from canconsensus.studies.sweep.headline import DEFAULT_TARGET_ERROR, headline
-from canconsensus.studies.sweep.point import DEFAULT_BUS, SWEEP_BUSES, point_id
+from canconsensus.studies.sweep.point import DEFAULT_BUS, DEFAULT_X, SWEEP_BUSES, point_id
 from canconsensus.studies.sweep.progress import Progress
 from canconsensus.studies.sweep.results import SweepOutcome, write_results
+from canconsensus.studies.sweep.secoc_cost import secoc_cost
 from canconsensus.studies.sweep.storage import load_point, point_path, save_point
 
 
@@ -45,6 +47,7 @@ def run_sweep(
     plots: bool = True,
     banner: str | None = None,
     bus: str = DEFAULT_BUS,
+    x: str = DEFAULT_X,
 ) -> SweepOutcome:
     """Run every point of ``grid`` not yet in ``out_dir/points`` and write the results.
 
@@ -56,9 +59,13 @@ def run_sweep(
     (``outcome.interrupted``). ``banner`` goes to ``progress`` once the points
     are valid and the cluster is reached, so a failure before is its only line.
     Every point runs on ``bus`` (:data:`~canconsensus.studies.sweep.point.SWEEP_BUSES`).
+    The front, the headline and the plot rank the points on ``x``
+    (:data:`~canconsensus.studies.sweep.point.X_AXES`): ``bits`` (bits per second on the
+    wire) or ``bus-load`` (the share of time on the wire).
     """
     if bus not in SWEEP_BUSES:
         raise ParameterError(f"bus {bus!r}: a sweep runs on {' or '.join(SWEEP_BUSES)}")
+    cost, _ = x_costs(x)
     started = time.perf_counter()
     resolved: dict[str, Scenario] = {}
     for point in grid.points():  # validate every point before running any
@@ -121,7 +128,8 @@ def run_sweep(
         rows=ordered, total=len(resolved), ran=len(rows) - skipped, skipped=skipped,
         failed=failed, interrupted=interrupted, out_dir=out_dir,
     )
-    outcome.headline = headline(ordered, target_error)
+    outcome.headline = headline(ordered, target_error, cost=cost)
+    outcome.secoc_cost = secoc_cost(ordered, outcome.headline)
     outcome.wall_time_s = time.perf_counter() - started
-    write_results(out_dir, outcome, base=base, grid=grid, plots=plots)
+    write_results(out_dir, outcome, base=base, grid=grid, plots=plots, x=x)
     return outcome

@@ -11,7 +11,8 @@ from typing import Any
 from canconsensus.consensus.quantizers import MAX_INPUT_BITS
 from canconsensus.errors import ScenarioError
 from canconsensus.scenario.model import Scenario, load_scenario
-from canconsensus.studies.sweep.grid import SWEEP_KINDS
+from canconsensus.studies.sweep.grid import CAN_MODES, DATA_BITRATE_RANGE, SWEEP_KINDS
+from canconsensus.studies.sweep.point import X_AXES
 
 _STUDY_KEYS = {
     "scenario": "scenario", "quantizers": "quantizers", "state_bits": "state_bits",
@@ -19,8 +20,9 @@ _STUDY_KEYS = {
     "seeds": "seeds", "omega": "omegas", "omegas": "omegas", "input_bits": "input_bits",
     "followers": "followers",
     "event_triggered": "event_triggered",
-    "loss": "loss", "duration": "duration_s", "duration_s": "duration_s",
-    "target_error": "target_error",
+    "loss": "loss", "can": "can", "data_bitrate": "data_bitrate", "secoc": "secoc",
+    "duration": "duration_s", "duration_s": "duration_s",
+    "target_error": "target_error", "x": "x",
 }
 
 
@@ -29,10 +31,11 @@ def load_study(path: Path) -> dict[str, Any]:
 
     Keys: scenario (a built-in name or a path relative to the study file),
     quantizers, state_bits, period (or periods), seeds, omega, input_bits, followers,
-    event_triggered
-    (booleans),
-    loss, duration (a number), target_error (a number). Returns a dict
-    keyed like SweepGrid's fields, plus ``scenario`` and ``target_error``.
+    event_triggered (booleans), loss, can ("classic", "fd"), data_bitrate (bit/s, for
+    the FD points), secoc (booleans: SecOC off or on; on runs CAN FD), duration (a
+    number), target_error (a number), x (the Pareto front's x axis: "bits" or
+    "bus-load"). Returns a dict keyed like SweepGrid's
+    fields, plus ``scenario``, ``target_error`` and ``x``.
     """
     source = str(path)
     try:
@@ -68,6 +71,11 @@ def load_study(path: Path) -> dict[str, Any]:
             out[field_name] = str(candidate) if candidate.is_file() else value
         elif field_name in ("duration_s", "target_error"):
             out[field_name] = _positive_number(value, where)
+        elif field_name == "x":
+            if value not in X_AXES:
+                raise ScenarioError(f"{where}: must be one of {', '.join(X_AXES)}, "
+                                    f"got {value!r}")
+            out[field_name] = value
         else:
             values = value if isinstance(value, list) else [value]
             if not values:
@@ -87,7 +95,7 @@ def _positive_number(value: Any, where: str) -> float:
 # What a scenario accepts: states.position_bits, graph.followers, seed; an input codeword
 # as wide as a codebook may be (quantizers.MAX_INPUT_BITS).
 _INT_RANGES = {"state_bits": (2, 32), "input_bits": (2, MAX_INPUT_BITS), "followers": (1, 120),
-               "seeds": (0, 2**63 - 1)}
+               "seeds": (0, 2**63 - 1), "data_bitrate": DATA_BITRATE_RANGE}
 
 
 def _axis_value(name: str, value: Any, where: str) -> Any:
@@ -97,13 +105,18 @@ def _axis_value(name: str, value: Any, where: str) -> Any:
                 f"{where}: unknown kind {value!r}; choose from {', '.join(SWEEP_KINDS)}"
             )
         return value
+    if name == "can":
+        if value not in CAN_MODES:
+            raise ScenarioError(f"{where}: must hold {' or '.join(map(repr, CAN_MODES))}, "
+                                f"got {value!r}")
+        return value
     if name in _INT_RANGES:
         lo, hi = _INT_RANGES[name]
         if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
             span = "non-negative integers" if name == "seeds" else f"integers in {lo}..{hi}"
             raise ScenarioError(f"{where}: must hold {span}, got {value!r}")
         return value
-    if name == "event_triggered":
+    if name in ("event_triggered", "secoc"):
         if not isinstance(value, bool):
             raise ScenarioError(f"{where}: must hold true or false, got {value!r}")
         return value
