@@ -188,3 +188,14 @@ def test_a_wide_id_marked_standard_counts_as_the_extended_frame_it_must_be() -> 
                        error_state_indicator=msg.error_state_indicator)
     assert got["wire_bits"] == 2 * message_frame_bits(wide).total
     assert not math.isnan(got["bus_time_s"])
+
+
+@pytest.mark.multiprocess
+def test_fd_with_one_process_per_node_equals_the_one_process_run(tmp_path: Path) -> None:
+    """--fd reaches every node process (the scenario file they read says so)."""
+    one = run_folder(tmp_path / "one", "--fd")
+    many = run_folder(tmp_path / "many", "--fd", "--processes")
+    assert many["fd"] is True
+    assert many["fd_frames"] == many["frames"] == one["frames"]
+    for key in ("wire_bits", "wire_bits_data", "bus_time_s", "final_position_error"):
+        assert many[key] == one[key], key

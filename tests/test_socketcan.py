@@ -296,6 +296,28 @@ def test_kernel_acceptance_filters_pass_only_the_dbc_receivers_ids() -> None:
         node.shutdown()
 
 
+@pytest.mark.parametrize("processes", [False, True], ids=["one-process", "processes"])
+def test_can_fd_and_secoc_on_vcan0_equal_virtual(tmp_path: Path, processes: bool) -> None:
+    """CAN FD frames (and SecOC-authenticated ones) through a real kernel's vcan0 (MTU 72):
+    the trajectory and every wire figure of the virtual run, FD frames counted exactly."""
+    keys = tmp_path / "k.toml"
+    cli("keys", "paper", "-o", keys)
+    for extra in (["--fd", "--data-bitrate", "2000000"], ["--secoc", "--keys", keys]):
+        base = ["paper", "--duration", "2", *extra]
+        live, trajectory = run_folder(tmp_path / "virtual", *base)
+        flags = ["--processes"] if processes else []
+        summary, traj = run_folder(tmp_path / "vcan", *base, *flags, "-i", "socketcan",
+                                   "-c", "vcan0")
+        assert traj == trajectory
+        assert summary["fd"] is True
+        assert summary["fd_frames"] == summary["frames"] == live["frames"]
+        assert summary["kernel_rx_drops"] == 0
+        for key in ("wire_bits", "wire_bits_data", "bus_time_s", "bits_per_second"):
+            assert summary[key] == live[key], key
+        if "--secoc" in extra:
+            assert summary["secoc_rejected"] == {}
+
+
 @needs_canutils
 def test_candump_capture_replays_with_the_live_figures(tmp_path: Path, scenario_3s: Path) -> None:
     with capture(["candump", "-L", "vcan0"], tmp_path / "cap.log"):

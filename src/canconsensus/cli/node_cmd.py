@@ -144,7 +144,8 @@ def run(args: argparse.Namespace) -> int:
                 f"--collect-faults {args.collect_faults}: not a folder (the other nodes' "
                 "--result files are read from it)"
             )
-    config = bus_config(args)
+    # one bitrate and one frame format for the bus and the scenario (-b, --fd, can.fd)
+    config, scenario = bus_config(args).agreed(scenario)
     if config.channel is None:
         raise CanConsensusError("node: give the bus channel with -c (e.g. -c vcan0)")
     if scenario.plant_io == "separate" and config.plant_channel is None:

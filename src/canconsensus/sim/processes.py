@@ -127,9 +127,11 @@ def run_processes(
     work_dir.mkdir(parents=True, exist_ok=True)
     nodes_dir = work_dir / "nodes"
     nodes_dir.mkdir(exist_ok=True)
+    # the scenario as the bus flags leave it (--bitrate, --fd, --data-bitrate): the nodes
+    # read it from this file
+    config, scenario = (bus or BusConfig()).agreed(scenario)
     scenario_file = nodes_dir / "scenario.toml"
     scenario_file.write_text(scenario.to_toml(), encoding="utf-8")
-    config, scenario = (bus or BusConfig()).agreed(scenario)
     with contextlib.ExitStack() as stack:
         if config.interface == "virtual":
             # The virtual bus lives in one process; host it in a loopback server.
