@@ -15,10 +15,13 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
+import random
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -137,7 +140,7 @@ def raw_timed(schedule: list[tuple[int, can.Message]], n_buses: int, bitrate: in
     from canconsensus.plugins.timedbus import get_segment
 
     channel = "bench-raw-timed"
-    buses = [can.Bus(interface="timed", channel=channel, bitrate=bitrate)
+    buses = [can.Bus(interface="timed", channel=channel, bitrate=bitrate, clock="virtual")
              for _ in range(n_buses)]
     segment = get_segment(channel)
 
@@ -346,13 +349,245 @@ def bench_timed(repeats: int) -> dict[str, Any]:
                         "codec_floor": t_codec}}
 
 
-SECTIONS = {
+def _fd_lengths(frames: list[can.Message]) -> None:
+    from canconsensus.network.wire import message_frame_bits
+
+    for msg in frames:
+        message_frame_bits(msg)
+
+
+def _classic_lengths(frames: list[can.Message]) -> None:
+    from canconsensus.network.wire import frame_bits
+
+    for msg in frames:  # the plain bit-by-bit path of classic frames (no memo)
+        frame_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+
+
+def bench_fd(repeats: int) -> dict[str, Any]:
+    """CAN FD: exact two-phase lengths per second, and the timed FD co-simulation."""
+    paper = load_scenario("paper")
+    fd = paper.with_overrides(extra={"can": {"fd": True, "data_bitrate": 2_000_000}})
+    rng = random.Random(1)
+    # 20,000 frames of every FD length, new payloads (no memo can help), BRS on
+    sizes = (0, 8, 12, 16, 32, 64)
+    fd_frames = [can.Message(arbitration_id=rng.randrange(0x800), is_extended_id=False,
+                             data=rng.randbytes(sizes[k % len(sizes)]), is_fd=True,
+                             bitrate_switch=True) for k in range(20_000)]
+    classic = [can.Message(arbitration_id=rng.randrange(0x800), is_extended_id=False,
+                           data=rng.randbytes(8)) for _ in range(20_000)]
+    timed = BusConfig("timed", bitrate=500_000)
+    t_fd, t_classic, t_fd_run, t_classic_run = median_times(
+        [lambda: _fd_lengths(fd_frames), lambda: _classic_lengths(classic),
+         lambda: run_cosim(fd, bus=timed), lambda: run_cosim(paper, bus=timed)], repeats)
+    return {"fd_frame_bits_per_s": len(fd_frames) / t_fd,
+            "classic_frame_bits_per_s": len(classic) / t_classic,
+            "fd_vs_classic_frame_bits": (len(fd_frames) / t_fd) / (len(classic) / t_classic),
+            # the paper scenario on the timed bus, FD (500k/2M) over classic (500k)
+            "timed_fd_vs_timed_classic": t_fd_run / t_classic_run,
+            "seconds": {"fd_lengths": t_fd, "classic_lengths": t_classic,
+                        "timed_fd_run": t_fd_run, "timed_classic_run": t_classic_run}}
+
+
+def bench_secoc(repeats: int) -> dict[str, Any]:
+    """The SecOC co-simulation against the same FD run without it (virtual bus)."""
+    from canconsensus.consensus.roles import sending_nodes
+    from canconsensus.network.keys import generate_keys
+
+    fd = load_scenario("paper").with_overrides(extra={"can": {"fd": True}})
+    secoc = fd.with_overrides(extra={"protection": {"secoc": {"mac_bits": 24,
+                                                              "freshness_bits": 8}}})
+    nodes = sending_nodes(fd.graph.n_agents)
+    keys = generate_keys(nodes, random.Random(1).randbytes).keys_for(nodes)
+    t_plain, t_secoc = median_times(
+        [lambda: run_cosim(fd), lambda: run_cosim(secoc, keys=keys)], repeats)
+    return {"secoc_overhead": t_secoc / t_plain,
+            "seconds": {"fd": t_plain, "fd_secoc": t_secoc}}
+
+
+def _canconsensus(*args: str) -> None:
+    """One ``canconsensus`` command in a process of its own (this interpreter's, so the
+    installed package), stdout discarded; a failure raises with the command's last words."""
+    proc = subprocess.run([sys.executable, "-m", "canconsensus", *args], check=False,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if proc.returncode != 0:
+        tail = " | ".join(proc.stderr.strip().splitlines()[-3:])
+        raise RuntimeError(f"canconsensus {' '.join(args)}: exit {proc.returncode}: {tail}")
+
+
+def bench_command(repeats: int) -> dict[str, Any]:
+    """The whole ``canconsensus run`` command (start-up, run, logs, plots, run folder) from
+    the shell against the co-simulation alone in this process, on each bus."""
+    paper = load_scenario("paper")
+    timed = BusConfig("timed", bitrate=paper.bitrate)  # 500,000: the paper's own bitrate
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = iter(range(1_000_000))
+
+        def command(*extra: str) -> None:  # a fresh run folder each time
+            _canconsensus("run", "paper", *extra, "--out", str(Path(tmp) / str(next(runs))))
+
+        t_cmd, t_cosim, t_cmd_timed, t_cosim_timed = median_times(
+            [command, lambda: run_cosim(paper),
+             lambda: command("--bus", "timed", "--bitrate", str(timed.bitrate)),
+             lambda: run_cosim(paper, bus=timed)], repeats)
+    return {"command_overhead": t_cmd / t_cosim,
+            "command_overhead_timed": t_cmd_timed / t_cosim_timed,
+            "seconds": {"command": t_cmd, "cosim": t_cosim,
+                        "command_timed": t_cmd_timed, "cosim_timed": t_cosim_timed}}
+
+
+REALTIME_DURATION_S = 5.0
+
+
+def _realtime_jitter(processes: bool, tmp: Path, index: int) -> dict[str, float]:
+    """``canconsensus run paper --realtime --duration 5 --no-plots`` (one process per node
+    with ``processes``): summary.json's SYNC period jitter, in ms."""
+    out = tmp / f"realtime-{index}"
+    _canconsensus("run", "paper", "--realtime", "--duration", f"{REALTIME_DURATION_S:g}",
+                  "--no-plots", *(["--processes"] if processes else []), "--out", str(out))
+    jitter = json.loads((out / "summary.json").read_text("utf-8"))["period_jitter_s"]
+    return {key: 1e3 * float(jitter[key]) for key in ("p50", "p99", "max")}
+
+
+def bench_realtime(repeats: int) -> dict[str, Any]:
+    """Real-time pacing (h = 10 ms): the SYNC period jitter |actual period - h| of a 5 s
+    paced run, in one process and with ``--processes``, in turn; medians over repeats of
+    each run's p50, p99 and max. Not a ratio: it is the wall clock, so the figures are this
+    machine's at this moment, and the load average before each run is reported beside."""
+    runs: dict[str, list[dict[str, float]]] = {"one_process": [], "processes": []}
+    load: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        index = 0
+        for _ in range(repeats):
+            for name, processes in (("one_process", False), ("processes", True)):
+                load.append(os.getloadavg()[0])
+                runs[name].append(_realtime_jitter(processes, Path(tmp), index))
+                index += 1
+    out: dict[str, Any] = {}
+    for name, prefix in (("one_process", "realtime_jitter"),
+                         ("processes", "realtime_jitter_processes")):
+        for key in ("p50", "p99", "max"):
+            out[f"{prefix}_{key}_ms"] = statistics.median(r[key] for r in runs[name])
+    out["realtime_loadavg"] = statistics.median(load)
+    out["seconds"] = {"runs_ms": runs, "loadavg_1min": load}
+    return out
+
+
+def _tree_cpu_seconds(pid: int, seen: dict[int, float]) -> None:
+    """Record the CPU seconds (user + system) of ``pid`` and of every process below it, as
+    /proc has them now (Linux), into ``seen`` by pid."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stack = [pid]
+    while stack:
+        p = stack.pop()
+        try:
+            stat = Path(f"/proc/{p}/stat").read_text()
+            fields = stat[stat.rindex(")") + 2:].split()
+            seen[p] = (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+            for task in Path(f"/proc/{p}/task").iterdir():
+                stack.extend(int(c) for c in (task / "children").read_text().split())
+        except (OSError, ValueError):
+            continue  # gone meanwhile: its last reading stays
+
+
+def _timed_command(args: Sequence[str]) -> tuple[float, float | None]:
+    """(wall seconds, CPU seconds of its whole process tree or None off Linux) of one
+    ``canconsensus`` command. The tree is read from /proc every 50 ms, each process's last
+    reading kept: a process loses at most its last 50 ms (pool workers live the whole run)."""
+    seen: dict[int, float] = {}
+    linux = Path("/proc/self/stat").exists()
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.wait(0.05):
+            _tree_cpu_seconds(proc.pid, seen)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    if linux:
+        watcher.start()
+    _, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    stop.set()
+    if linux:
+        watcher.join()
+    if proc.returncode != 0:
+        tail = " | ".join(err.strip().splitlines()[-3:])
+        raise RuntimeError(f"canconsensus {' '.join(args)}: exit {proc.returncode}: {tail}")
+    return wall, (sum(seen.values()) if linux else None)
+
+
+def _quick_sweep_axes(grid: Any) -> tuple[str, ...]:
+    """``--quick``: axis flags that give exactly the default grid's first 4 points (its own
+    order: its first quantizer (adaptive) at its first state width (4 bits), periodic and
+    event-triggered, at h and 2h)."""
+    from canconsensus.studies.sweep.grid import SweepGrid
+
+    subset = SweepGrid(quantizers=grid.quantizers[:1], state_bits=grid.state_bits[:1],
+                       periods=grid.periods, seeds=grid.seeds,
+                       event_triggered=grid.event_triggered)
+    if subset.points() != grid.points()[:4]:
+        raise RuntimeError("bench: the quick sweep is no longer the default grid's first 4")
+    onoff = ",".join("on" if e else "off" for e in grid.event_triggered)
+    return ("--quantizers", grid.quantizers[0], "--state-bits", str(grid.state_bits[0]),
+            "--event-triggered", onoff, "--period", ",".join(f"{h:g}" for h in grid.periods),
+            "--seeds", ",".join(str(seed) for seed in grid.seeds))
+
+
+def bench_sweep_throughput(repeats: int, quick: bool = False) -> dict[str, Any]:
+    """``canconsensus sweep paper`` on its default grid (14 points of 30 s; with ``quick``
+    the grid's first 4) at the default jobs, from the shell: points per CPU-minute."""
+    from canconsensus.studies.sweep.executors import default_jobs
+    from canconsensus.studies.sweep.grid import default_grid
+
+    base = load_scenario("paper")
+    grid = default_grid(base)
+    points = grid.points()
+    axes: tuple[str, ...] = ()
+    if quick:
+        points = points[:4]
+        axes = _quick_sweep_axes(grid)
+    jobs = default_jobs()
+    walls: list[float] = []
+    cpus: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for index in range(max(1, repeats // 2)):
+            out = Path(tmp) / f"sweep-{index}"  # a fresh folder: no point is skipped
+            wall, cpu = _timed_command(["sweep", "paper", *axes, "--jobs", str(jobs),
+                                        "--no-plots", "--out", str(out)])
+            results = json.loads((out / "results.json").read_text("utf-8"))
+            if len(results["rows"]) != len(points) or results["failed"]:
+                raise RuntimeError(f"sweep: {len(results['rows'])} of {len(points)} points "
+                                   f"done, failed: {results['failed']}")
+            walls.append(wall)
+            if cpu is not None:
+                cpus.append(cpu)
+    wall = statistics.median(walls)
+    return {
+        # points per CPU-minute the sweep had: its wall time x its jobs (cores it held)
+        "sweep_points_per_cpu_minute": len(points) / (wall * jobs / 60.0),
+        # ... and per CPU-minute it used: its process tree's user + system time
+        "sweep_points_per_used_cpu_minute": (
+            len(points) / (statistics.median(cpus) / 60.0) if cpus else None),
+        "sweep_throughput_points": len(points),
+        "sweep_throughput_jobs": jobs,
+        "seconds": {"wall": wall, "cpu": statistics.median(cpus) if cpus else None},
+    }
+
+
+SECTIONS: dict[str, Callable[..., dict[str, Any]]] = {
     "cosim_vs_raw_virtual": bench_cosim,
     "logging_overhead": bench_logging,
     "scaling": bench_scaling,
     "sweep_parallel_efficiency": bench_sweep,
     "replay_vs_cantools_decode": bench_replay,
     "timed_vs_virtual": bench_timed,
+    "command_overhead": bench_command,
+    "realtime_jitter": bench_realtime,
+    "sweep_points_per_cpu_minute": bench_sweep_throughput,
+    "fd_frame_bits_per_s": bench_fd,
+    "secoc_overhead": bench_secoc,
 }
 
 
@@ -370,7 +605,12 @@ def main() -> int:
     for name in args.only or SECTIONS:
         fn = SECTIONS[name]
         print(f"bench: {name} ...", file=sys.stderr, flush=True)
-        result = fn(100_000 if args.quick else 1_000_000, 1) if fn is bench_replay else fn(repeats)
+        if fn is bench_replay:
+            result = fn(100_000 if args.quick else 1_000_000, 1)
+        elif fn is bench_sweep_throughput:
+            result = fn(repeats, quick=args.quick)
+        else:
+            result = fn(repeats)
         seconds = result.pop("seconds", None)
         out.update(result)
         if seconds is not None:
