@@ -84,6 +84,7 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
             cantools.database.load_string(dbc_text, database_format="dbc") if dbc_text else None
         )
         writers = open_writers(paths, scenario_toml, dbc_text, database)
+        conn.send(("ready", None))  # imports done, files open
         while True:
             try:
                 item = conn.recv()
@@ -152,6 +153,8 @@ class LogWriterProcess:
                 signal.signal(signal.SIGINT, previous)
         child.close()
         self._batch: list[FrameFields] = []
+        self._ready = False  # the writer's ("ready", None) has been read
+        self._done: tuple[str | None] | None = None  # its ("done", error), if read first
         self._closed = False
         self._lost = False
         self._outbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -167,6 +170,26 @@ class LogWriterProcess:
         ))
         if len(self._batch) >= BATCH:
             self.flush()
+
+    def wait_ready(self, timeout: float = 300.0) -> None:
+        """Wait until the writer process has started: imports done, files open.
+
+        A run paced by the wall clock waits for this before its first step: the writer's
+        start-up takes most of a second of a core, which on a small machine it would
+        otherwise take from the paced nodes. A writer that failed is reported by
+        :meth:`close`.
+        """
+        if self._ready:
+            return
+        self._ready = True
+        try:
+            if not self._conn.poll(timeout):
+                raise CanConsensusError(f"log writer did not start within {timeout:g} s")
+            kind, error = self._conn.recv()
+        except (EOFError, OSError):  # gone: close() says so
+            return
+        if kind == "done":  # it failed before it was ready
+            self._done = (error,)
 
     def _send_all(self) -> None:
         """The pump thread: everything queued, in order, to the pipe; None ends it."""
@@ -205,9 +228,13 @@ class LogWriterProcess:
             self._pump.join(timeout)
             if self._pump.is_alive():
                 raise CanConsensusError(f"log writer did not take the frames within {timeout:g} s")
-            if not self._conn.poll(timeout):
-                raise CanConsensusError(f"log writer did not finish within {timeout:g} s")
-            _, error = self._conn.recv()
+            self.wait_ready(timeout)
+            if self._done is not None:
+                (error,) = self._done
+            else:
+                if not self._conn.poll(timeout):
+                    raise CanConsensusError(f"log writer did not finish within {timeout:g} s")
+                _, error = self._conn.recv()
         except (BrokenPipeError, EOFError, OSError) as exc:
             error = f"log writer process lost: {exc}"
         finally:

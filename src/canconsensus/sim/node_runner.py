@@ -71,12 +71,22 @@ def run_node(
         if waited >= step_timeout * (1 + node.deadline_rank) and node.waiting():
             waited = 0.0
             node.on_deadline()
+    if is_logger:
+        # The closing SYNC ends the logger's run, but a node behind the clock (a busy
+        # host) may still send its last frames: take them until the bus is quiet.
+        for bus in buses:
+            while (msg := bus.recv(LOGGER_GRACE_S)) is not None:
+                node.receive(msg, bus)  # type: ignore[attr-defined]
     return node.result()
+
+
+#: How long the logger listens on after the closing SYNC, until the bus is quiet (s).
+LOGGER_GRACE_S = 0.2
 
 
 def _run_logger(
     node: LoggerNode, buses: Sequence[can.BusABC], idle_timeout: float, start_timeout: float,
-    grace_s: float = 0.2,
+    grace_s: float = LOGGER_GRACE_S,
 ) -> dict[str, Any]:
     """The logger on the backbone and the plant bus: one capture of both, in time order.
 

@@ -10,6 +10,7 @@ in flight; real time: the deadline passed).
 
 from __future__ import annotations
 
+import gc
 from collections import Counter
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
@@ -288,7 +289,16 @@ class Node:
         return False
 
     def start(self) -> None:
-        """Send whatever opens the run (only the plant sends anything)."""
+        """Send whatever opens the run (only the plant sends anything).
+
+        A paced run first freezes what the process holds (modules, scenario, codec, buses)
+        out of the garbage collector's reach until :meth:`shutdown`: a full collection
+        would otherwise walk all of it in one pause (some 30 to 70 ms, about once in 30 s),
+        and the steps due meanwhile would go late.
+        """
+        if self.realtime:
+            gc.collect()
+            gc.freeze()
 
     def advance(self) -> None:
         """Make every step of progress that the filed frames allow."""
@@ -328,5 +338,7 @@ class Node:
         }
 
     def shutdown(self) -> None:
+        if self.realtime:
+            gc.unfreeze()
         for bus in self.unique_buses():
             bus.shutdown()

@@ -15,6 +15,7 @@ from typing import Any
 import can
 
 from canconsensus.network.codec import Decoded
+from canconsensus.network.ids import SYNC_ID
 from canconsensus.network.socketcan import receive_drops
 from canconsensus.network.traffic import Clock, TrafficMeter
 from canconsensus.plugins.mcap_log import McapWriter
@@ -51,6 +52,8 @@ class LoggerNode(Node):
         if log_paths and writer_process:
             # In one process with every other node: write on the other core.
             self.writer_process = LogWriterProcess(log_paths, self.scenario.to_toml(), dbc_text)
+            if self.realtime:  # its start-up must not share the cores with the paced steps
+                self.writer_process.wait_ready()
         elif log_paths:
             self.writers = open_writers(log_paths, self.scenario.to_toml(), dbc_text,
                                         self.codec.db)
@@ -60,6 +63,10 @@ class LoggerNode(Node):
         channel = self._channel_names.get(id(bus), BACKBONE)
         if self.writer_process is not None:
             self.writer_process.add(msg, channel)
+            if self.realtime and msg.arbitration_id == SYNC_ID:
+                # Paced: hand the writer each step as the next opens, so that its share of
+                # the cores is done long before the next step is due.
+                self.writer_process.flush()
         elif self.writers:
             logged = copy.copy(msg)  # delivered frames may be shared with other receivers
             logged.channel = channel

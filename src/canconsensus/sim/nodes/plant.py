@@ -9,6 +9,7 @@ SYNC (step n + 1) that closes the run for every listener.
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -23,6 +24,22 @@ _STATE, _REFRESH, _CMD = (
 )
 
 __all__ = ["PlantNode"]
+
+#: Paced runs sleep until this long before a step is due and spin the rest on the clock:
+#: a thread that sleeps to the deadline runs again only when the scheduler wakes it (about
+#: 0.15 ms late when idle, up to a tick, 4 ms at HZ = 250, when another task holds its core).
+SPIN_S = 0.001 if len(os.sched_getaffinity(0)) > 1 else 0.0  # one CPU: spinning starves
+
+
+def wait_until(target: float) -> None:
+    """Return at ``target`` (``time.perf_counter`` seconds): sleep, then spin the last
+    :data:`SPIN_S`. The clock is read again after every sleep, so a sleep that starts late
+    (the thread waited for the GIL) or ends early cannot carry the step past its time."""
+    clock = time.perf_counter
+    while (left := target - clock()) > SPIN_S:
+        time.sleep(left - SPIN_S)
+    while clock() < target:
+        pass
 
 
 class PlantNode(Node):
@@ -75,6 +92,7 @@ class PlantNode(Node):
         )
 
     def start(self) -> None:
+        super().start()
         self.open_at = None
         self._open_step()
 
@@ -107,12 +125,9 @@ class PlantNode(Node):
         if n > 0:
             self.beta = self.zoom.advance(n, self.saturated)
         if self.realtime:
-            now = time.perf_counter()
             if self._t0 is None:
-                self._t0 = now
-            target = self._t0 + n * self.period
-            if target > now:
-                time.sleep(target - now)
+                self._t0 = time.perf_counter()
+            wait_until(self._t0 + n * self.period)
             self.sync_wall.append(time.perf_counter() - self._t0)
         ts = self.timestamp(n)
         k = self.zoom.k(self.beta)
