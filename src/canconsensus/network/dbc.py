@@ -50,7 +50,8 @@ from canconsensus.network.ids import (
 )
 from canconsensus.scenario.model import Scenario
 
-__all__ = ["FD_LENGTHS", "build_database", "check_database", "dbc_text", "load_database"]
+__all__ = ["FD_LENGTHS", "build_database", "check_database", "dbc_text", "load_database",
+           "read_dbc"]
 
 #: The payload lengths a CAN FD frame can have (its DLC codes 0..15).
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -274,6 +275,13 @@ def dbc_text(scenario: Scenario) -> str:
 
 def load_database(source: str | Path, scenario: Scenario) -> Database:
     """Load a DBC file and check it against the scenario; one clear error if it does not fit."""
+    db = read_dbc(source)
+    check_database(db, scenario, str(source))
+    return db
+
+
+def read_dbc(source: str | Path) -> Database:
+    """A DBC file, loaded strictly by cantools; one line if it is missing or malformed."""
     path = Path(source)
     try:
         # database_format="dbc" always gives a CAN database, never a diagnostics one.
@@ -286,7 +294,6 @@ def load_database(source: str | Path, scenario: Scenario) -> Database:
     except Exception as exc:  # cantools raises many types for malformed files
         line = first_line(exc)
         raise DbcError(f"{path}: not a valid DBC file: {line}") from None
-    check_database(db, scenario, str(path))
     return db
 
 

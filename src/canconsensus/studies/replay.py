@@ -46,7 +46,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, Self, cast
+from typing import Any, NamedTuple, Self
 
 import can
 import cantools
@@ -59,11 +59,10 @@ from canconsensus.errors import (
     LogFormatError,
     ParameterError,
     ScenarioError,
-    first_line,
 )
 from canconsensus.files import write_json
 from canconsensus.network.codec import CatalogueEntry, Decoded, FrameCodec
-from canconsensus.network.dbc import build_database, check_database
+from canconsensus.network.dbc import build_database, check_database, read_dbc
 from canconsensus.network.ids import SYNC_ID, MessageClass
 from canconsensus.network.traffic import PEAK_WINDOW_S, TrafficMeter, as_sent
 from canconsensus.network.wire import data_frame_bits, message_frame_bits
@@ -140,20 +139,10 @@ class _DbcChoice(NamedTuple):
 
 
 def _read_dbc(source: str | Path) -> Database:
-    """A DBC file, loaded strictly by cantools; one line if it is missing or malformed."""
-    path = Path(source)
-    try:
-        # database_format="dbc" always gives a CAN database, never a diagnostics one.
-        db = cast(
-            Database,
-            cantools.database.load_file(str(path), database_format="dbc", strict=True),
-        )
-    except FileNotFoundError:
-        raise DbcError(f"{path}: no such DBC file") from None
-    except Exception as exc:  # cantools raises many types for malformed files
-        raise DbcError(f"{path}: not a valid DBC file: {first_line(exc)}") from None
+    """:func:`read_dbc`, and one line for a DBC without a message (nothing to measure by)."""
+    db = read_dbc(source)
     if not db.messages:
-        raise DbcError(f"{path}: not a valid DBC file: it defines no messages")
+        raise DbcError(f"{Path(source)}: not a valid DBC file: it defines no messages")
     return db
 
 
