@@ -21,7 +21,6 @@ from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database, dbc_text, load_database
 from canconsensus.network.e2e import e2e_crc
 from canconsensus.scenario.model import Scenario, load_scenario
-from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.lockstep import make_node
 from canconsensus.sim.nodes.base import BACKBONE, Node
 from canconsensus.studies.replay import read_log, replay
@@ -263,10 +262,3 @@ def test_bad_inputs_through_the_cli_are_one_line(tmp_path: Path) -> None:
         assert proc.returncode != 0, args
         assert "Traceback" not in proc.stderr, (args, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1, (args, proc.stderr)
-
-
-def test_timed_bus_config_is_checked(paper: Scenario) -> None:
-    from canconsensus.sim.lockstep import run_cosim
-
-    with pytest.raises(CanConsensusError, match="virtual time"):
-        run_cosim(paper.with_overrides(duration_s=0.1), bus=BusConfig("timed"), realtime=True)

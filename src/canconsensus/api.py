@@ -121,8 +121,6 @@ def _simulate(
     started = time.perf_counter()
     key_map, key_file = _key_material(keys, scenario)
     if processes:
-        if config.interface == "timed":
-            raise CanConsensusError("the timed bus lives in one process; drop --processes")
         import tempfile
 
         # the nodes' result files go to the run folder, or to a folder of their own

@@ -90,8 +90,6 @@ def run(args: argparse.Namespace) -> int:
         config = None
         if not args.reference:
             config = bus_config(args)
-            if args.processes and config.interface == "timed":
-                raise CanConsensusError("the timed bus lives in one process; drop --processes")
             check_bus(config, scenario)
         result = write_run(
             scenario, out, config, processes=args.processes, realtime=args.realtime,

@@ -2,12 +2,14 @@
 
 :func:`run_cosim` runs every node over python-can (``virtual`` by default), polling them
 in a fixed order, so the same scenario gives the same frames in the same order every
-time; on the timed bus :mod:`.timed_lockstep` drives the nodes in virtual time instead.
+time; on the timed bus :mod:`.timed_lockstep` drives the nodes in virtual time instead,
+and :mod:`.wall_lockstep` on the wall clock when the run is paced (``realtime``).
 :func:`make_node` builds any role's node on its buses.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,7 @@ from canconsensus.sim.nodes.logger import LoggerNode
 from canconsensus.sim.nodes.plant import PlantNode
 from canconsensus.sim.reference import SimResult
 from canconsensus.sim.timed_lockstep import BusFaults, drive_timed, segments_of, timing_summary
+from canconsensus.sim.wall_lockstep import drive_wall
 
 __all__ = ["make_node", "run_cosim", "secoc_keys"]
 
@@ -129,8 +132,8 @@ def run_cosim(
     nodes: list[Node] = []
     try:
         timed = config.interface == "timed"
-        if timed and realtime:
-            raise CanConsensusError("the timed bus runs in virtual time; drop --realtime")
+        if timed and realtime:  # the segments run on the wall clock by themselves
+            config = dataclasses.replace(config, kwargs={**config.kwargs, "clock": "wall"})
         for role, agent in _node_roles(scenario):
             buses = config.open_for(scenario)
             try:
@@ -157,7 +160,7 @@ def run_cosim(
             segments = segments_of(config)
             bus_faults = BusFaults(scenario, nodes, str(config.channel))
             try:
-                drive_timed(nodes, segments, bus_faults)
+                (drive_wall if realtime else drive_timed)(nodes, segments, bus_faults)
             finally:
                 bus_faults.shutdown()
         else:

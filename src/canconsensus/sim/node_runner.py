@@ -20,6 +20,7 @@ from canconsensus.errors import NodeTimeoutError
 from canconsensus.files import replace_text
 from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.nodes.logger import LoggerNode
+from canconsensus.sim.nodes.plant import PlantNode
 
 __all__ = ["run_node", "write_node_result"]
 
@@ -42,6 +43,11 @@ def run_node(
         return _run_logger(node, buses, idle_timeout, max(start_timeout, idle_timeout))
     is_logger = isinstance(node, LoggerNode)
     node.start()
+    # A paced plant keeps its period as a site's would: it closes each step at the
+    # period's end with what came (a command that comes later is late, and the motor
+    # takes it from then on), so a slow link shows as late frames, not as late steps.
+    origin = node.paced_origin if isinstance(node, PlantNode) else None
+    close_at = math.inf
     last_frame = time.monotonic()
     silence_limit = max(start_timeout, idle_timeout)
     # With two buses, alternate short waits; with one, block up to the deadline.
@@ -49,8 +55,12 @@ def run_node(
     waited = 0.0
     while not node.done:
         got = False
+        wait_s = slice_s
+        if origin is not None:
+            close_at = origin + (node.step + 1) * node.period
+            wait_s = min(slice_s, max(close_at - time.perf_counter(), 0.0))
         for bus in buses:
-            msg = bus.recv(slice_s)
+            msg = bus.recv(wait_s)
             if msg is None:
                 continue
             got = True
@@ -58,6 +68,10 @@ def run_node(
                 node.receive(msg, bus)  # type: ignore[attr-defined]
             else:
                 node.handle(msg)
+        if origin is not None and time.perf_counter() >= close_at and not node.done:
+            node.on_deadline()  # the period is over: close the step, open the next
+            waited = 0.0
+            continue
         now = time.monotonic()
         if got:
             last_frame = now
@@ -68,7 +82,8 @@ def run_node(
         if now - last_frame > silence_limit:
             what = "no frame" if silence_limit == idle_timeout else "no first frame"
             raise NodeTimeoutError(f"{node.name}: {what} for {silence_limit:g} s")
-        if waited >= step_timeout * (1 + node.deadline_rank) and node.waiting():
+        if (origin is None and waited >= step_timeout * (1 + node.deadline_rank)
+                and node.waiting()):
             waited = 0.0
             node.on_deadline()
     if is_logger:

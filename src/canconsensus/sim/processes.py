@@ -3,13 +3,15 @@
 The nodes share nothing but the bus. On SocketCAN (``-i socketcan -c
 vcan0``) they meet on the kernel's bus; where the kernel has none, and by
 default, this module starts a python-can-remote server bound to 127.0.0.1
-that hosts a virtual bus, and every node connects to it over loopback.
+that hosts a virtual bus (or, with ``--bus timed --realtime``, a timed segment on
+the wall clock), and every node connects to it over loopback.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -28,6 +30,8 @@ from canconsensus.sim.reference import SimResult
 __all__ = ["remote_server", "run_processes"]
 
 LOOPBACK = "127.0.0.1"
+#: In a paced run, how much lower than the plant's the other nodes' priority is (nice).
+NODE_NICENESS = 5
 
 
 def _free_port() -> int:
@@ -37,8 +41,12 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
-    """A python-can-remote server on 127.0.0.1 hosting virtual ``channel``; yields its URL."""
+def remote_server(
+    channel: str, timeout: float = 20.0, *, interface: str = "virtual",
+    bus_args: Sequence[str] = (),
+) -> Iterator[str]:
+    """A python-can-remote server on 127.0.0.1 hosting ``channel`` of ``interface`` (its
+    command-line ``bus_args``, e.g. ``-b 500000``); yields its URL."""
     try:
         import can_remote  # noqa: F401
     except ImportError:
@@ -48,7 +56,7 @@ def remote_server(channel: str, timeout: float = 20.0) -> Iterator[str]:
         ) from None
     port = _free_port()
     cmd = [sys.executable, "-m", "can_remote", "-H", LOOPBACK, "-p", str(port),
-           "-i", "virtual", "-c", channel, "-v"]
+           "-i", interface, "-c", channel, *bus_args, "-v"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + timeout
@@ -132,17 +140,36 @@ def run_processes(
     config, scenario = (bus or BusConfig()).agreed(scenario)
     scenario_file = nodes_dir / "scenario.toml"
     scenario_file.write_text(scenario.to_toml(), encoding="utf-8")
+    # the mode's name: the bus the nodes meet on (remote: a server hosting a virtual bus)
+    label = "timed" if config.interface == "timed" else "remote"
     with contextlib.ExitStack() as stack:
-        if config.interface == "virtual":
-            # The virtual bus lives in one process; host it in a loopback server.
-            url = stack.enter_context(remote_server("canconsensus"))
-            plant_url = (
-                stack.enter_context(remote_server("canconsensus-plant"))
-                if scenario.plant_io == "separate" else None
-            )
+        if config.interface in ("virtual", "timed"):
+            # The in-process buses live in one process; host one in a loopback server,
+            # whose every client gets its own bus on it. A timed segment there runs on
+            # the wall clock (nobody drives its time), so it needs a paced run.
+            bus_args: list[str] = []
+            if config.interface == "timed":
+                if not realtime:
+                    raise CanConsensusError(
+                        "--processes on the timed bus needs --realtime: a segment shared "
+                        "by processes runs on the wall clock (in one process, without "
+                        "--realtime, it runs in virtual time)")
+                bus_args = ["-b", str(config.bitrate or scenario.bitrate)]
+                if scenario.fd:
+                    bus_args += ["--fd", "--data-bitrate", str(scenario.data_bitrate)]
+
+            def host(channel: str) -> str:
+                return stack.enter_context(remote_server(
+                    channel, interface=config.interface, bus_args=bus_args))
+
+            url = host("canconsensus")
+            plant_url = host("canconsensus-plant") if scenario.plant_io == "separate" else None
             config = BusConfig("remote", url, plant_url, config.bitrate, dict(config.kwargs))
-        elif scenario.plant_io == "separate" and config.plant_channel is None:
-            raise CanConsensusError("plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
+        else:
+            label = config.interface
+            if scenario.plant_io == "separate" and config.plant_channel is None:
+                raise CanConsensusError(
+                    "plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
         if scenario.secoc is not None and key_file is None:
             raise CanConsensusError("SecOC needs the nodes' keys: --keys FILE (made by "
                                     "canconsensus keys SCENARIO -o FILE)")
@@ -171,6 +198,13 @@ def run_processes(
                 stale.unlink(missing_ok=True)
             err = stack.enter_context((logs / f"{name}.txt").open("wb"))
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+            if realtime and role != "plant":
+                # On a site each node has its own CPU; here they share the host's, and the
+                # plant, the clock every node follows, must get its core when its step is
+                # due (a niceness any user may raise; a shared 2-core host showed period
+                # jitter p99 of 23 ms with equal priorities, 0.3 ms with this).
+                with contextlib.suppress(ProcessLookupError):  # gone already: it says why
+                    os.setpriority(os.PRIO_PROCESS, proc.pid, NODE_NICENESS)
             procs[name] = (proc, result)
             readies[name] = ready
 
@@ -208,7 +242,7 @@ def run_processes(
                     proc.kill()
                     proc.wait()
         results = {name: json.loads(path.read_text("utf-8")) for name, (_, path) in procs.items()}
-    return assemble(scenario, results, f"processes/{config.interface}"), results
+    return assemble(scenario, results, f"processes/{label}"), results
 
 
 def _tail(path: Path) -> str:

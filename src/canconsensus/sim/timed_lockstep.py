@@ -7,7 +7,7 @@ run (queue delays per message class, utilisation).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import can
@@ -21,7 +21,7 @@ from canconsensus.sim.nodes.base import BACKBONE, Node
 from canconsensus.sim.nodes.logger import LoggerNode
 from canconsensus.sim.nodes.plant import PlantNode
 
-__all__ = ["BusFaults", "timing_summary"]
+__all__ = ["BusFaults", "Wakeups", "drive_timed", "timing_summary"]
 
 
 def segments_of(config: BusConfig) -> list[Any]:
@@ -78,8 +78,9 @@ class BusFaults:
                 if self.babbler is None:
                     # it adopts the segment's bitrate (a babble at 250 kbit/s failed to
                     # join at the timed bus's default 500 kbit/s)
-                    self.babbler = BusConfig("timed", self.channel, kwargs={"bitrate": None}
-                                             ).open(self.channel)
+                    # and the segment's clock (virtual, or the wall in a paced run)
+                    self.babbler = BusConfig("timed", self.channel, kwargs={
+                        "bitrate": None, "clock": None}).open(self.channel)
                 data = bytes([0x55] * 8)
                 bits = data_frame_bits(BABBLE_ID, data)
                 bitrate = self.babbler.segment.bitrate  # type: ignore[attr-defined]
@@ -111,6 +112,80 @@ class BusFaults:
             self.babbler.shutdown()
 
 
+class Wakeups:
+    """Everything that acts on its own at a time, and when each acts next.
+
+    The sources are the nodes (the plant opens and closes its steps, a controller stops
+    waiting half a period after SYNC), their delayed frames (:class:`_Release`) and the
+    bus's own faults. A source's next wake-up depends on its node's state only, so it is
+    asked again only after that node took a frame or woke (:meth:`refresh`). Shared by
+    the virtual-time driver (:func:`drive_timed`) and the wall-clock one
+    (:mod:`.wall_lockstep`).
+    """
+
+    def __init__(self, nodes: Sequence[Node], bus_faults: BusFaults | None) -> None:
+        self.workers = [n for n in nodes if not isinstance(n, LoggerNode)]
+        delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
+                      for n in self.workers)
+        # Everything that acts on its own at a time, and the node whose state sets it.
+        self.sources: list[tuple[Node | None, Any]] = [(n, n) for n in self.workers]
+        if bus_faults is not None:
+            self.sources.append((None, bus_faults))
+        if delayed:
+            self.sources += [(n, _Release(n)) for n in self.workers]
+        self.owned: dict[int, list[int]] = {}
+        for index, (owner, _) in enumerate(self.sources):
+            if owner is not None:
+                self.owned.setdefault(id(owner), []).append(index)
+        self.wake = [self._next(index) for index in range(len(self.sources))]
+
+    def _next(self, index: int) -> float:
+        t = self.sources[index][1].next_wakeup()
+        return math.inf if t is None else float(t)
+
+    def slots(self, node: Node) -> list[int]:
+        """The wake-up slots ``node``'s state sets (pass them to :meth:`refresh`)."""
+        return self.owned[id(node)]
+
+    def refresh(self, slots: Sequence[int]) -> None:
+        wake, next_ = self.wake, self._next
+        for index in slots:
+            wake[index] = next_(index)
+
+    def earliest(self) -> float:
+        return min(self.wake, default=math.inf)
+
+    def fire(self, limit: float, busy: Callable[[], bool]) -> None:
+        """Wake every source due by ``limit``, each at its own time, in a fixed order;
+        ``busy()`` tells whether frames still wait for the bus (a plant whose period
+        ends then counts an overrun: the step's frames did not fit in it)."""
+        due = [(index, t) for index, t in enumerate(self.wake) if t <= limit]
+        for index, t in due:
+            owner, src = self.sources[index]
+            if isinstance(src, PlantNode) and src.closing_due and busy():
+                src.overruns += 1
+            if isinstance(src, Node):
+                src._now = t
+            src.wakeup(t)
+            self.refresh(self.owned[id(owner)] if owner is not None else (index,))
+
+    def stuck(self, bus_faults: BusFaults | None) -> bool:
+        """Nothing is due and a node still waits. A masquerade's victim, held bus-off,
+        heard neither the last SYNC frames nor the end of the run: it ends where it was
+        cut off (False). Anyone else waits for nothing (True)."""
+        plant = self.workers[0]
+        stuck = [n for n in self.workers if not n.done]
+        held = bus_faults.held if bus_faults is not None else set()
+        if plant.done and stuck and all(n.name in held for n in stuck):
+            for node in stuck:
+                node.done = True
+            return False
+        return True
+
+    def waiting(self) -> str:
+        return ", ".join(n.name for n in self.workers if not n.done)
+
+
 def drive_timed(
     nodes: Sequence[Node], segments: Sequence[Any], bus_faults: BusFaults | None = None
 ) -> None:
@@ -118,36 +193,16 @@ def drive_timed(
 
     Between events every node drains what has been delivered; then virtual time
     moves to the earliest of the next delivery on any segment and the next node
-    wake-up (the plant opens each step at t = n h and closes it at the period's
-    end; a controller stops waiting half a period after SYNC). A node's next
-    wake-up depends on its own state only, so it is asked again only after the
-    node took a frame or woke.
+    wake-up (:class:`Wakeups`).
     """
-    workers = [n for n in nodes if not isinstance(n, LoggerNode)]
-    delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
-                  for n in workers)
-    # Everything that acts on its own at a virtual time, and the node whose state sets it.
-    sources: list[tuple[Node | None, Any]] = [(n, n) for n in workers]
-    if bus_faults is not None:
-        sources.append((None, bus_faults))
-    if delayed:
-        sources += [(n, _Release(n)) for n in workers]
-    owned: dict[int, list[int]] = {}
-    for index, (owner, _) in enumerate(sources):
-        if owner is not None:
-            owned.setdefault(id(owner), []).append(index)
-    inf = float("inf")
-
-    def next_wakeup(index: int) -> float:
-        t = sources[index][1].next_wakeup()
-        return inf if t is None else float(t)
-
+    wakeups = Wakeups(nodes, bus_faults)
+    workers = wakeups.workers
     plant = workers[0]
     single = segments[0] if len(segments) == 1 else None
     # Per bus: its node and the wake-up slots the node's state sets (None: the logger,
     # which never sends or wakes on its own).
     polls: list[tuple[Node, Any, list[int] | None]] = [
-        (node, bus, None if isinstance(node, LoggerNode) else owned[id(node)])
+        (node, bus, None if isinstance(node, LoggerNode) else wakeups.slots(node))
         for node in nodes for bus in node.unique_buses()
     ]
     polled = {id(bus): (node, bus, slots) for node, bus, slots in polls}
@@ -155,6 +210,7 @@ def drive_timed(
     # The logger takes what waits on all its buses at once, in delivery order: drained bus
     # by bus, a run with its plant I/O on a second segment would log the two interleaved.
     logger_buses = {id(n): n.unique_buses() for n in nodes if isinstance(n, LoggerNode)}
+    refresh = wakeups.refresh
 
     def drain(node: Any, bus: Any, slots: list[int] | None, now: float) -> None:
         node._now = now
@@ -164,11 +220,13 @@ def drive_timed(
         inbox = bus.inbox
         while inbox:
             node.handle(bus.recv(0))
-        for index in slots:
-            wake[index] = next_wakeup(index)
+        refresh(slots)
+
+    def busy() -> bool:
+        return any(seg.pending() for seg in segments)
 
     plant.start()
-    wake = [next_wakeup(index) for index in range(len(sources))]
+    wakeups.refresh(range(len(wakeups.sources)))
     poll_all = True
     while True:
         if poll_all:
@@ -178,7 +236,7 @@ def drive_timed(
                     drain(node, bus, slots, now)
             poll_all = False
         if plant.done and all(n.done for n in workers):
-            if any(seg.pending() for seg in segments):  # let the closing SYNC reach the logger
+            if busy():  # let the closing SYNC reach the logger
                 for seg in segments:
                     while seg.advance():
                         pass
@@ -188,7 +246,7 @@ def drive_timed(
                 poll_all = True
                 continue
             return
-        t_wake = min(wake, default=inf)
+        t_wake = wakeups.earliest()
         if single is not None:
             if single.advance_through(t_wake):
                 # Only the buses the frame reached can have anything new. The logger
@@ -201,7 +259,7 @@ def drive_timed(
                         drain(*entry, now)
                 continue
         else:
-            t_delivery = inf
+            t_delivery = math.inf
             first = None
             for seg in segments:
                 t = seg.next_delivery_time()
@@ -217,32 +275,15 @@ def drive_timed(
                         seg.advance_until(first.now)
                 poll_all = True
                 continue
-        if t_wake == inf:
-            stuck = [n for n in workers if not n.done]
-            held = bus_faults.held if bus_faults is not None else set()
-            if plant.done and stuck and all(n.name in held for n in stuck):
-                # A masquerade's victim, held bus-off, heard neither the last SYNC frames
-                # nor the end of the run: it ends where it was cut off.
-                for node in stuck:
-                    node.done = True
+        if t_wake == math.inf:
+            if not wakeups.stuck(bus_faults):
                 continue
-            waiting = ", ".join(n.name for n in stuck)
-            raise NodeTimeoutError(f"timed lockstep stalled: {waiting} wait with nothing due")
+            raise NodeTimeoutError(
+                f"timed lockstep stalled: {wakeups.waiting()} wait with nothing due")
         for seg in segments:
             seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock
         poll_all = True
-        due = [index for index, t in enumerate(wake) if t == t_wake]
-        for index in due:
-            owner, src = sources[index]
-            if isinstance(src, PlantNode) and src.closing_due and any(
-                seg.pending() for seg in segments
-            ):
-                src.overruns += 1  # the step's frames did not fit in its period
-            if isinstance(src, Node):
-                src._now = t_wake
-            src.wakeup(t_wake)
-            for i in owned[id(owner)] if owner is not None else (index,):
-                wake[i] = next_wakeup(i)
+        wakeups.fire(t_wake, busy)
 
 
 def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any]:

@@ -97,6 +97,12 @@ class PlantNode(Node):
         self._open_step()
 
     @property
+    def paced_origin(self) -> float | None:
+        """A paced run's time origin: ``time.perf_counter()`` when step 0 opened (None
+        before it, or unpaced). Step n opens at this plus n h."""
+        return self._t0
+
+    @property
     def closing_due(self) -> bool:
         """The next wake-up closes a step at its period's end (rather than opening one)."""
         return self.open_at is None and not self.done
