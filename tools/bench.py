@@ -438,35 +438,44 @@ def bench_command(repeats: int) -> dict[str, Any]:
 REALTIME_DURATION_S = 5.0
 
 
-def _realtime_jitter(processes: bool, tmp: Path, index: int) -> dict[str, float]:
-    """``canconsensus run paper --realtime --duration 5 --no-plots`` (one process per node
-    with ``processes``): summary.json's SYNC period jitter, in ms."""
+def _realtime_jitter(flags: Sequence[str], tmp: Path, index: int) -> dict[str, float]:
+    """``canconsensus run paper --realtime --duration 5 --no-plots FLAGS``: summary.json's
+    SYNC period jitter, in ms."""
     out = tmp / f"realtime-{index}"
     _canconsensus("run", "paper", "--realtime", "--duration", f"{REALTIME_DURATION_S:g}",
-                  "--no-plots", *(["--processes"] if processes else []), "--out", str(out))
+                  "--no-plots", *flags, "--out", str(out))
     jitter = json.loads((out / "summary.json").read_text("utf-8"))["period_jitter_s"]
     return {key: 1e3 * float(jitter[key]) for key in ("p50", "p99", "max")}
 
 
+#: The paced runs: key prefix and the flags of each.
+REALTIME_RUNS: dict[str, tuple[str, ...]] = {
+    "realtime_jitter": (),
+    "realtime_jitter_processes": ("--processes",),
+    "realtime_jitter_timed": ("--bus", "timed"),
+    "realtime_jitter_timed_processes": ("--bus", "timed", "--processes"),
+}
+
+
 def bench_realtime(repeats: int) -> dict[str, Any]:
     """Real-time pacing (h = 10 ms): the SYNC period jitter |actual period - h| of a 5 s
-    paced run, in one process and with ``--processes``, in turn; medians over repeats of
-    each run's p50, p99 and max. Not a ratio: it is the wall clock, so the figures are this
-    machine's at this moment, and the load average before each run is reported beside."""
-    runs: dict[str, list[dict[str, float]]] = {"one_process": [], "processes": []}
+    paced run, in one process and with ``--processes``, on the virtual and on the timed
+    bus, in turn; medians over repeats of each run's p50, p99 and max. Not a ratio: it is
+    the wall clock, so the figures are this machine's at this moment, and the load average
+    before each run is reported beside."""
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name in REALTIME_RUNS}
     load: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         index = 0
         for _ in range(repeats):
-            for name, processes in (("one_process", False), ("processes", True)):
+            for name, flags in REALTIME_RUNS.items():
                 load.append(os.getloadavg()[0])
-                runs[name].append(_realtime_jitter(processes, Path(tmp), index))
+                runs[name].append(_realtime_jitter(flags, Path(tmp), index))
                 index += 1
     out: dict[str, Any] = {}
-    for name, prefix in (("one_process", "realtime_jitter"),
-                         ("processes", "realtime_jitter_processes")):
+    for prefix in REALTIME_RUNS:
         for key in ("p50", "p99", "max"):
-            out[f"{prefix}_{key}_ms"] = statistics.median(r[key] for r in runs[name])
+            out[f"{prefix}_{key}_ms"] = statistics.median(r[key] for r in runs[prefix])
     out["realtime_loadavg"] = statistics.median(load)
     out["seconds"] = {"runs_ms": runs, "loadavg_1min": load}
     return out
