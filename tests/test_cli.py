@@ -137,3 +137,26 @@ def test_log_writer_failure_is_reported(tmp_path: Path) -> None:
     bad = tmp_path / "missing-folder" / "run.log"
     with pytest.raises(CanConsensusError, match="writing the logs failed"):
         run_cosim(load_scenario("single").with_overrides(duration_s=1.0), log_paths=[bad])
+
+
+def test_plot_pool_draws_what_plot_trajectory_draws(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On two CPUs the pool has one worker (the run keeps the other CPU); its PNGs are, byte
+    for byte, the ones drawn in this process."""
+    from canconsensus.api import reference
+    from canconsensus.report import plot_pool
+    from canconsensus.report.plots import TRAJECTORY_FIGURES, plot_trajectory
+
+    monkeypatch.setattr(plot_pool, "_available_cpus", lambda: 2)
+    traj = reference("single", duration_s=2.0).trajectory
+    here, there = tmp_path / "here", tmp_path / "pool"
+    here.mkdir()
+    there.mkdir()
+    with plot_pool.PlotPool() as pool:
+        assert pool._workers == 1
+        pool.trajectory(traj, there, "(single)")
+        drawn = pool.paths()
+    assert [p.name for p in drawn] == list(TRAJECTORY_FIGURES)
+    for path in plot_trajectory(traj, here, "(single)"):
+        assert (there / path.name).read_bytes() == path.read_bytes(), path.name

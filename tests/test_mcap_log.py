@@ -724,3 +724,78 @@ def test_decoded_json_equals_cantools_decode_for_every_gwcf_message(tmp_path: Pa
             assert writer._decode(short) is None
     finally:
         writer.stop()
+
+
+def test_fast_frame_json_writes_what_the_json_module_writes() -> None:
+    """The writer's one-format-string frame JSON is ``_dumps(frame_to_json(msg))``, byte for
+    byte, for every kind of frame; a timestamp JSON cannot carry fails as it did."""
+    from canconsensus.plugins.mcap_log import _dumps, _frame_json
+
+    frames = [*make_frames(300, seed=5),
+              can.Message(timestamp=1.5, arbitration_id=0x7FF, data=bytes(range(64)), is_fd=True,
+                          bitrate_switch=True, error_state_indicator=True, channel="fd \"ü\""),
+              can.Message(timestamp=2.0, is_error_frame=True, channel=0),
+              can.Message(timestamp=1e-7, arbitration_id=5, is_remote_frame=True, dlc=3,
+                          is_rx=False)]
+    for msg in frames:
+        assert _frame_json(msg) == _dumps(frame_to_json(msg))
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            _frame_json(can.Message(timestamp=bad, arbitration_id=1))
+
+
+def test_fast_decoded_json_writes_what_the_json_module_writes(tmp_path: Path) -> None:
+    """The decoded signals' JSON of the paper's DBC is what ``_dumps`` of their dict gives."""
+    import dataclasses
+
+    from canconsensus.network.dbc import build_database
+    from canconsensus.scenario.model import load_scenario
+
+    db = build_database(load_scenario("paper"))
+    rnd = random.Random(4)
+    writer = McapWriter(tmp_path / "x.mcap", database=db)
+    try:
+        for m in db.messages:
+            fast = writer._decoded[m.frame_id]
+            assert fast.keys
+            for _ in range(50):
+                msg = can.Message(arbitration_id=m.frame_id, is_extended_id=False,
+                                  data=bytes(rnd.getrandbits(8) for _ in range(m.length)))
+                got = writer._decode(msg)
+                writer._decoded[m.frame_id] = dataclasses.replace(fast, keys=())
+                want = writer._decode(msg)  # through the dict and the json module
+                writer._decoded[m.frame_id] = fast
+                assert got == want, m.name
+    finally:
+        writer.stop()
+
+
+def test_fast_chunks_write_the_file_mcaps_writer_writes(
+    tmp_path: Path, database: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the one-pack chunk builder the file is byte for byte the one mcap's own chunk
+    builder writes (same frames, chunk boundaries and attachment times)."""
+    from canconsensus.plugins import mcap_log
+
+    monkeypatch.setattr(time, "time_ns", lambda: 1_700_000_000_000_000_000)
+    frames = make_frames(3000, seed=2)
+    for i, frame in enumerate(frames[::4]):
+        frame.arbitration_id, frame.is_extended_id = 0x123, False
+        frame.data = bytes([i % 256, 7, 200, 1])
+        frame.dlc = 4
+
+    def write(path: Path) -> bytes:
+        with McapWriter(path, database=database, chunk_size=16 * 1024,
+                        flush_interval=None) as writer:
+            for frame in frames:
+                writer.on_message_received(frame)
+            writer.write_events("/faults", [{"t": 1.0, "kind": "loss"}])
+        return path.read_bytes()
+
+    with McapWriter(tmp_path / "check.mcap") as writer:  # the fast builder is the one used
+        assert type(writer._writer._Writer__chunk_builder).__name__ == "FastChunkBuilder"
+    fast = write(tmp_path / "fast.mcap")
+    monkeypatch.setattr(mcap_log, "_use_fast_chunks", lambda writer: None)
+    stock = write(tmp_path / "stock.mcap")
+    assert len(list(StreamReader(io.BytesIO(stock)).records)) > 10  # several chunks
+    assert stock == fast

@@ -37,6 +37,7 @@ import threading
 import time
 from collections.abc import Callable, Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from json.encoder import encode_basestring_ascii
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, BinaryIO, cast
 
@@ -225,9 +226,60 @@ def _dumps(obj: Any) -> bytes:
     return _JSON_ENCODER.encode(obj).encode()
 
 
+# A log's every frame goes through the two encoders below, which write what
+# ``_dumps(frame_to_json(msg))`` and ``_dumps`` of the decoded signals write, byte for
+# byte, from one format string: building the dict and walking it in the json module cost
+# about twice as much, and the writer process spends most of its time per frame.
+_FRAME_JSON = (
+    '{"timestamp":%s,"id":%d,"is_extended":%s,"is_error":%s,"is_rtr":%s,"dlc":%d,'
+    '"data":[%s],"channel":%s,"is_fd":%s,"bitrate_switch":%s,"error_state_indicator":%s,'
+    '"is_rx":%s}'
+)
+_JSON_BOOL = ("false", "true")
+_PADDING = (0,) * _CLASSIC_PAYLOAD
+
+
+def _frame_json(msg: can.Message) -> bytes:
+    """``_dumps(frame_to_json(msg))``, made faster."""
+    timestamp = float(msg.timestamp)
+    if not math.isfinite(timestamp):  # the json module's own error
+        return _dumps(frame_to_json(msg))
+    data = list(msg.data)
+    if len(data) < _CLASSIC_PAYLOAD:
+        data.extend(_PADDING[len(data):])
+    channel = "" if msg.channel is None else str(msg.channel)
+    return (_FRAME_JSON % (
+        float.__repr__(timestamp), int(msg.arbitration_id), _JSON_BOOL[bool(msg.is_extended_id)],
+        _JSON_BOOL[bool(msg.is_error_frame)], _JSON_BOOL[bool(msg.is_remote_frame)],
+        int(msg.dlc), ",".join(map(str, data)), encode_basestring_ascii(channel),
+        _JSON_BOOL[bool(msg.is_fd)], _JSON_BOOL[bool(msg.bitrate_switch)],
+        _JSON_BOOL[bool(msg.error_state_indicator)], _JSON_BOOL[bool(msg.is_rx)],
+    )).encode()
+
+
+def _json_number(value: Any) -> str:
+    """What ``_dumps`` writes for a value of :func:`_finite_or_none` (int, finite float or
+    None)."""
+    if value is None:
+        return "null"
+    if isinstance(value, int):
+        return int.__repr__(value)
+    return float.__repr__(value)
+
+
 # --------------------------------------------------------------------------------------
 # writer
 # --------------------------------------------------------------------------------------
+
+
+def _use_fast_chunks(writer: Writer) -> None:
+    """Give an mcap Writer the fast chunk builder of :mod:`.mcap_chunks`, where this
+    mcap's layout is the one it was written for (else the Writer keeps its own)."""
+    try:
+        from canconsensus.plugins.mcap_chunks import use_fast_chunks
+    except ImportError:  # mcap without its private _chunk_builder module
+        return
+    use_fast_chunks(writer)
 
 
 @dataclass(frozen=True)
@@ -236,13 +288,15 @@ class _DecodedChannel:
 
     ``packing`` (plain little-endian integer signals) reads the raw values
     without cantools' general decoder; cantools' own per-signal conversions
-    then scale them, exactly as ``Message.decode(decode_choices=False)`` does.
+    then scale them, exactly as ``Message.decode(decode_choices=False)`` does,
+    and ``keys`` (``"name":`` of each, when the names are unique) write the JSON.
     """
 
     message: Any  # cantools.database.can.Message
     channel_id: int
     packing: SignalPacking | None = None
     conversions: tuple[tuple[str, Any], ...] = ()
+    keys: tuple[str, ...] = ()
 
 
 def _load_database(
@@ -328,6 +382,7 @@ class McapWriter(BinaryIOMessageWriter):
             self._writer = Writer(
                 cast(IO[bytes], self.file), chunk_size=chunk_size, compression=mcap_compression
             )
+            _use_fast_chunks(self._writer)
             self._writer.start(profile="", library=f"canconsensus; {LIBRARY_IDENTIFIER}")
             self._write_attachments_and_metadata(
                 db=db,
@@ -459,10 +514,14 @@ class McapWriter(BinaryIOMessageWriter):
                 },
             )
             packed = SignalPacking.fits(message)
+            names = [sig.name for sig in message.signals]
+            unique = len(set(names)) == len(names)  # else the dict keeps the last of a name
             self._decoded[int(message.frame_id)] = _DecodedChannel(
                 message, channel_id,
                 SignalPacking(message) if packed else None,
                 tuple((sig.name, sig.conversion) for sig in message.signals) if packed else (),
+                tuple(encode_basestring_ascii(name) + ":" for name in names)
+                if packed and unique else (),
             )
 
     def write_events(
@@ -502,7 +561,7 @@ class McapWriter(BinaryIOMessageWriter):
     def on_message_received(self, msg: can.Message) -> None:
         """Append one frame (and its decoded signals, if any) to the current chunk."""
         log_time = _to_ns(msg.timestamp)
-        payload = _dumps(frame_to_json(msg))
+        payload = _frame_json(msg)
         decoded = self._decode(msg)
         with self._lock:
             if self._closed:
@@ -541,6 +600,11 @@ class McapWriter(BinaryIOMessageWriter):
             if len(data) < entry.packing.length:
                 return None  # as cantools: a frame too short for its message
             raw = entry.packing.unpack(data)
+            if entry.keys:
+                return entry.channel_id, ("{" + ",".join([
+                    key + _json_number(_finite_or_none(conversion.raw_to_scaled(raw[name], False)))
+                    for key, (name, conversion) in zip(entry.keys, entry.conversions, strict=True)
+                ]) + "}").encode()
             values = {name: conversion.raw_to_scaled(raw[name], False)
                       for name, conversion in entry.conversions}
             return entry.channel_id, _dumps({k: _finite_or_none(v) for k, v in values.items()})

@@ -4,17 +4,19 @@ while the run goes on, and share the figures between them once it is done.
 matplotlib's import (about 0.6 s) and the Agg rendering of eight figures (about 1.5 s)
 used to follow the co-simulation in the ``canconsensus run`` process. The pool starts
 its workers (spawned, so that no thread or open bus of the run is copied into them) when
-the run starts; each imports matplotlib on the other core while the co-simulation uses
+the run starts; each imports matplotlib on another core while the co-simulation uses
 this one, and after the run each draws its share of the figures. The files are those of
 :func:`canconsensus.report.plots.plot_trajectory` and ``plot_bus_traffic``, byte for
 byte: the same functions draw them.
 
-On a machine with one CPU there is no other core to draw on: the pool then draws in this
-process, after the run, as before.
+The run keeps a CPU to itself, so on two CPUs there is one worker. On a machine with one
+CPU there is no other core to draw on: the pool then draws in this process, after the
+run, as before.
 """
 
 from __future__ import annotations
 
+import atexit
 import logging
 import multiprocessing
 import os
@@ -41,6 +43,11 @@ def _available_cpus() -> int:
 def _warm_up() -> None:
     """Worker start: ignore Ctrl-C (the run's process handles it) and import matplotlib."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The run's process waits for its workers to exit, and an interpreter that has
+    # matplotlib and numpy loaded takes a few tenths of a second to tear them down. A
+    # worker has nothing to flush by then (each figure is written and renamed by its job,
+    # results go back as they are made), so it ends at the first exit handler instead.
+    atexit.register(os._exit, 0)
     import canconsensus.report.plots  # noqa: F401  (the import is the point)
 
 
@@ -74,11 +81,15 @@ class PlotPool:
     """
 
     def __init__(self, workers: int = 2) -> None:
-        self._workers = min(workers, _available_cpus())
+        # The run keeps one CPU to itself; the workers share the others with the log
+        # writer. On two CPUs that is one worker: a second one's start (an interpreter
+        # and matplotlib, most of a second of CPU) would come out of the writer's core
+        # while the run goes on, for less than it saves in drawing after the run.
+        self._workers = min(workers, _available_cpus() - 1)
         self._pool: ProcessPoolExecutor | None = None
         self._jobs: list[Future[list[Path]]] = []
         self._drawn: list[Path] = []
-        if self._workers >= 2:
+        if self._workers >= 1:
             self._pool = ProcessPoolExecutor(
                 self._workers, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_warm_up,

@@ -19,6 +19,10 @@ __all__ = ["TRAJECTORY_FIGURES", "plot_bus_traffic", "plot_trajectory", "save_fi
 def save_figure(fig: plt.Figure, path: Path) -> Path:
     """Lay out, write under a temporary name, rename into place, close."""
     fig.tight_layout()
+    # tight_layout() leaves a placeholder layout engine behind, and savefig() draws a
+    # figure that has one an extra time (text and ticks, without pixels) before the real
+    # draw: about a fifth of the figure's cost, for the same pixels. The layout is done.
+    fig.set_layout_engine(None)
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)

@@ -1,6 +1,6 @@
 """Log files written by a process of their own, off the co-simulation's core.
 
-The logger node of an in-process co-simulation hands every frame, in small
+The logger node of an in-process co-simulation hands every frame, in
 batches over a pipe, to a writer process that owns the ``can.Logger``
 writers (candump, ASC, BLF, our MCAP, ...). Encoding a frame for MCAP (JSON,
 decoded signals, chunking in pure Python) costs about as much as simulating
@@ -11,8 +11,10 @@ still flushes its chunks at least once a second.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import multiprocessing as mp
+import os
 import queue
 import signal
 import threading
@@ -27,7 +29,12 @@ from canconsensus.errors import CanConsensusError
 
 __all__ = ["LogWriterProcess", "open_writers"]
 
-BATCH = 64  # frames per message over the pipe (a few control steps)
+#: Frames per message over the pipe (about a second of the paper's traffic): each message
+#: wakes the pump thread, which then takes the GIL from the co-simulation to pickle it, and
+#: on a busy machine the co-simulation waits until the OS runs that thread (with 64, py-spy
+#: found it waiting there some 6% of a timed run on a loaded 2-core machine). A paced run
+#: hands the writer every step anyway (LoggerNode).
+BATCH = 1024
 
 
 class Frame(NamedTuple):
@@ -73,6 +80,10 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
     # Ctrl-C reaches the whole process group. The parent decides what an interrupt
     # means and closes the pipe; the writer finishes writing what reached it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The parent joins this process after its ("done", ...): ending at the first exit
+    # handler spares it the tear-down of cantools, mcap and numpy (a few tenths of a
+    # second). Every file is closed and the answer sent by then.
+    atexit.register(os._exit, 0)
     import cantools
 
     from canconsensus.plugins.mcap_log import McapWriter

@@ -1,0 +1,74 @@
+"""A faster chunk builder for mcap's :class:`~mcap.writer.Writer` (mcap 1.x).
+
+Written by hand because mcap writes each record field by field and gives no batch API;
+the bytes are the same (``tests/test_mcap_log.py`` compares whole files written with
+this builder and with mcap's own). It plugs into a private part of mcap, so
+:mod:`.mcap_log` imports it only where it can (an ImportError leaves mcap's builder).
+"""
+
+from __future__ import annotations
+
+import itertools
+import struct
+
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import Message, MessageIndex
+from mcap.writer import Writer
+
+__all__ = ["FastChunkBuilder", "use_fast_chunks"]
+
+# mcap's Writer writes a message record field by field (a struct.pack, a buffer write and,
+# for its length, a seek back per field) and its message index entry by entry: with two
+# records per frame, more than half of the writer process's time. The two classes below
+# write the same bytes in one pack each; the Writer is handed the chunk builder (see
+# use_fast_chunks) and does everything else (chunks, statistics, summary) as before.
+MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, seq, times
+MESSAGE_FIELDS = 2 + 4 + 8 + 8  # the record length before the data
+INDEX_HEADER = struct.Struct("<BQHI")  # opcode, record length, channel, entries' bytes
+
+
+class FastMessageIndex(MessageIndex):
+    """A message index record, written with one pack for all its (time, offset) entries."""
+
+    def write(self, stream: RecordBuilder) -> None:
+        size = 16 * len(self.records)
+        stream.write(INDEX_HEADER.pack(Opcode.MESSAGE_INDEX, 2 + 4 + size, self.channel_id,
+                                        size))
+        stream.write(struct.pack(f"<{2 * len(self.records)}Q",
+                                 *itertools.chain.from_iterable(self.records)))
+
+
+class FastChunkBuilder(ChunkBuilder):
+    """mcap's chunk builder, with each message record written by one pack."""
+
+    def add_message(self, message: Message) -> None:
+        log_time = message.log_time
+        if self.num_messages == 0 or log_time < self.message_start_time:
+            self.message_start_time = log_time
+        self.message_end_time = max(self.message_end_time, log_time)
+        index = self.message_indices.get(message.channel_id)
+        if index is None:
+            index = self.message_indices[message.channel_id] = FastMessageIndex(
+                channel_id=message.channel_id, records=[])
+        writer = self.record_writer
+        index.records.append((log_time, writer.count))
+        self.num_messages += 1
+        data = message.data
+        writer.write(MESSAGE_HEADER.pack(
+            Opcode.MESSAGE, MESSAGE_FIELDS + len(data), message.channel_id, message.sequence,
+            log_time, message.publish_time))
+        writer.write(data)
+
+
+def use_fast_chunks(writer: Writer) -> None:
+    """Give an mcap Writer that chunks (and has not started a chunk) the fast builder.
+
+    The Writer keeps its builder in a private attribute (mcap 1.x): one of another
+    layout keeps its own, which writes the same file more slowly.
+    """
+    attribute = "_Writer__chunk_builder"
+    builder = getattr(writer, attribute, None)
+    if type(builder) is ChunkBuilder and builder.num_messages == 0 and builder.count == 0:
+        setattr(writer, attribute, FastChunkBuilder())
