@@ -9,7 +9,7 @@ several times slower per frame, and every node encodes or decodes every frame it
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import can
@@ -51,6 +51,13 @@ class Decoded(NamedTuple):
     crc_ok: bool | None = None  # E2E check of a protected frame (None: unprotected)
 
 
+_new_decoded = tuple.__new__
+
+
+def _no_unpack(data: bytes) -> dict[str, Any] | None:  # pragma: no cover - replaced in init
+    return None
+
+
 class SignalField(NamedTuple):
     """Where one integer signal sits in a frame read as one little-endian integer."""
 
@@ -76,6 +83,19 @@ class _MessageEntry(NamedTuple):
     kind: MessageClass
     agent: int
     short: dict[str, str]  # signal name -> short name (COUNTER, BETA, POS, ...)
+    length: int  # the message's bytes (cantools' Message.length is a property: per frame)
+    #: the values of a frame's bytes (:meth:`SignalPacking.unpack`, or through cantools)
+    unpack: Callable[[bytes], dict[str, Any] | None]
+    protected: bool  # E2E: a CRC and counter to check
+
+
+class _TxPlan(NamedTuple):
+    """How the codec builds one message's frames, looked up once per frame."""
+
+    encode: Callable[[dict[str, Any]], bytes]  # values by short name -> bytes
+    protected: bool  # E2E: write the CRC
+    crc_in_byte0: bool  # the CRC is byte 0: written over the encoded bytes, no re-encode
+    secured: bool  # SecOC: an authenticator after the payload
 
 
 class SignalPacking:
@@ -87,9 +107,18 @@ class SignalPacking:
     Plain little-endian integer signals pack as shifts of one little-endian
     integer; the layout comes from the same cantools Message, so the DBC stays
     the source of truth, and tests hold both byte for byte equal to cantools.
+
+    :meth:`pack` and :meth:`unpack` are compiled per message when it is read (one
+    expression each, the signals' shifts and masks as constants): a loop over the
+    fields cost twice as much, and every frame sent or received takes one of them.
     """
 
-    __slots__ = ("fields", "length")
+    __slots__ = ("fields", "length", "pack", "unpack")
+
+    #: raw values by key -> the frame's bytes
+    pack: Callable[[Mapping[str, Any]], bytes]
+    #: a frame's bytes (at least :attr:`length` of them) -> raw values by key, in signal order
+    unpack: Callable[[bytes], dict[str, int]]
 
     def __init__(self, message: Message, short: Mapping[str, str] | None = None) -> None:
         """``short`` maps signal names to the keys of :meth:`pack` and :meth:`unpack`
@@ -102,6 +131,7 @@ class SignalPacking:
                         (1 << (sig.length - 1)) if sig.is_signed else 0, 1 << sig.length)
             for sig in message.signals
         )
+        self.pack, self.unpack = _compile_packing(self.fields, self.length)
 
     @staticmethod
     def fits(message: Message) -> bool:
@@ -113,19 +143,30 @@ class SignalPacking:
                     for sig in message.signals)
         )
 
-    def pack(self, values: dict[str, Any]) -> bytes:
-        raw = 0
-        for name, shift, mask, _, _ in self.fields:
-            raw |= (values[name] & mask) << shift
-        return raw.to_bytes(self.length, "little")
 
-    def unpack(self, data: bytes) -> dict[str, int]:
-        raw = int.from_bytes(data[: self.length], "little")
-        values = {}
-        for name, shift, mask, sign, span in self.fields:
-            value = (raw >> shift) & mask
-            values[name] = value - span if value & sign else value
-        return values
+def _compile_packing(
+    fields: tuple[SignalField, ...], length: int
+) -> tuple[Callable[[Mapping[str, Any]], bytes], Callable[[bytes], dict[str, int]]]:
+    """pack() and unpack() of one layout, as straight-line code (see :class:`SignalPacking`).
+
+    pack: ``(values[name] & mask) << shift`` OR-ed over the fields, as little-endian bytes;
+    unpack: each field ``(raw >> shift) & mask``, and a signed one sign-extended as
+    ``(value ^ sign) - sign`` (equal to ``value - span`` when the sign bit is set).
+    """
+    terms = [f"((values[{name!r}] & {mask}) << {shift})"
+             for name, shift, mask, _, _ in fields]
+    items = []
+    for name, shift, mask, sign, _ in fields:
+        value = f"((raw >> {shift}) & {mask})" if shift else f"(raw & {mask})"
+        items.append(f"{name!r}: (({value} ^ {sign}) - {sign})" if sign else f"{name!r}: {value}")
+    source = (
+        f"def pack(values):\n    return ({' | '.join(terms) or '0'}).to_bytes({length}, 'little')\n"
+        f"def unpack(data):\n    raw = _from_bytes(data[:{length}], 'little')\n"
+        f"    return {{{', '.join(items)}}}\n"
+    )
+    namespace: dict[str, Any] = {"_from_bytes": int.from_bytes}
+    exec(compile(source, "<SignalPacking>", "exec"), namespace)  # source built above only
+    return namespace["pack"], namespace["unpack"]
 
 
 class FrameCodec:
@@ -157,7 +198,9 @@ class FrameCodec:
             agent = int(number) if number.isdigit() else 0
             prefix = f"{m.name}_"
             short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
-            self._by_id[m.frame_id] = _MessageEntry(m, kind, agent, short)
+            # (unpack and protected are filled in below, once every table is built)
+            self._by_id[m.frame_id] = _MessageEntry(m, kind, agent, short, m.length,
+                                                    _no_unpack, False)
             self._full[m.frame_id] = {v: k for k, v in short.items()}
             if SignalPacking.fits(m):
                 self._packing[m.frame_id] = SignalPacking(m, short)
@@ -178,6 +221,22 @@ class FrameCodec:
             if "MAC" in entry.short.values():
                 fv = entry.message.get_signal_by_name(f"{entry.message.name}_FV")
                 self._payload_len[frame_id] = fv.start // 8
+        # frame ID -> (end of the CRC's coverage, or None: the frame's end; the CRC of
+        # bytes 1.. of a counter in byte 1, or None: the general e2e_crc)
+        self._crc_plan: dict[int, tuple[int | None, Any]] = {
+            frame_id: (self._payload_len.get(frame_id), self._crc.get(frame_id))
+            for frame_id in self._protected}
+        self._tx: dict[int, _TxPlan] = {}
+        for frame_id, entry in self._by_id.items():
+            packing = self._packing.get(frame_id)
+            protected = frame_id in self._protected
+            self._tx[frame_id] = _TxPlan(
+                packing.pack if packing is not None else self._cantools_encoder(frame_id),
+                protected, frame_id in self._crc_in_byte0, frame_id in self._payload_len)
+            self._by_id[frame_id] = entry._replace(
+                unpack=(packing.unpack if packing is not None
+                        else self._cantools_decoder(entry.message, entry.short)),
+                protected=protected)
         self._signers: dict[str, SecocSender] | None = None
         self._float_states = scenario.state_coding == "float32"
         # CAN FD frames (the DBC marks them so; the scenario says whether BRS is set)
@@ -188,11 +247,40 @@ class FrameCodec:
     def _crc_of(self, frame_id: int, data: bytes, counter: int) -> int:
         # over the payload after the CRC byte (an authenticator after it is not covered:
         # it is computed over the payload, CRC included)
-        body = data[1:self._payload_len.get(frame_id, len(data))]
-        fast = self._crc.get(frame_id)
+        end, fast = self._crc_plan[frame_id]
+        body = data[1:end]
         if fast is not None:
             return int(fast(body))
         return e2e_crc(frame_id, body, counter)
+
+    def _cantools_encoder(self, frame_id: int) -> Callable[[dict[str, Any]], bytes]:
+        """Encode through cantools: a layout :class:`SignalPacking` does not pack."""
+        m = self._by_id[frame_id].message
+        full = self._full[frame_id]
+
+        def encode(values: dict[str, Any]) -> bytes:
+            return bytes(m.encode({full[k]: v for k, v in values.items()}, scaling=False,
+                                  padding=False, strict=False))
+
+        return encode
+
+    @staticmethod
+    def _cantools_decoder(
+        m: Message, short: dict[str, str]
+    ) -> Callable[[bytes], dict[str, Any] | None]:
+        """Decode through cantools (None: bytes the DBC cannot read)."""
+
+        def unpack(data: bytes) -> dict[str, Any] | None:
+            try:
+                # Not a container message and no choices or scaling: raw numbers by name.
+                raw = cast(
+                    "dict[str, int | float]", m.decode(data, decode_choices=False, scaling=False)
+                )
+            except Exception:  # a frame off the bus that the DBC cannot read
+                return None
+            return {short[name]: value for name, value in raw.items()}
+
+        return unpack
 
     # -- SecOC ---------------------------------------------------------------
     @property
@@ -234,35 +322,27 @@ class FrameCodec:
         trailer = (fv | (mac << fb)).to_bytes(-(-(fb + signer.config.mac_bits) // 8), "little")
         return data[:length] + trailer + data[length + len(trailer):]
 
-    def _encode(self, frame_id: int, values: dict[str, Any]) -> bytes:
-        packing = self._packing.get(frame_id)
-        if packing is not None:
-            return packing.pack(values)
-        m = self._by_id[frame_id].message
-        full = self._full[frame_id]
-        return bytes(m.encode({full[k]: v for k, v in values.items()}, scaling=False,
-                              padding=False, strict=False))
-
     def _frame(self, frame_id: int, values: dict[str, Any], timestamp: float,
                step: int = 0) -> can.Message:
         """A frame of raw values by short signal name (the CRC, if any, is filled in, and
         the SecOC authenticator of ``step``'s next frame of its sender)."""
-        if frame_id in self._payload_len:
+        encode, protected, crc_in_byte0, secured = self._tx[frame_id]
+        if secured:
             values["FV"] = values["MAC"] = 0
-        if frame_id in self._protected:
+        if protected:
             values["CRC"] = 0
-            data = self._encode(frame_id, values)
+            data = encode(values)
             crc = self._crc_of(frame_id, data, values["CNT"])
-            if frame_id in self._crc_in_byte0:
+            if crc_in_byte0:
                 # The DBC puts the CRC in byte 0 (bits 0-7, little endian): writing the
                 # byte is what a second encode would do, at half the cost.
                 data = bytes((crc,)) + data[1:]
             else:
                 values["CRC"] = crc
-                data = self._encode(frame_id, values)
+                data = encode(values)
         else:
-            data = self._encode(frame_id, values)
-        if self._signers is not None and frame_id in self._payload_len:
+            data = encode(values)
+        if secured and self._signers is not None:
             data = self._authenticate(frame_id, data, step)
         if self._fd:
             return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
@@ -347,25 +427,16 @@ class FrameCodec:
     def _decode(
         self, entry: _MessageEntry, arbitration_id: int, data: bytes
     ) -> Decoded | None:
-        m, kind, agent, short = entry
-        if len(data) < m.length:
+        if len(data) < entry.length:
             return None
-        packing = self._packing.get(arbitration_id)
-        if packing is not None:
-            values: dict[str, Any] = packing.unpack(data)
-        else:
-            try:
-                # Not a container message and no choices or scaling: raw numbers by name.
-                raw = cast(
-                    "dict[str, int | float]", m.decode(data, decode_choices=False, scaling=False)
-                )
-            except Exception:  # a frame off the bus that the DBC cannot read
-                return None
-            values = {short[name]: value for name, value in raw.items()}
+        values = entry.unpack(data)
+        if values is None:
+            return None
         crc_ok = None
-        if arbitration_id in self._protected:
+        if entry.protected:
             crc_ok = self._crc_of(arbitration_id, data, int(values["CNT"])) == values["CRC"]
-        return Decoded(kind, agent, values, crc_ok)
+        # tuple.__new__: a NamedTuple's own __new__ is a Python function (once per frame)
+        return _new_decoded(Decoded, (entry.kind, entry.agent, values, crc_ok))
 
     def knows(self, arbitration_id: int) -> bool:
         return arbitration_id in self._by_id

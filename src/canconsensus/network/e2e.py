@@ -246,7 +246,9 @@ class E2EReceiver:
         if delta == 0:
             counts[_AT_REPEATED] += 1
             return _REPEATED
-        allowed = self.allowed_delta
+        allowed = self.max_delta_counter + self._missed_cycles  # allowed_delta, inlined
+        if allowed >= self.counter_modulus:
+            allowed = self.counter_modulus - 1
         self._missed_cycles = 0
         if delta <= allowed:
             self.last_lost = delta - 1

@@ -39,6 +39,10 @@ BACKBONE = "backbone"
 PLANT_BUS = "plant"
 _REPEATED = E2EStatus.REPEATED
 _SYNC = MessageClass.SYNC  # per frame: a module global is cheaper than the enum's attribute
+# the counters' moduli and half cycles, folded once (per frame in handle())
+_SYNC_MOD = 1 << SYNC_COUNTER_BITS
+_SYNC_HALF = _SYNC_MOD // 2
+_COUNTER_HALF = COUNTER_MOD // 2
 
 
 def bus_for_class(kind: str) -> str:
@@ -64,6 +68,7 @@ class Node:
     ) -> None:
         self.scenario = scenario
         self.codec = codec
+        self._decode = codec.decode  # bound once: handle() calls it for every frame
         self.buses = dict(buses)
         if PLANT_BUS not in self.buses:
             self.buses[PLANT_BUS] = self.buses[BACKBONE]
@@ -202,6 +207,7 @@ class Node:
         return out
 
     def handle(self, msg: can.Message) -> None:
+        """React to one frame: decode it, check it, file it under its step, progress."""
         aid = msg.arbitration_id
         wanted = self._wanted
         if wanted is None:
@@ -210,7 +216,7 @@ class Node:
             if not self.codec.knows(aid):
                 self.frames_unknown += 1
             return
-        decoded = self.codec.decode(msg)
+        decoded = self._decode(msg)
         if decoded is None:
             self.frames_unknown += 1
             return
@@ -234,31 +240,32 @@ class Node:
                 receiver = self._e2e[aid] = E2EReceiver(3, 16)
             if receiver.check(int(values["CNT"]), True) is _REPEATED:
                 return  # never apply a repeated value
+        current = self.step
+        pending = self._pending
         step: int | None
         if kind == _SYNC:
-            mod = 1 << SYNC_COUNTER_BITS
-            delta = (int(values["COUNTER"]) - self.step) % mod
-            step = self.step + delta if delta < mod // 2 else None
+            delta = (int(values["COUNTER"]) - current) % _SYNC_MOD
+            step = current + delta if delta < _SYNC_HALF else None
         elif "CNT" in values:
             # Within half the counter's cycle ahead it is a current or coming step;
             # otherwise a past one (late).
-            delta = (int(values["CNT"]) - self.step) % COUNTER_MOD
-            if delta >= COUNTER_MOD // 2:
+            delta = (int(values["CNT"]) - current) % COUNTER_MOD
+            if delta >= _COUNTER_HALF:
                 delta -= COUNTER_MOD
-            step = self.step + delta
+            step = current + delta
         else:  # no counter (float32 baseline): the first step this source has not filled
-            step = self.step
-            while (kind, agent, step) in self._pending:
+            step = current
+            while (kind, agent, step) in pending:
                 step += 1
-        if step is None or step < self.step:
+        if step is None or step < current:
             self.frames_late += 1
-            self.late(decoded, None if step is None else step)
+            self.late(decoded, step)
             return
         key = (kind, agent, step)
-        if key in self._pending:  # the first frame filed for a step wins
+        if key in pending:  # the first frame filed for a step wins
             self.frames_repeated += 1
             return
-        self._pending[key] = values
+        pending[key] = values
         if self.applied is not None:
             self.applied.append((aid, bytes(msg.data), step))
         self.advance()
