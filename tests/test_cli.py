@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -142,8 +143,8 @@ def test_log_writer_failure_is_reported(tmp_path: Path) -> None:
 def test_plot_pool_draws_what_plot_trajectory_draws(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """On two CPUs the pool has one worker (the run keeps the other CPU); its PNGs are, byte
-    for byte, the ones drawn in this process."""
+    """On two CPUs the pool has two workers, below the run's priority (they take what the
+    run leaves); their PNGs are, byte for byte, the ones drawn in this process."""
     from canconsensus.api import reference
     from canconsensus.report import plot_pool
     from canconsensus.report.plots import TRAJECTORY_FIGURES, plot_trajectory
@@ -154,7 +155,10 @@ def test_plot_pool_draws_what_plot_trajectory_draws(
     here.mkdir()
     there.mkdir()
     with plot_pool.PlotPool() as pool:
-        assert pool._workers == 1
+        assert pool._workers == 2
+        assert pool._pool is not None
+        niceness = pool._pool.submit(os.nice, 0).result()
+        assert niceness == min(19, os.nice(0) + plot_pool.PLOT_NICENESS)
         pool.trajectory(traj, there, "(single)")
         drawn = pool.paths()
     assert [p.name for p in drawn] == list(TRAJECTORY_FIGURES)

@@ -9,9 +9,10 @@ this one, and after the run each draws its share of the figures. The files are t
 :func:`canconsensus.report.plots.plot_trajectory` and ``plot_bus_traffic``, byte for
 byte: the same functions draw them.
 
-The run keeps a CPU to itself, so on two CPUs there is one worker. On a machine with one
-CPU there is no other core to draw on: the pool then draws in this process, after the
-run, as before.
+There is one worker per CPU, at a lower priority than the run (they import in what the
+run and its log writer leave, and draw on every core once the run is done). On a machine
+with one CPU there is no other core to draw on: the pool then draws in this process,
+after the run, as before.
 """
 
 from __future__ import annotations
@@ -40,9 +41,16 @@ def _available_cpus() -> int:
         return os.cpu_count() or 1
 
 
+#: How much lower than the run's the plot workers' priority is (nice).
+PLOT_NICENESS = 10
+
+
 def _warm_up() -> None:
     """Worker start: ignore Ctrl-C (the run's process handles it) and import matplotlib."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # A worker imports matplotlib while the run and its log writer hold the CPUs, so it
+    # takes only what they leave (nice); after the run nothing else wants them.
+    os.nice(PLOT_NICENESS)
     # The run's process waits for its workers to exit, and an interpreter that has
     # matplotlib and numpy loaded takes a few tenths of a second to tear them down. A
     # worker has nothing to flush by then (each figure is written and renamed by its job,
@@ -58,10 +66,13 @@ def _ready() -> int:
 def _trajectory_figures(
     traj: Trajectory, out_dir: Path, title: str, part: int = 0, parts: int = 1
 ) -> list[Path]:
-    """Every ``parts``-th trajectory figure from number ``part`` on."""
+    """Share ``part`` of ``parts`` of the trajectory figures, in a row: the shares in turn
+    list them in :data:`~canconsensus.report.plots.TRAJECTORY_FIGURES`' order."""
     from canconsensus.report.plots import TRAJECTORY_FIGURES, plot_trajectory
 
-    return plot_trajectory(traj, out_dir, title, only=list(TRAJECTORY_FIGURES)[part::parts])
+    names = list(TRAJECTORY_FIGURES)
+    share = names[len(names) * part // parts:len(names) * (part + 1) // parts]
+    return plot_trajectory(traj, out_dir, title, only=share)
 
 
 def _traffic_figures(
@@ -81,11 +92,15 @@ class PlotPool:
     """
 
     def __init__(self, workers: int = 2) -> None:
-        # The run keeps one CPU to itself; the workers share the others with the log
-        # writer. On two CPUs that is one worker: a second one's start (an interpreter
-        # and matplotlib, most of a second of CPU) would come out of the writer's core
-        # while the run goes on, for less than it saves in drawing after the run.
-        self._workers = min(workers, _available_cpus() - 1)
+        # One worker per CPU, at a lower priority (PLOT_NICENESS): while the run goes on they
+        # import matplotlib in what the run and its log writer leave of the CPUs, and after
+        # it they draw on all of them. (At equal priority a second worker's start came out
+        # of the log writer's core; one worker drew the eight figures on one core after the
+        # run. Two at nice 10: about 3% off the whole command, in three interleaved runs on
+        # each bus.) On one CPU there is no other core: the figures are drawn in this
+        # process after the run.
+        cpus = _available_cpus()
+        self._workers = min(workers, cpus) if cpus > 1 else 0
         self._pool: ProcessPoolExecutor | None = None
         self._jobs: list[Future[list[Path]]] = []
         self._drawn: list[Path] = []
