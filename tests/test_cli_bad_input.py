@@ -8,12 +8,15 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from canconsensus.cli.main import main
 from canconsensus.scenario.model import load_scenario
+
+if TYPE_CHECKING:
+    from conftest import MainLine, OneLine
 
 PAPER = Path(__file__).resolve().parents[1] / "src/canconsensus/scenario/builtin/paper.toml"
 
@@ -23,22 +26,6 @@ def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
         [sys.executable, "-m", "canconsensus", *args],
         capture_output=True, text=True, timeout=timeout, check=False,
     )
-
-
-def one_line(err: str) -> str:
-    assert "Traceback" not in err, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return lines[0]
-
-
-def call(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    """main() in this process: exit code and the one stderr line."""
-    try:
-        code = main(list(args))
-    except SystemExit as exc:  # argparse usage errors
-        code = int(exc.code or 0)
-    return code, one_line(capsys.readouterr().err)
 
 
 def scenario_with(tmp_path: Path, section: str, key: str, value: str) -> Path:
@@ -108,33 +95,33 @@ def scenario_with(tmp_path: Path, section: str, key: str, value: str) -> Path:
     ],
 )
 def test_bad_scenario_value_is_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    tmp_path: Path, main_line: MainLine,
     section: str, key: str, value: str, expected: str,
 ) -> None:
     path = scenario_with(tmp_path, section, key, value)
-    code, line = call(capsys, "design", str(path))
+    code, line = main_line("design", str(path))
     assert code == 1
     assert str(path) in line
     assert expected in line
 
 
 def test_states_error_names_the_file_once(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     path = scenario_with(tmp_path, "states", "position_bits", "1")
-    code, line = call(capsys, "design", str(path))
+    code, line = main_line("design", str(path))
     assert code == 1
     assert line.count(str(path)) == 1, line
     assert "states.position_bits: must be an integer in 2..32, got 1" in line
 
 
 def test_design_without_zoom_names_the_file(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     path = scenario_with(tmp_path, "quantizer", "omega", '"derived"')
     path.write_text(path.read_text().replace("enabled = true", "enabled = false"))
     assert load_scenario(path).zoom_enabled is False  # the scenario itself is fine
-    code, line = call(capsys, "design", str(path))
+    code, line = main_line("design", str(path))
     assert code == 1
     assert f"{path}: zoom: M: range too small" in line
 
@@ -149,9 +136,9 @@ def test_babble_is_cut_at_the_end_of_the_run(tmp_path: Path) -> None:
 
 
 def test_scenario_folder_is_named_as_a_folder(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
-    code, line = call(capsys, "design", str(tmp_path))
+    code, line = main_line("design", str(tmp_path))
     assert code == 1
     assert f"{tmp_path}: is a folder, not a scenario file" in line
 
@@ -173,25 +160,25 @@ def test_scenario_folder_is_named_as_a_folder(
     ],
 )
 def test_usage_error_is_one_line(
-    capsys: pytest.CaptureFixture[str], args: list[str], expected: str
+    main_line: MainLine, args: list[str], expected: str
 ) -> None:
-    code, line = call(capsys, *args)
+    code, line = main_line(*args)
     assert code == 2
     assert expected in line
 
 
-def test_run_out_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_run_out_is_a_file(tmp_path: Path, main_line: MainLine) -> None:
     blocker = tmp_path / "summary.json"
     blocker.write_text("keep me")
-    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
-                      "--out", str(blocker))
+    code, line = main_line("run", "single", "--duration", "0.5", "--no-plots",
+                           "--out", str(blocker))
     assert code == 1
     assert f"--out {blocker}: exists and is not a folder" in line
     assert blocker.read_text() == "keep me"
 
 
 def test_failed_run_keeps_the_previous_logs(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, main_line: MainLine, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from canconsensus import api
     from canconsensus.errors import CanConsensusError
@@ -209,8 +196,8 @@ def test_failed_run_keeps_the_previous_logs(
         raise CanConsensusError("the bus went away")
 
     monkeypatch.setattr(api, "run_cosim", failing_run)  # what `run` calls, via write_run
-    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
-                      "--out", str(out))
+    code, line = main_line("run", "single", "--duration", "0.5", "--no-plots",
+                           "--out", str(out))
     assert code == 1
     assert "the bus went away" in line
     assert seen
@@ -258,9 +245,9 @@ def test_run_writes_logs_under_their_names(tmp_path: Path) -> None:
     assert (out / "run.log").stat().st_size > 0
 
 
-def test_run_bad_bus_names_the_bus(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
-                      "--out", str(tmp_path), "-i", "socketcan", "-c", "nosuch0")
+def test_run_bad_bus_names_the_bus(tmp_path: Path, main_line: MainLine) -> None:
+    code, line = main_line("run", "single", "--duration", "0.5", "--no-plots",
+                           "--out", str(tmp_path), "-i", "socketcan", "-c", "nosuch0")
     assert code == 1
     assert "-i socketcan -c nosuch0: cannot open the bus" in line
     assert not list(tmp_path.iterdir())
@@ -269,11 +256,11 @@ def test_run_bad_bus_names_the_bus(tmp_path: Path, capsys: pytest.CaptureFixture
 # On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
 @pytest.mark.socketcan
 def test_run_bus_missing_a_backend_argument_is_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     """python-can passes a backend's TypeError on (socketcand needs host and port)."""
-    code, line = call(capsys, "run", "single", "--duration", "0.5", "--no-plots",
-                      "--out", str(tmp_path), "-i", "socketcand", "-c", "can0")
+    code, line = main_line("run", "single", "--duration", "0.5", "--no-plots",
+                           "--out", str(tmp_path), "-i", "socketcand", "-c", "can0")
     assert code == 1
     assert "-i socketcand -c can0: cannot open the bus" in line
     assert "host" in line
@@ -281,7 +268,7 @@ def test_run_bus_missing_a_backend_argument_is_one_line(
 
 
 def test_derived_omega_from_rho_for_a_uniform_quantizer(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     """A KeyError traceback before: "derived" read delta, and the scenario gave rho."""
     text = PAPER.read_text("utf-8")
@@ -293,7 +280,7 @@ def test_derived_omega_from_rho_for_a_uniform_quantizer(
                      for line in text.splitlines())
     path = tmp_path / "rho.toml"
     path.write_text(text, encoding="utf-8")
-    code, line = call(capsys, "design", str(path))
+    code, line = main_line("design", str(path))
     assert code == 1
     # past the quantizer (rho read, omega derived from it): the zoom design is what fails,
     # as for the paper's own omega above 0.8
@@ -302,7 +289,7 @@ def test_derived_omega_from_rho_for_a_uniform_quantizer(
 
 @pytest.mark.slow
 def test_a_library_warning_does_not_add_a_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, one_line: OneLine
 ) -> None:
     """python-can's TRC reader warned "Failed to parse message ''" above our one line."""
     empty = tmp_path / "empty.trc"
@@ -315,7 +302,7 @@ def test_a_library_warning_does_not_add_a_line(
 
 
 def test_an_unexpected_error_is_still_one_line(
-    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+    main_line: MainLine, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from canconsensus.cli import design_cmd
 
@@ -323,7 +310,7 @@ def test_an_unexpected_error_is_still_one_line(
         raise RuntimeError("something we did not foresee\nsecond line")
 
     monkeypatch.setattr(design_cmd, "run", broken)
-    code, line = call(capsys, "design", "paper")
+    code, line = main_line("design", "paper")
     assert code == 1
     assert line == ("canconsensus design: internal error: RuntimeError: something we did not "
                     "foresee (a bug; --debug shows the traceback)")
@@ -333,11 +320,11 @@ def test_an_unexpected_error_is_still_one_line(
 
 @pytest.mark.parametrize("target", ["folder", "missing/x.dbc"])
 def test_dbc_output_errors(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], target: str
+    tmp_path: Path, main_line: MainLine, target: str
 ) -> None:
     (tmp_path / "folder").mkdir()
     out = tmp_path / target
-    code, line = call(capsys, "dbc", "paper", "-o", str(out))
+    code, line = main_line("dbc", "paper", "-o", str(out))
     assert code == 1
     assert f"-o {out}" in line
     assert not list(tmp_path.rglob("*.tmp"))
@@ -400,12 +387,12 @@ def test_dbc_output_through_a_link_or_into_a_fifo(
     ],
 )
 def test_node_output_files_checked_first(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], expected: str
+    tmp_path: Path, main_line: MainLine, extra: list[str], expected: str
 ) -> None:
     (tmp_path / "afile").write_text("", encoding="utf-8")
     started = time.monotonic()
     args = [a.format(tmp=tmp_path) for a in extra]
-    code, line = call(capsys, "node", "logger", "single", "-c", "lonely", *args)
+    code, line = main_line("node", "logger", "single", "-c", "lonely", *args)
     assert code == 1
     assert expected.format(tmp=tmp_path) in line
     assert time.monotonic() - started < 10  # not after waiting for frames that never come
@@ -413,15 +400,15 @@ def test_node_output_files_checked_first(
 
 # On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
 @pytest.mark.socketcan
-def test_node_bad_bus_names_the_bus(capsys: pytest.CaptureFixture[str]) -> None:
-    code, line = call(capsys, "node", "plant", "single", "-i", "socketcan", "-c", "nosuch0")
+def test_node_bad_bus_names_the_bus(main_line: MainLine) -> None:
+    code, line = main_line("node", "plant", "single", "-i", "socketcan", "-c", "nosuch0")
     assert code == 1
     assert "-i socketcan -c nosuch0: cannot open the bus" in line
 
 
 # On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
 @pytest.mark.socketcan
-def test_replay_damaged_mcap_is_one_line(tmp_path: Path) -> None:
+def test_replay_damaged_mcap_is_one_line(one_line: OneLine, tmp_path: Path) -> None:
     # McapReader's own warning came on top of the error line before.
     path = tmp_path / "cut.mcap"
     path.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
@@ -432,44 +419,44 @@ def test_replay_damaged_mcap_is_one_line(tmp_path: Path) -> None:
 
 
 def test_replay_folder_is_named_as_a_folder(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     folder = tmp_path / "capture.log"
     folder.mkdir()
-    code, line = call(capsys, "replay", str(folder), "--no-plots")
+    code, line = main_line("replay", str(folder), "--no-plots")
     assert code == 1
     assert f"{folder}: is a folder, not a log file" in line
 
 
-def test_sweep_out_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_sweep_out_is_a_file(tmp_path: Path, main_line: MainLine) -> None:
     blocker = tmp_path / "results"
     blocker.write_text("keep me")
-    code, line = call(capsys, "sweep", "single", "--state-bits", "12", "--duration", "0.5",
-                      "--no-plots", "--out", str(blocker))
+    code, line = main_line("sweep", "single", "--state-bits", "12", "--duration", "0.5",
+                           "--no-plots", "--out", str(blocker))
     assert code == 1  # and no "sweep: ... grid entries" line first
     assert f"--out {blocker}: exists and is not a folder" in line
     assert blocker.read_text() == "keep me"
 
 
 def test_sweep_bad_point_before_any_output(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     study = tmp_path / "study.toml"
     # Each value is fine alone; the point (a period longer than the run) is not.
     study.write_text("[sweep]\nscenario = \"single\"\nperiod = [1.0]\nduration = 0.5\n")
     out = tmp_path / "out"
-    code, line = call(capsys, "sweep", "--study", str(study), "--out", str(out))
+    code, line = main_line("sweep", "--study", str(study), "--out", str(out))
     assert code == 1
     assert "control_period_s: longer than duration_s" in line
     assert not out.exists()
 
 
 def test_sweep_empty_study_axis_names_the_study(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     study = tmp_path / "study.toml"
     study.write_text("[sweep]\nstate_bits = []\n")
-    code, line = call(capsys, "sweep", "--study", str(study), "--out", str(tmp_path / "o"))
+    code, line = main_line("sweep", "--study", str(study), "--out", str(tmp_path / "o"))
     assert code == 1
     assert f"{study}: sweep.state_bits: needs at least one value" in line
 
@@ -488,9 +475,9 @@ def test_sweep_empty_study_axis_names_the_study(
     ],
 )
 def test_override_errors_name_the_flag(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str], expected: str
+    tmp_path: Path, main_line: MainLine, flags: list[str], expected: str
 ) -> None:
-    code, line = call(capsys, "run", *flags, "--no-plots", "--out", str(tmp_path / "o"))
+    code, line = main_line("run", *flags, "--no-plots", "--out", str(tmp_path / "o"))
     assert code == 1
     assert expected in line
 
@@ -506,22 +493,22 @@ def test_override_errors_name_the_flag(
     ],
 )
 def test_flags_that_contradict_each_other(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str], expected: str
+    tmp_path: Path, main_line: MainLine, flags: list[str], expected: str
 ) -> None:
     out = tmp_path / "o"
-    code, line = call(capsys, "run", "single", *flags, "--duration", "0.5", "--no-plots",
-                      "--out", str(out))
+    code, line = main_line("run", "single", *flags, "--duration", "0.5", "--no-plots",
+                           "--out", str(out))
     assert code == 1
     assert expected in line
     assert not out.exists()
 
 
 def test_sweep_input_bits_beyond_any_codebook_is_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, main_line: MainLine
 ) -> None:
     # it built a 2**31-level codebook before and was killed for memory
-    code, line = call(capsys, "sweep", "paper", "--input-bits", "30", "--duration", "0.5",
-                      "--out", str(tmp_path / "sw"))
+    code, line = main_line("sweep", "paper", "--input-bits", "30", "--duration", "0.5",
+                           "--out", str(tmp_path / "sw"))
     assert code == 1
     assert "input_bits: at most 21 bits" in line
     assert not (tmp_path / "sw").exists()
@@ -529,7 +516,7 @@ def test_sweep_input_bits_beyond_any_codebook_is_one_line(
 
 @pytest.mark.slow
 @pytest.mark.parametrize("earlier_run", [False, True])
-def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(tmp_path: Path,
+def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(one_line: OneLine, tmp_path: Path,
                                                            earlier_run: bool) -> None:
     """SIGINT to the whole process group (what a terminal's Ctrl-C sends): the log writer
     child no longer dies with a traceback of its own; the run says it was interrupted, exits

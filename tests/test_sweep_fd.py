@@ -8,13 +8,12 @@ import csv
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from canconsensus.cli.main import main
 from canconsensus.errors import CanConsensusError, ParameterError, ScenarioError
-from canconsensus.scenario.model import load_scenario
 from canconsensus.studies import sweep
 from canconsensus.studies.sweep import (
     FLOAT32,
@@ -26,6 +25,9 @@ from canconsensus.studies.sweep import (
     run_sweep,
 )
 from canconsensus.studies.sweep.front import front_indices, front_table
+
+if TYPE_CHECKING:
+    from conftest import MainLine
 
 M2, M5 = 2_000_000, 5_000_000
 # Adaptive (8-bit states) and float32, each on classic CAN and on FD at 2 and 5 Mbit/s:
@@ -43,29 +45,11 @@ TRAFFIC = {"point_id", "can", "data_bitrate", "fd", "fd_frames", "wall_time_s",
 
 
 @pytest.fixture(scope="module")
-def paper():
-    return load_scenario("paper")
-
-
-@pytest.fixture(scope="module")
 def fd_sweep(paper, tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("fd") / "sweep"
     outcome = run_sweep(paper, build_grid(paper, FD_AXES), out, jobs=1, x="bus-load",
                         target_error=5.0)  # 0.5 s: nothing settles yet
     return out, outcome
-
-
-def call(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    """main() in this process: the exit code and the one stderr line."""
-    try:
-        code = main(list(args))
-    except SystemExit as exc:  # argparse usage errors
-        code = int(exc.code or 0)
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return code, lines[0]
 
 
 # --------------------------------------------------------------------------- the grid
@@ -243,16 +227,18 @@ def test_classic_only_rows_keep_the_old_headline(fd_sweep) -> None:
         (["--x", "time"], "argument --x: invalid choice: 'time'"),
     ],
 )
-def test_bad_flags_are_one_line(capsys, tmp_path: Path, args: list[str], expected: str) -> None:
-    code, line = call(capsys, "sweep", "paper", "--out", str(tmp_path / "o"), *args)
+def test_bad_flags_are_one_line(
+    main_line: MainLine, tmp_path: Path, args: list[str], expected: str
+) -> None:
+    code, line = main_line("sweep", "paper", "--out", str(tmp_path / "o"), *args)
     assert code == 2
     assert expected in line
     assert not (tmp_path / "o").exists()
 
 
-def test_data_bitrate_without_fd_is_one_line(capsys, tmp_path: Path) -> None:
-    code, line = call(capsys, "sweep", "paper", "--data-bitrate", "2000000",
-                      "--out", str(tmp_path / "o"))
+def test_data_bitrate_without_fd_is_one_line(main_line: MainLine, tmp_path: Path) -> None:
+    code, line = main_line("sweep", "paper", "--data-bitrate", "2000000",
+                           "--out", str(tmp_path / "o"))
     assert code == 1
     assert "data_bitrate: needs CAN FD points" in line
     assert not (tmp_path / "o").exists()

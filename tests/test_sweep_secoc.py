@@ -9,14 +9,13 @@ import csv
 import json
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
 from canconsensus.cli.main import build_parser, main
 from canconsensus.consensus.roles import sending_nodes
 from canconsensus.errors import CanConsensusError, ScenarioError
-from canconsensus.scenario.model import load_scenario
 from canconsensus.studies import sweep
 from canconsensus.studies.sweep import (
     FLOAT32,
@@ -32,6 +31,9 @@ from canconsensus.studies.sweep import (
 from canconsensus.studies.sweep.front import front_table
 from canconsensus.studies.sweep.point import study_keys
 from canconsensus.studies.sweep.secoc_cost import ACCURACY_KEYS, secoc_pairs
+
+if TYPE_CHECKING:
+    from conftest import MainLine
 
 # Adaptive (8-bit states) and float32 on CAN FD, each without and with SecOC: 4 points of
 # 0.5 s at h = 0.02 s (25 steps each). The virtual bus: every frame arrives at once, so
@@ -53,11 +55,6 @@ AUTHENTICATOR_BITS = 24 + 8
 
 
 @pytest.fixture(scope="module")
-def paper():
-    return load_scenario("paper")
-
-
-@pytest.fixture(scope="module")
 def secoc_sweep(paper, tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("secoc") / "sweep"
     outcome = run_sweep(paper, build_grid(paper, SECOC_AXES), out, jobs=1, bus=BUS,
@@ -67,19 +64,6 @@ def secoc_sweep(paper, tmp_path_factory: pytest.TempPathFactory):
 
 def strip_wall(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
-
-
-def call(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    """main() in this process: the exit code and the one stderr line."""
-    try:
-        code = main(list(args))
-    except SystemExit as exc:  # argparse usage errors
-        code = int(exc.code or 0)
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return code, lines[0]
 
 
 # --------------------------------------------------------------------------- the grid
@@ -405,16 +389,18 @@ def test_the_flag_parses() -> None:
         (["--secoc", ","], "argument --secoc: expected a comma-separated list of on/off"),
     ],
 )
-def test_bad_flags_are_one_line(capsys, tmp_path: Path, args: list[str], expected: str) -> None:
-    code, line = call(capsys, "sweep", "paper", "--out", str(tmp_path / "o"), *args)
+def test_bad_flags_are_one_line(
+    main_line: MainLine, tmp_path: Path, args: list[str], expected: str
+) -> None:
+    code, line = main_line("sweep", "paper", "--out", str(tmp_path / "o"), *args)
     assert code == 2
     assert expected in line
     assert not (tmp_path / "o").exists()
 
 
-def test_secoc_on_classic_can_is_one_line(capsys, tmp_path: Path) -> None:
-    code, line = call(capsys, "sweep", "paper", "--can", "classic", "--secoc", "off,on",
-                      "--out", str(tmp_path / "o"))
+def test_secoc_on_classic_can_is_one_line(main_line: MainLine, tmp_path: Path) -> None:
+    code, line = main_line("sweep", "paper", "--can", "classic", "--secoc", "off,on",
+                           "--out", str(tmp_path / "o"))
     assert code == 1
     assert "secoc: SecOC points run CAN FD" in line
     assert "add fd" in line
