@@ -131,32 +131,6 @@ def test_e2e_frames_equal_a_full_cantools_encode(paper: Scenario) -> None:
         assert codec.decode(msg).crc_ok is True  # type: ignore[union-attr]
 
 
-@pytest.mark.parametrize("e2e", [True, False])
-def test_packed_codec_equals_cantools_byte_for_byte(paper: Scenario, e2e: bool) -> None:
-    """The hand packing of plain integer signals is cantools' encode and decode, exactly."""
-    import dataclasses
-    import random
-
-    scenario = dataclasses.replace(paper, e2e=e2e)
-    db = build_database(scenario)
-    codec = FrameCodec(db, scenario)
-    rnd = random.Random(7)
-    for m in db.messages:
-        packing = codec._packing[m.frame_id]  # every generated message is packed by hand
-        short = {sig.name: sig.name[len(m.name) + 1:] for sig in m.signals}
-        for _ in range(200):
-            values = {}
-            for sig in m.signals:
-                half = 1 << (sig.length - 1)
-                values[sig.name] = (rnd.randint(-half, half - 1) if sig.is_signed
-                                    else rnd.randint(0, (1 << sig.length) - 1))
-            theirs = m.encode(values, scaling=False, padding=False, strict=False)
-            assert packing.pack({short[k]: v for k, v in values.items()}) == theirs, m.name
-            data = bytes(rnd.getrandbits(8) for _ in range(m.length + rnd.randint(0, 2)))
-            decoded = m.decode(data, decode_choices=False, scaling=False)
-            assert packing.unpack(data) == {short[k]: v for k, v in decoded.items()}, m.name
-
-
 def test_float32_states_go_through_cantools(paper: Scenario) -> None:
     scenario = paper.with_overrides(state_coding="float32")
     db = build_database(scenario)

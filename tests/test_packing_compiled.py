@@ -27,13 +27,15 @@ def scenario(request: pytest.FixtureRequest) -> Scenario:
 
 
 def test_compiled_packing_is_cantools_byte_for_byte(scenario: Scenario) -> None:
+    """The hand packing of plain integer signals is cantools' encode and decode, exactly,
+    on random values and random bytes of every message."""
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
     rnd = random.Random(11)
     for m in db.messages:
         packing = codec._packing[m.frame_id]  # every generated message is packed by hand
         short = {sig.name: sig.name[len(m.name) + 1:] for sig in m.signals}
-        for _ in range(100):
+        for _ in range(200):
             values = {}
             for sig in m.signals:
                 half = 1 << (sig.length - 1)
