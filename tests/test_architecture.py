@@ -37,4 +37,4 @@ def test_every_subpackage_is_in_a_layer() -> None:
     assert subpackages <= layers, subpackages - layers
     # top-level modules: the package's face and the shared helpers, nothing else
     assert modules == {"canconsensus.__init__", "canconsensus.__main__", "canconsensus.api",
-                       "canconsensus.errors", "canconsensus.files"}
+                       "canconsensus.compiled", "canconsensus.errors", "canconsensus.files"}

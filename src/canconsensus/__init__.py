@@ -11,6 +11,7 @@ stays cheap::
 
 from __future__ import annotations
 
+import os
 from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +19,11 @@ try:
     __version__ = version("canconsensus")
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
+
+if os.environ.get("CANCONSENSUS_PURE_PYTHON") == "1":  # a compiled install, run as source
+    from canconsensus.compiled import prefer_source
+
+    prefer_source()
 
 if TYPE_CHECKING:
     from canconsensus.api import design, load_scenario, reference, replay, run, sweep

@@ -27,6 +27,20 @@ LOG = logging.getLogger("canconsensus")
 SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, keys_cmd, node_cmd, replay_cmd, sweep_cmd)
 
 
+class _Version(argparse.Action):
+    """``--version``: the version, and whether the hot path runs compiled (looked up only
+    when asked: every other command starts without it)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="show the version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: object) -> NoReturn:
+        from canconsensus.compiled import describe
+
+        print(f"{parser.prog} {__version__}, {describe()}")  # on stdout, as argparse's own
+        parser.exit()
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors are one line on stderr (exit 2), not the usage.
 
@@ -43,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="canconsensus",
         description="Quantized leader-following consensus over CAN, co-simulated on python-can.",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--version", action=_Version)
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

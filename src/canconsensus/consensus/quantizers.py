@@ -32,7 +32,7 @@ import inspect
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from canconsensus.errors import ParameterError
 
@@ -84,9 +84,9 @@ def _finite_positive(name: str, value: float) -> float:
 class Quantizer(ABC):
     """A quantizer with a finite signed codebook of level indices."""
 
-    name: str = ""
+    name: ClassVar[str] = ""
     #: True when the quantizer scales with the zoom variable k.
-    dynamic: bool = False
+    dynamic: ClassVar[bool] = False
 
     def __init__(self, magnitudes: list[float]) -> None:
         # magnitudes[m] is the output magnitude of index +m (m = 0 gives 0).
@@ -199,7 +199,7 @@ def _validate_log(d: float, delta: float | None, rho: float | None) -> tuple[flo
 class LogarithmicQuantizer(Quantizer):
     """Eq. 1: ``q_l(u) = u_i`` on ``[u_i/(1+delta), u_i/(1-delta))``, 0 below ``d/(1+delta)``."""
 
-    name = "logarithmic"
+    name: ClassVar[str] = "logarithmic"
 
     def __init__(
         self, d: float, delta: float | None = None, M: float = 1600.0, rho: float | None = None
@@ -229,7 +229,7 @@ class HysteresisQuantizer(Quantizer):
     Codebook: index ``2i-1`` is ``u_i``, index ``2i`` is ``u_i*(1+delta)``.
     """
 
-    name = "hysteresis"
+    name: ClassVar[str] = "hysteresis"
 
     def __init__(
         self, d: float, delta: float | None = None, M: float = 1600.0, rho: float | None = None
@@ -294,7 +294,7 @@ class HysteresisQuantizer(Quantizer):
 class UniformQuantizer(Quantizer):
     """Eq. 4 applied to |u|: ``sgn(u) * floor(|u|/omega + 1/2) * omega``, range ``M``."""
 
-    name = "uniform"
+    name: ClassVar[str] = "uniform"
 
     def __init__(self, omega: float, M: float = 1600.0) -> None:
         self.omega = _finite_positive("omega", omega)
@@ -318,8 +318,8 @@ class UniformQuantizer(Quantizer):
 class DynamicUniformQuantizer(UniformQuantizer):
     """Ref. [25]: ``k * q_u(u/k)``, range ``k*M``."""
 
-    name = "dynamic-uniform"
-    dynamic = True
+    name: ClassVar[str] = "dynamic-uniform"
+    dynamic: ClassVar[bool] = True
 
 
 def derived_omega(d: float, delta: float, u_th: float) -> float:
@@ -337,8 +337,8 @@ class AdaptiveQuantizer(Quantizer):
     ``q_l(u_th) + j*omega`` for ``j = j0 .. j_max``.
     """
 
-    name = "adaptive"
-    dynamic = True
+    name: ClassVar[str] = "adaptive"
+    dynamic: ClassVar[bool] = True
 
     def __init__(
         self,

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import can
 from cantools.database.can import Database, Message
+from mypy_extensions import mypyc_attr
 
 from canconsensus.network.e2e import e2e_crc, e2e_crc_for
 from canconsensus.network.ids import (
@@ -169,6 +170,7 @@ def _compile_packing(
     return namespace["pack"], namespace["unpack"]
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # compiled; replay's site codec extends it
 class FrameCodec:
     """Encode a node's quantities into frames and decode frames back, through the DBC.
 

@@ -19,6 +19,7 @@ import can
 import numpy as np
 from can.typechecking import Channel
 from can.util import len2dlc
+from mypy_extensions import mypyc_attr
 
 from canconsensus.consensus.metrics import consensus_metrics
 from canconsensus.network.codec import Decoded, FrameCodec
@@ -79,6 +80,7 @@ def as_sent(msg: can.Message) -> can.Message:
     return sent
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # compiled, still open to subclasses
 @dataclass
 class TrafficMeter:
     scenario: Scenario

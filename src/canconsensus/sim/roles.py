@@ -80,10 +80,11 @@ class PlantSimulator:
     x2: list[float] = field(init=False)
     commands: list[float] = field(init=False)
     force_limited_steps: list[int] = field(init=False)
-    sensor_clamped: int = field(default=0, init=False)
+    sensor_clamped: int = field(init=False)
 
     def __post_init__(self) -> None:
         s = self.scenario
+        self.sensor_clamped = 0
         self.x1 = [s.leader_position, *s.positions]
         self.x2 = [s.leader_velocity, *s.velocities]
         self.commands = [0.0] * len(self.x1)
@@ -139,16 +140,20 @@ class AgentController:
     quantizer: Quantizer | None = None
     own: StateCodec = field(init=False)
     neighbours: dict[int, tuple[float, StateCodec]] = field(init=False)
-    state_saturations: int = field(default=0, init=False)
-    input_saturations: int = field(default=0, init=False)
-    states_suppressed: int = field(default=0, init=False)
-    safe_steps: int = field(default=0, init=False)
+    state_saturations: int = field(init=False)
+    input_saturations: int = field(init=False)
+    states_suppressed: int = field(init=False)
+    safe_steps: int = field(init=False)
     missed: dict[int, int] = field(init=False)
     desync_since: dict[int, int | None] = field(init=False)
     desync_steps: list[int] = field(init=False)
 
     def __post_init__(self) -> None:
         self.own = make_state_codec(self.scenario)
+        # counters set here, not as field defaults: mypyc's dataclasses skip those of
+        # init=False fields
+        self.state_saturations = self.input_saturations = 0
+        self.states_suppressed = self.safe_steps = 0
         self.neighbours = {
             j: (a_ij, make_state_codec(self.scenario))
             for j, a_ij in self.scenario.graph.in_neighbours(self.agent)

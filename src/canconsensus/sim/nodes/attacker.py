@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import can
 
@@ -48,8 +48,8 @@ _BASES = {"STATE": STATE_BASE, "REFRESH": REFRESH_BASE, "CMD": CMD_BASE,
 
 
 class AttackerNode(Node):
-    role = "attacker"
-    deadline_rank = 3
+    role: ClassVar[str] = "attacker"
+    deadline_rank: ClassVar[int] = 3
 
     def __init__(self, scenario: Scenario, codec: FrameCodec,
                  buses: Mapping[str, can.BusABC], **kwargs: Any) -> None:

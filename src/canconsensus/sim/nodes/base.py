@@ -13,9 +13,10 @@ from __future__ import annotations
 import gc
 from collections import Counter
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import can
+from mypy_extensions import mypyc_attr
 
 from canconsensus.consensus.roles import node_name
 from canconsensus.network.codec import Decoded, FrameCodec
@@ -50,12 +51,13 @@ def bus_for_class(kind: str) -> str:
     return BACKBONE if kind in BACKBONE_CLASSES else PLANT_BUS
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # compiled (mypyc), still open to subclasses
 class Node:
     """Base of the plant, leader, follower and logger nodes."""
 
-    role = "node"
+    role: ClassVar[str] = "node"
     #: Nodes of lower rank get their deadline first (controllers before the plant).
-    deadline_rank = 0
+    deadline_rank: ClassVar[int] = 0
 
     def __init__(
         self,

@@ -10,10 +10,15 @@ holding its last estimate of that neighbour (and is counted).
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
-from canconsensus.network.codec import Decoded
+import can
+from mypy_extensions import mypyc_attr
+
+from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import MessageClass
+from canconsensus.scenario.model import Scenario
 from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.roles import AgentController, StateWord, measured
 
@@ -25,13 +30,23 @@ _SYNC, _STATE, _REFRESH, _SENSOR = (
 __all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)
 class _AgentNode(Node):
-    role = "agent"
-    deadline_rank = 0
+    role: ClassVar[str] = "agent"
+    deadline_rank: ClassVar[int] = 0
 
-    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        agent: int,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
         self.agent = agent
-        super().__init__(*args, **kwargs)
+        super().__init__(scenario, codec, buses, realtime=realtime, clocked=clocked)
         self.ctrl = AgentController(self.scenario, agent)
         self.zoom = self.scenario.make_zoom()  # only to turn beta into k
         self.listens = tuple(self.ctrl.neighbours)
@@ -154,18 +169,37 @@ class _AgentNode(Node):
         return out
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)
 class LeaderNode(_AgentNode):
-    role = "leader"
+    role: ClassVar[str] = "leader"
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(0, *args, **kwargs)
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        super().__init__(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)
 class FollowerNode(_AgentNode):
-    role = "follower"
+    role: ClassVar[str] = "follower"
 
-    def __init__(self, agent: int, *args: Any, **kwargs: Any) -> None:
-        super().__init__(agent, *args, **kwargs)
+    def __init__(
+        self,
+        agent: int,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        super().__init__(agent, scenario, codec, buses, realtime=realtime, clocked=clocked)
         self.u: list[float] = []
         self.qu: list[float] = []
         self.event_triggered = self.scenario.event_triggered

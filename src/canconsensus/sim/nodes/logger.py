@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import can
 
@@ -26,8 +26,8 @@ __all__ = ["LoggerNode"]
 
 
 class LoggerNode(Node):
-    role = "logger"
-    deadline_rank = 2
+    role: ClassVar[str] = "logger"
+    deadline_rank: ClassVar[int] = 2
 
     def __init__(
         self,

@@ -11,10 +11,15 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
-from canconsensus.network.codec import Decoded
+import can
+from mypy_extensions import mypyc_attr
+
+from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import MessageClass
+from canconsensus.scenario.model import Scenario
 from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.roles import PlantSimulator, measured
 
@@ -42,12 +47,21 @@ def wait_until(target: float) -> None:
         pass
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)
 class PlantNode(Node):
-    role = "plant"
-    deadline_rank = 1
+    role: ClassVar[str] = "plant"
+    deadline_rank: ClassVar[int] = 1
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: FrameCodec,
+        buses: Mapping[str, can.BusABC],
+        *,
+        realtime: bool = False,
+        clocked: bool = False,
+    ) -> None:
+        super().__init__(scenario, codec, buses, realtime=realtime, clocked=clocked)
         s = self.scenario
         self.sim = PlantSimulator(s)
         self.decoder = s.make_quantizer()
@@ -115,6 +129,12 @@ class PlantNode(Node):
             return self.open_at
         return (self.step + 1) * self.period
 
+    def reopen_at(self) -> float | None:
+        """When the next step opens (None: not set). A call, not ``self.open_at`` again after
+        a call that may set it: mypy keeps the narrowing across the call, and mypyc's
+        compiled checks would trust it."""
+        return self.open_at
+
     def wakeup(self, t: float) -> None:
         if self.open_at is not None:
             self.open_at = None
@@ -122,7 +142,8 @@ class PlantNode(Node):
             return
         # The period ended before every frame of the step came.
         self.on_deadline()
-        if self.open_at is not None and self.open_at <= t:
+        open_at = self.reopen_at()  # on_deadline() may have opened the next step
+        if open_at is not None and open_at <= t:
             self.open_at = None
             self._open_step()
 

@@ -1,0 +1,81 @@
+"""The compiled hot path (mypyc) and its pure-Python fallback give the same outputs, bit for bit.
+
+An editable install (the README's test command) is pure Python: these tests then check the
+fallback's switch and skip the comparison with a reason. CI runs the whole suite a second
+time on a wheel built the way ``pip install .`` builds it, where the comparison runs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from canconsensus.compiled import HOT_PATH, PURE_PYTHON_ENV, compiled_modules
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _python(code: str, *, pure: bool) -> str:
+    env = dict(os.environ)
+    env.pop(PURE_PYTHON_ENV, None)
+    if pure:
+        env[PURE_PYTHON_ENV] = "1"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True, env=env, timeout=120).stdout.strip()
+
+
+def test_setup_compiles_the_listed_modules() -> None:
+    """setup.py reads HOT_PATH from compiled.py; every entry names a module with a source."""
+    spec = importlib.util.spec_from_file_location("canconsensus_setup", ROOT / "setup.py")
+    assert spec is not None
+    assert spec.loader is not None
+    setup = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(setup)  # not as __main__: setup() itself does not run
+    assert tuple(setup.hot_path()) == HOT_PATH
+    for name in HOT_PATH:
+        assert (ROOT / "src" / (name.replace(".", "/") + ".py")).exists(), name
+
+
+def test_pure_python_switch_imports_the_sources() -> None:
+    """With CANCONSENSUS_PURE_PYTHON=1 no hot-path module comes from a C extension."""
+    code = ("from canconsensus.compiled import compiled_modules; "
+            "import canconsensus.sim.lockstep; print(len(compiled_modules()))")
+    assert _python(code, pure=True) == "0"
+
+
+def test_version_says_whether_the_hot_path_is_compiled() -> None:
+    code = "from canconsensus.cli.main import main; main(['--version'])"
+    expected = "compiled (mypyc" if compiled_modules() else "pure Python"
+    assert expected in _python(code, pure=False)
+    assert _python(code, pure=True).endswith(
+        f"hot path pure Python ({PURE_PYTHON_ENV}=1)")
+
+
+@pytest.mark.slow
+def test_compiled_and_pure_python_give_the_same_outputs(tmp_path: Path) -> None:
+    """tools/golden.py (runs on both buses, faults, a sweep, every replay log) recorded once
+    compiled and once from the sources: byte for byte the same."""
+    if not compiled_modules():
+        pytest.skip("this install is pure Python (editable, or built without a C compiler); "
+                    "CI compares the paths on a compiled wheel")
+    assert int(_python("from canconsensus.compiled import compiled_modules; "
+                       "print(len(compiled_modules()))", pure=False)) == len(HOT_PATH)
+    outputs = {}
+    for pure in (False, True):
+        out = tmp_path / ("pure" if pure else "compiled")
+        env = dict(os.environ)
+        env.pop(PURE_PYTHON_ENV, None)
+        if pure:
+            env[PURE_PYTHON_ENV] = "1"
+        subprocess.run([sys.executable, str(ROOT / "tools" / "golden.py"), str(out)],
+                       check=True, env=env, timeout=900)
+        outputs[pure] = {p.relative_to(out): p.read_bytes()
+                         for p in sorted(out.rglob("*")) if p.is_file()}
+    assert outputs[False].keys() == outputs[True].keys()
+    differ = [str(p) for p in outputs[False] if outputs[False][p] != outputs[True][p]]
+    assert not differ, f"compiled and pure-Python outputs differ: {differ}"
