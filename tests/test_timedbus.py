@@ -40,7 +40,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from canconsensus.network.wire import fd_frame_bits, frame_bits, frame_bits_for_message
-from canconsensus.plugins import timedbus
+from canconsensus.plugins import segment, timedbus
 from canconsensus.plugins.timedbus import (
     BUS_OFF_RECOVERY_BITS,
     ErrorState,
@@ -212,7 +212,7 @@ def test_same_id_ties_go_to_the_earlier_send(make_bus: BusFactory) -> None:
 
 
 def test_priority_key_matches_the_wire() -> None:
-    key = timedbus._priority
+    key = segment._priority
     assert key(0x100, False, False) < key(0x100, False, True)  # RTR recessive
     assert key(0x100, False, True) < key(0x100 << 18, True, False)  # IDE recessive
     assert key(0x0FF << 18 | 0x3FFFF, True, True) < key(0x100, False, False)
@@ -689,7 +689,7 @@ def reference_schedule(
         winner = min(
             ready,
             key=lambda p: (
-                timedbus._priority(p[3].arbitration_id, p[3].is_extended_id, p[3].is_remote_frame),
+                segment._priority(p[3].arbitration_id, p[3].is_extended_id, p[3].is_remote_frame),
                 p[0],
                 p[1],
             ),
@@ -886,7 +886,7 @@ def test_bus_off_recovery_by_the_clock_alone(make_bus: BusFactory) -> None:
 
 
 def test_fast_frame_length_hands_odd_frames_to_wire() -> None:
-    fast = timedbus._fast_frame_bits
+    fast = segment._fast_frame_bits
     assert fast(0x800, False, False, 0, b"") == -1  # standard ID out of range
     assert fast(-1, True, False, 0, b"") == -1
     assert fast(0x100, False, False, 3, b"\x00") == -1  # DLC does not match

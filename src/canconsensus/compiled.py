@@ -35,6 +35,7 @@ HOT_PATH: tuple[str, ...] = (
     "canconsensus.network.codec",
     "canconsensus.network.e2e",
     "canconsensus.network.traffic",
+    "canconsensus.plugins.segment",
     "canconsensus.sim.nodes.base",
     "canconsensus.sim.nodes.controller",
     "canconsensus.sim.nodes.plant",
