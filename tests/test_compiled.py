@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -29,16 +30,44 @@ def _python(code: str, *, pure: bool) -> str:
                           check=True, env=env, timeout=120).stdout.strip()
 
 
-def test_setup_compiles_the_listed_modules() -> None:
-    """setup.py reads HOT_PATH from compiled.py; every entry names a module with a source."""
+def _setup_module() -> ModuleType:
     spec = importlib.util.spec_from_file_location("canconsensus_setup", ROOT / "setup.py")
     assert spec is not None
     assert spec.loader is not None
     setup = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(setup)  # not as __main__: setup() itself does not run
-    assert tuple(setup.hot_path()) == HOT_PATH
+    return setup
+
+
+def test_setup_compiles_the_listed_modules() -> None:
+    """setup.py reads HOT_PATH from compiled.py; every entry names a module with a source."""
+    assert tuple(_setup_module().hot_path()) == HOT_PATH
     for name in HOT_PATH:
         assert (ROOT / "src" / (name.replace(".", "/") + ".py")).exists(), name
+
+
+def test_a_failed_compile_leaves_the_pure_python_package(tmp_path: Path) -> None:
+    """The build step that compiles: an extension that does not compile (here, on purpose)
+    is a warning, and no extension of the set is left for the wheel."""
+    pytest.importorskip("setuptools")
+    from setuptools import Distribution, Extension
+
+    setup = _setup_module()
+    setup.MODE = "auto"  # as a plain pip install (CI's CANCONSENSUS_MYPYC=1 would raise)
+    good = tmp_path / "good.c"
+    good.write_text('#include <Python.h>\nstatic struct PyModuleDef m = {PyModuleDef_HEAD_INIT, '
+                    '"good"};\nPyMODINIT_FUNC PyInit_good(void) { return PyModule_Create(&m); }\n')
+    broken = tmp_path / "broken.c"
+    broken.write_text("#error this extension does not compile\n")
+    dist = Distribution({"name": "demo", "ext_modules": [
+        Extension("demo.good", [str(good)]), Extension("demo.broken", [str(broken)])]})
+    command = setup.OptionalBuildExt(dist)
+    command.build_lib = str(tmp_path / "lib")
+    command.build_temp = str(tmp_path / "temp")
+    command.ensure_finalized()
+    command.run()
+    assert command.extensions == []
+    assert not [p for p in (tmp_path / "lib").rglob("*") if p.is_file()]
 
 
 def test_pure_python_switch_imports_the_sources() -> None:
