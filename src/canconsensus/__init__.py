@@ -20,9 +20,9 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
 
-if os.environ.get("CANCONSENSUS_PURE_PYTHON") == "1":  # a compiled install, run as source
-    from canconsensus.compiled import prefer_source
+from canconsensus.compiled import PURE_PYTHON_ENV, prefer_source  # the standard library only
 
+if os.environ.get(PURE_PYTHON_ENV) == "1":  # a compiled install, run from its sources
     prefer_source()
 
 if TYPE_CHECKING:
