@@ -46,6 +46,32 @@ def test_setup_compiles_the_listed_modules() -> None:
         assert (ROOT / "src" / (name.replace(".", "/") + ".py")).exists(), name
 
 
+def test_a_wheel_build_asks_for_what_mypyc_type_checks_against(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """tools/build_backend.py: mypy and every runtime dependency for a wheel build (pip's
+    isolated environment has nothing else), neither with CANCONSENSUS_MYPYC=0."""
+    import tomllib
+
+    pytest.importorskip("setuptools")
+    spec = importlib.util.spec_from_file_location(
+        "canconsensus_backend", ROOT / "tools" / "build_backend.py")
+    assert spec is not None
+    assert spec.loader is not None
+    backend = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(backend)
+    # setuptools' own answer runs setup.py; ours is what it adds
+    monkeypatch.setattr(backend.build_meta, "get_requires_for_build_wheel", lambda _: [])
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))["project"][
+        "dependencies"]
+    monkeypatch.delenv("CANCONSENSUS_MYPYC", raising=False)
+    requires = backend.get_requires_for_build_wheel()
+    assert backend.MYPY in requires
+    assert set(dependencies) <= set(requires)
+    monkeypatch.setenv("CANCONSENSUS_MYPYC", "0")
+    assert not set(dependencies) & set(backend.get_requires_for_build_wheel())
+
+
 def test_a_failed_compile_leaves_the_pure_python_package(tmp_path: Path) -> None:
     """The build step that compiles: an extension that does not compile (here, on purpose)
     is a warning, and no extension of the set is left for the wheel."""
