@@ -21,27 +21,33 @@ from canconsensus.compiled import HOT_PATH, PURE_PYTHON_ENV, compiled_modules
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _python(code: str, *, pure: bool) -> str:
+def _env(*, pure: bool) -> dict[str, str]:
+    """This environment, with the pure-Python switch set or cleared."""
     env = dict(os.environ)
     env.pop(PURE_PYTHON_ENV, None)
     if pure:
         env[PURE_PYTHON_ENV] = "1"
+    return env
+
+
+def _python(code: str, *, pure: bool) -> str:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True, env=env, timeout=120).stdout.strip()
+                          check=True, env=_env(pure=pure), timeout=120).stdout.strip()
 
 
-def _setup_module() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("canconsensus_setup", ROOT / "setup.py")
+def _load(path: Path) -> ModuleType:
+    """A build script as a module, not run as ``__main__`` (setup() itself does not run)."""
+    spec = importlib.util.spec_from_file_location(f"canconsensus_{path.stem}", path)
     assert spec is not None
     assert spec.loader is not None
-    setup = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(setup)  # not as __main__: setup() itself does not run
-    return setup
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_setup_compiles_the_listed_modules() -> None:
     """setup.py reads HOT_PATH from compiled.py; every entry names a module with a source."""
-    assert tuple(_setup_module().hot_path()) == HOT_PATH
+    assert tuple(_load(ROOT / "setup.py").hot_path()) == HOT_PATH
     for name in HOT_PATH:
         assert (ROOT / "src" / (name.replace(".", "/") + ".py")).exists(), name
 
@@ -54,12 +60,7 @@ def test_a_wheel_build_asks_for_what_mypyc_type_checks_against(
     import tomllib
 
     pytest.importorskip("setuptools")
-    spec = importlib.util.spec_from_file_location(
-        "canconsensus_backend", ROOT / "tools" / "build_backend.py")
-    assert spec is not None
-    assert spec.loader is not None
-    backend = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(backend)
+    backend = _load(ROOT / "tools" / "build_backend.py")
     # setuptools' own answer runs setup.py; ours is what it adds
     monkeypatch.setattr(backend.build_meta, "get_requires_for_build_wheel", lambda _: [])
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))["project"][
@@ -78,7 +79,7 @@ def test_a_failed_compile_leaves_the_pure_python_package(tmp_path: Path) -> None
     pytest.importorskip("setuptools")
     from setuptools import Distribution, Extension
 
-    setup = _setup_module()
+    setup = _load(ROOT / "setup.py")
     setup.MODE = "auto"  # as a plain pip install (CI's CANCONSENSUS_MYPYC=1 would raise)
     good = tmp_path / "good.c"
     good.write_text('#include <Python.h>\nstatic struct PyModuleDef m = {PyModuleDef_HEAD_INIT, '
@@ -123,12 +124,8 @@ def test_compiled_and_pure_python_give_the_same_outputs(tmp_path: Path) -> None:
     outputs = {}
     for pure in (False, True):
         out = tmp_path / ("pure" if pure else "compiled")
-        env = dict(os.environ)
-        env.pop(PURE_PYTHON_ENV, None)
-        if pure:
-            env[PURE_PYTHON_ENV] = "1"
         subprocess.run([sys.executable, str(ROOT / "tools" / "golden.py"), str(out)],
-                       check=True, env=env, timeout=900)
+                       check=True, env=_env(pure=pure), timeout=900)
         outputs[pure] = {p.relative_to(out): p.read_bytes()
                          for p in sorted(out.rglob("*")) if p.is_file()}
     assert outputs[False].keys() == outputs[True].keys()
