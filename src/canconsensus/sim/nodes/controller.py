@@ -171,18 +171,9 @@ class _AgentNode(Node):
 
 @mypyc_attr(allow_interpreted_subclasses=True)
 class LeaderNode(_AgentNode):
-    role: ClassVar[str] = "leader"
+    """Agent 0 (:func:`make_agent_node` gives it that number)."""
 
-    def __init__(
-        self,
-        scenario: Scenario,
-        codec: FrameCodec,
-        buses: Mapping[str, can.BusABC],
-        *,
-        realtime: bool = False,
-        clocked: bool = False,
-    ) -> None:
-        super().__init__(0, scenario, codec, buses, realtime=realtime, clocked=clocked)
+    role: ClassVar[str] = "leader"
 
 
 @mypyc_attr(allow_interpreted_subclasses=True)
@@ -309,6 +300,4 @@ class FollowerNode(_AgentNode):
 
 
 def make_agent_node(agent: int, *args: Any, **kwargs: Any) -> _AgentNode:
-    if agent == 0:
-        return LeaderNode(*args, **kwargs)
-    return FollowerNode(agent, *args, **kwargs)
+    return (LeaderNode if agent == 0 else FollowerNode)(agent, *args, **kwargs)
