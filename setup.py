@@ -19,10 +19,12 @@ from __future__ import annotations
 import ast
 import os
 import sys
+import sysconfig
 from pathlib import Path
 
 from setuptools import setup
 from setuptools.command.build_ext import build_ext
+from setuptools.command.build_py import build_py
 
 HERE = Path(__file__).resolve().parent
 MODE = os.environ.get("CANCONSENSUS_MYPYC", "auto")
@@ -63,6 +65,34 @@ def extensions() -> list:
         return []
 
 
+def prune_stale_extensions(build_lib: Path, names: list[str]) -> list[Path]:
+    """Take away the extension files of ours in ``build_lib`` that this build does not make.
+
+    setuptools copies into build/lib and never empties it, and a wheel takes all it holds:
+    a build after one that compiled more modules (or any, then ``CANCONSENSUS_MYPYC=0``)
+    would ship the earlier build's shims, which import a shared library that no longer
+    has them. Returns what it removed.
+    """
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    keep = {build_lib.joinpath(*name.split(".")[:-1], name.split(".")[-1] + suffix)
+            for name in names}
+    found = [*build_lib.glob("canconsensus__mypyc*"), *build_lib.glob("canconsensus/**/*")]
+    stale = [p for p in found if p.suffix in (".so", ".pyd") and p.is_file() and p not in keep]
+    for path in stale:
+        path.unlink()
+    return stale
+
+
+class PruningBuildPy(build_py):
+    """build_py (the first step of every build) that first prunes stale extensions."""
+
+    def run(self) -> None:
+        names = [ext.name for ext in self.distribution.ext_modules or []]
+        for path in prune_stale_extensions(Path(self.build_lib), names):
+            warn(f"removed {path}, left by an earlier build")
+        super().run()
+
+
 class OptionalBuildExt(build_ext):
     """Build every extension or none: a compiler error leaves the pure-Python package."""
 
@@ -83,4 +113,5 @@ class OptionalBuildExt(build_ext):
 
 
 if __name__ == "__main__":  # as setuptools runs it (the tests import hot_path() alone)
-    setup(ext_modules=extensions(), cmdclass={"build_ext": OptionalBuildExt})
+    setup(ext_modules=extensions(),
+          cmdclass={"build_ext": OptionalBuildExt, "build_py": PruningBuildPy})

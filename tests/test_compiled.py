@@ -97,6 +97,31 @@ def test_a_failed_compile_leaves_the_pure_python_package(tmp_path: Path) -> None
     assert not [p for p in (tmp_path / "lib").rglob("*") if p.is_file()]
 
 
+def test_a_build_takes_away_the_extensions_an_earlier_build_left(tmp_path: Path) -> None:
+    """build/lib keeps what earlier builds put there: a shim of a module no longer compiled
+    (or every extension, in a pure build) must not reach the wheel, where it would import
+    a shared library that lacks it."""
+    import sysconfig
+
+    setup = _load(ROOT / "setup.py")
+    suffix = sysconfig.get_config_var("EXT_SUFFIX")
+    lib = tmp_path / "lib"
+    files = {name: lib / name for name in (
+        f"canconsensus__mypyc{suffix}", f"canconsensus/network/codec{suffix}",
+        f"canconsensus/network/wire{suffix}", "canconsensus/network/wire.py",
+        f"other/module{suffix}")}
+    for path in files.values():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"")
+    removed = setup.prune_stale_extensions(lib, ["canconsensus__mypyc",
+                                                 "canconsensus.network.codec"])
+    assert removed == [files[f"canconsensus/network/wire{suffix}"]]
+    assert setup.prune_stale_extensions(lib, []) == [  # a pure build: none of ours stays
+        files[f"canconsensus__mypyc{suffix}"], files[f"canconsensus/network/codec{suffix}"]]
+    assert sorted(p.name for p in lib.rglob("*") if p.is_file()) == [
+        f"module{suffix}", "wire.py"]
+
+
 def test_pure_python_switch_imports_the_sources() -> None:
     """With CANCONSENSUS_PURE_PYTHON=1 no hot-path module comes from a C extension."""
     code = ("from canconsensus.compiled import compiled_modules; "

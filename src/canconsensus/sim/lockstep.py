@@ -128,7 +128,9 @@ def run_cosim(
     db = build_database(scenario)
     codec = FrameCodec(db, scenario)
     keys = secoc_keys(scenario, codec, keys)
-    text = str(db.as_dbc_string())
+    # the DBC's text goes into the MCAP log; cantools writes it from a deep copy of the
+    # database, a third of a short run's set-up: only a run that writes logs pays for it
+    text = str(db.as_dbc_string()) if log_paths else None
     nodes: list[Node] = []
     try:
         timed = config.interface == "timed"
