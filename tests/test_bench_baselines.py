@@ -41,14 +41,18 @@ def test_schedule_is_the_runs_frames(bench, short) -> None:
     assert [m.timestamp for _, m in schedule] == sorted(m.timestamp for _, m in schedule)
 
 
-@pytest.mark.parametrize("carry", ["raw_virtual", "raw_virtual_exact"])
+@pytest.mark.parametrize("carry", ["raw_virtual", "raw_virtual_exact", "raw_virtual_sent"])
 def test_raw_virtual_baselines_carry_every_frame(bench, short, carry) -> None:
     schedule = bench.record_schedule(short)
     n_buses = short.graph.n_agents + 2
-    channel = {"raw_virtual": "bench-raw", "raw_virtual_exact": "bench-raw-exact"}[carry]
+    channel = {"raw_virtual": "bench-raw", "raw_virtual_exact": "bench-raw-exact",
+               "raw_virtual_sent": "bench-raw"}[carry]
     spy = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     try:
-        getattr(bench, carry)(schedule, n_buses)
+        if carry == "raw_virtual_sent":  # the frames as the co-simulation sends them
+            bench.raw_virtual(bench.as_sent(schedule), n_buses)
+        else:
+            getattr(bench, carry)(schedule, n_buses)
         seen = []
         while (msg := spy.recv(0)) is not None:
             seen.append((msg.arbitration_id, bytes(msg.data)))

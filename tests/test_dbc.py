@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import cantools
 import pytest
 
 from canconsensus.errors import DbcError
-from canconsensus.network.codec import FrameCodec
+from canconsensus.network.codec import FrameCodec, SentFrame
 from canconsensus.network.dbc import build_database, dbc_text, load_database
 from canconsensus.network.ids import CMD_BASE, SENSOR_BASE, STATE_BASE, SYNC_ID
 from canconsensus.scenario.model import Scenario
@@ -140,3 +141,41 @@ def test_float32_states_go_through_cantools(paper: Scenario) -> None:
     m = db.get_message_by_frame_id(msg.arbitration_id)
     assert m.decode(bytes(msg.data)) == {"STATE_2_POS": 1.5, "STATE_2_VEL": -0.25}
     assert codec.decode(msg).values == {"POS": 1.5, "VEL": -0.25}  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_a_sent_frame_copies_as_python_can_copies_a_message(fd: bool) -> None:
+    """SentFrame's deep copy (what the virtual bus gives each receiver) is python-can's own
+    deep copy of the same message: a plain can.Message, every attribute equal, its own
+    bytearray."""
+    fields = {"timestamp": 1.25, "arbitration_id": 0x181, "is_extended_id": False,
+              "channel": "ch", "data": bytes(range(12 if fd else 8)), "is_fd": fd,
+              "bitrate_switch": fd, "error_state_indicator": fd, "is_rx": False}
+    sent, plain = SentFrame(**fields), can.Message(**fields)
+    mine, theirs = copy.deepcopy(sent), copy.deepcopy(plain)
+    assert type(mine) is can.Message
+    assert all(getattr(mine, name) == getattr(theirs, name) and
+               type(getattr(mine, name)) is type(getattr(theirs, name))
+               for name in can.Message.__slots__ if name != "__weakref__")
+    assert mine.data is not sent.data
+    mine.data[0] ^= 0xFF
+    assert sent.data[0] == 0
+
+
+def test_the_codec_sends_sent_frames(paper: Scenario) -> None:
+    codec = FrameCodec(build_database(paper), paper)
+    msg = codec.sync(3, 0, 0.03)
+    assert isinstance(msg, SentFrame)
+    assert isinstance(msg.data, bytearray)
+    bus_a = can.Bus(interface="virtual", channel="sent-frame", preserve_timestamps=True)
+    bus_b = can.Bus(interface="virtual", channel="sent-frame", preserve_timestamps=True)
+    try:
+        bus_a.send(msg)
+        got = bus_b.recv(1)
+    finally:
+        bus_a.shutdown()
+        bus_b.shutdown()
+    assert got is not None
+    assert type(got) is can.Message
+    assert (got.arbitration_id, bytes(got.data), got.timestamp) == (
+        msg.arbitration_id, bytes(msg.data), 0.03)

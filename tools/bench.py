@@ -30,6 +30,7 @@ from typing import Any
 import can
 import numpy as np
 
+from canconsensus.network.codec import SentFrame
 from canconsensus.network.ids import message_class
 from canconsensus.scenario.model import Scenario, load_scenario, with_followers
 from canconsensus.sim.buses import BusConfig
@@ -114,6 +115,14 @@ def raw_virtual(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
     _carry(buses, schedule, lambda: None)  # the virtual bus delivers inside send()
 
 
+def as_sent(schedule: list[tuple[int, can.Message]]) -> list[tuple[int, can.Message]]:
+    """The schedule's frames as the co-simulation sends them: :class:`~canconsensus.network.
+    codec.SentFrame`, which python-can's virtual bus copies more cheaply than the plain
+    ``can.Message`` that :func:`raw_virtual` sends, as python-can's users build them."""
+    return [(src, SentFrame(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False,
+                            timestamp=m.timestamp)) for src, m in schedule]
+
+
 def raw_virtual_exact(schedule: list[tuple[int, can.Message]], n_buses: int) -> None:
     """:func:`raw_virtual` taking each copy exactly once: no ``recv(0)`` that finds nothing.
 
@@ -174,18 +183,23 @@ def bench_cosim(repeats: int) -> dict[str, Any]:
     paper = load_scenario("paper")
     schedule = paper_schedule()
     n_buses = paper.graph.n_agents + 2  # plant, every controller, logger
-    t_cosim, t_raw, t_exact, t_ref = median_times(
+    sent = as_sent(schedule)
+    t_cosim, t_raw, t_exact, t_sent, t_ref = median_times(
         [lambda: run_cosim(paper), lambda: raw_virtual(schedule, n_buses),
-         lambda: raw_virtual_exact(schedule, n_buses), lambda: run_reference(paper)], repeats)
+         lambda: raw_virtual_exact(schedule, n_buses), lambda: raw_virtual(sent, n_buses),
+         lambda: run_reference(paper)], repeats)
     return {
         "cosim_vs_raw_virtual": t_cosim / t_raw,
         # against the leanest baseline: each copy taken once, no empty poll
         "cosim_vs_raw_virtual_exact": t_cosim / t_exact,
+        # against the frames sent as the co-simulation sends them (SentFrame, which the
+        # virtual bus copies more cheaply): what the nodes cost beyond python-can's share
+        "cosim_vs_raw_virtual_sent": t_cosim / t_sent,
         "cosim_vs_reference": t_cosim / t_ref,
         "realtime_factor": paper.duration_s / t_cosim,
         "frames": len(schedule),
         "seconds": {"cosim": t_cosim, "raw_virtual": t_raw, "raw_virtual_exact": t_exact,
-                    "reference": t_ref},
+                    "raw_virtual_sent": t_sent, "reference": t_ref},
     }
 
 
@@ -339,6 +353,9 @@ def bench_timed(repeats: int) -> dict[str, Any]:
             # the least any timed run can cost against the same virtual run: the bus
             # model carrying the frames, plus each frame decoded once and built once
             "timed_floor_vs_virtual": (t_raw_timed + t_codec) / t_virtual,
+            # the target of the two above, free of the virtual bus's own speed: the timed
+            # run over its floor (2 or less: within twice the floor)
+            "timed_vs_timed_floor": t_timed / (t_raw_timed + t_codec),
             "timed_realtime_factor": paper.duration_s / t_timed,
             # the bus models alone: the paper's frames over the same buses, no nodes
             "timed_bus_vs_virtual_bus": t_raw_timed / t_raw_virtual,

@@ -10,9 +10,11 @@ several times slower per frame, and every node encodes or decodes every frame it
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from copy import deepcopy
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import can
+from can.message import Message as CanMessage
 from cantools.database.can import Database, Message
 from mypy_extensions import mypyc_attr
 
@@ -34,7 +36,9 @@ from canconsensus.scenario.model import Scenario
 if TYPE_CHECKING:  # the SecOC module (and cryptography) only where frames are signed
     from canconsensus.network.secoc import SecocSender
 
-__all__ = ["CatalogueEntry", "Decoded", "FrameCodec", "SignalField", "SignalPacking"]
+__all__ = [
+    "CatalogueEntry", "Decoded", "FrameCodec", "SentFrame", "SignalField", "SignalPacking",
+]
 
 #: The message classes the codec reads (by the DBC message's name before ``_``).
 _KINDS = {kind.value: kind for kind in (
@@ -171,6 +175,41 @@ def _compile_packing(
 
 
 @mypyc_attr(allow_interpreted_subclasses=True)  # compiled; replay's site codec extends it
+@mypyc_attr(native_class=False)
+class SentFrame(CanMessage):  # from can.message: mypyc 1.19 needs the module named
+    """A frame this package builds to send: a ``can.Message`` that copies itself cheaply.
+
+    python-can's virtual bus deep-copies a sent frame once for every other bus on the
+    channel. ``can.Message.__deepcopy__`` runs the constructor and ``copy.deepcopy`` of the
+    payload, and a bytearray's deep copy goes through ``__reduce_ex__`` and copyreg: in
+    py-spy, the paper run on the virtual bus spent some 45% of its time in those copies.
+    This copy is the same value made directly: a plain ``can.Message`` (not a SentFrame),
+    every attribute as python-can's copy has it and a bytearray of its own, so receivers
+    see exactly what they saw before.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        copy = _new_can_message(can.Message)
+        copy.timestamp = self.timestamp
+        copy.arbitration_id = self.arbitration_id
+        copy.is_extended_id = self.is_extended_id
+        copy.is_remote_frame = self.is_remote_frame
+        copy.is_error_frame = self.is_error_frame
+        copy.channel = deepcopy(self.channel, memo)
+        copy.dlc = self.dlc
+        copy.data = bytearray(self.data)
+        copy.is_fd = self.is_fd
+        copy.is_rx = self.is_rx
+        copy.bitrate_switch = self.bitrate_switch
+        copy.error_state_indicator = self.error_state_indicator
+        return copy
+
+
+_new_can_message = CanMessage.__new__
+
+
 class FrameCodec:
     """Encode a node's quantities into frames and decode frames back, through the DBC.
 
@@ -347,9 +386,9 @@ class FrameCodec:
         if secured and self._signers is not None:
             data = self._authenticate(frame_id, data, step)
         if self._fd:
-            return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
-                               timestamp=timestamp, is_fd=True, bitrate_switch=self._brs)
-        return can.Message(
+            return SentFrame(arbitration_id=frame_id, data=data, is_extended_id=False,
+                             timestamp=timestamp, is_fd=True, bitrate_switch=self._brs)
+        return SentFrame(
             arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
         )
 

@@ -28,6 +28,7 @@ from pathlib import Path
 from types import TracebackType
 
 from canconsensus.consensus.trajectory import Trajectory
+from canconsensus.report.figure_files import TRAJECTORY_FIGURE_FILES
 
 __all__ = ["PlotPool"]
 
@@ -64,15 +65,13 @@ def _ready() -> int:
 
 
 def _trajectory_figures(
-    traj: Trajectory, out_dir: Path, title: str, part: int = 0, parts: int = 1
+    traj: Trajectory, out_dir: Path, title: str, names: Sequence[str] | None = None
 ) -> list[Path]:
-    """Share ``part`` of ``parts`` of the trajectory figures, in a row: the shares in turn
-    list them in :data:`~canconsensus.report.plots.TRAJECTORY_FIGURES`' order."""
-    from canconsensus.report.plots import TRAJECTORY_FIGURES, plot_trajectory
+    """The trajectory figures ``names`` (all of :data:`~canconsensus.report.plots.
+    TRAJECTORY_FIGURES` by default)."""
+    from canconsensus.report.plots import plot_trajectory
 
-    names = list(TRAJECTORY_FIGURES)
-    share = names[len(names) * part // parts:len(names) * (part + 1) // parts]
-    return plot_trajectory(traj, out_dir, title, only=share)
+    return plot_trajectory(traj, out_dir, title, only=names)
 
 
 def _traffic_figures(
@@ -126,9 +125,12 @@ class PlotPool:
         if self._pool is None:
             self._drawn += _trajectory_figures(traj, out_dir, title)
             return
-        for part in range(self._workers):
-            self._jobs.append(self._pool.submit(
-                _trajectory_figures, traj, out_dir, title, part, self._workers))
+        # One job per figure: a worker that is done takes the next, so the two end
+        # together (in shares of three, the worker that drew the traffic figures first
+        # drew three more after them, while the other waited).
+        for name in TRAJECTORY_FIGURE_FILES:
+            self._jobs.append(self._pool.submit(_trajectory_figures, traj, out_dir, title,
+                                                (name,)))
 
     def bus_traffic(
         self, window_s: float, bits_by_class: Mapping[str, Sequence[float]], bitrate: float,

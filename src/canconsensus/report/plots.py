@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from canconsensus.consensus.trajectory import Trajectory
+from canconsensus.report.figure_files import TRAFFIC_FIGURE_FILES, TRAJECTORY_FIGURE_FILES
 
 __all__ = ["TRAJECTORY_FIGURES", "plot_bus_traffic", "plot_trajectory", "save_figure"]
 
@@ -89,14 +90,11 @@ def _positions(traj: Trajectory, title: str) -> plt.Figure:
 
 
 #: The trajectory's figures (Figs. 4-9 analogues) by file name, in the order drawn.
-TRAJECTORY_FIGURES: dict[str, Callable[[Trajectory, str], plt.Figure]] = {
-    "zoom_k.png": _zoom_k,
-    "quantization_error.png": _quantization_error,
-    "speeds.png": _speeds,
-    "speed_errors.png": _speed_errors,
-    "position_errors.png": _position_errors,
-    "positions.png": _positions,
-}
+TRAJECTORY_FIGURES: dict[str, Callable[[Trajectory, str], plt.Figure]] = dict(zip(
+    TRAJECTORY_FIGURE_FILES,
+    (_zoom_k, _quantization_error, _speeds, _speed_errors, _position_errors, _positions),
+    strict=True,
+))
 
 
 def plot_trajectory(
@@ -129,12 +127,13 @@ def plot_bus_traffic(
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    paths.append(save_figure(fig, out_dir / "bits_per_second.png"))
+    bits_file, load_file = TRAFFIC_FIGURE_FILES
+    paths.append(save_figure(fig, out_dir / bits_file))
     if total is not None:
         fig, ax = plt.subplots(figsize=(6, 3.2))
         t = np.arange(len(total)) * window_s
         ax.step(t, 100 * total / (window_s * bitrate), where="post", lw=1)
         ax.set(xlabel="t (s)", ylabel="bus load (%)", title=f"Bus load at {bitrate:g} bit/s")
         ax.grid(alpha=0.3)
-        paths.append(save_figure(fig, out_dir / "bus_load.png"))
+        paths.append(save_figure(fig, out_dir / load_file))
     return paths
