@@ -745,7 +745,8 @@ def test_fast_frame_json_writes_what_the_json_module_writes() -> None:
 
 
 def test_fast_decoded_json_writes_what_the_json_module_writes(tmp_path: Path) -> None:
-    """The decoded signals' JSON of the paper's DBC is what ``_dumps`` of their dict gives."""
+    """The decoded signals' JSON of the paper's DBC is what ``_dumps`` of their dict gives
+    (integer signals written straight from their raw values, scaled ones converted)."""
     import dataclasses
 
     from canconsensus.network.dbc import build_database
@@ -757,15 +758,18 @@ def test_fast_decoded_json_writes_what_the_json_module_writes(tmp_path: Path) ->
     try:
         for m in db.messages:
             fast = writer._decoded[m.frame_id]
-            assert fast.keys
+            assert fast.fields
             for _ in range(50):
                 msg = can.Message(arbitration_id=m.frame_id, is_extended_id=False,
                                   data=bytes(rnd.getrandbits(8) for _ in range(m.length)))
                 got = writer._decode(msg)
-                writer._decoded[m.frame_id] = dataclasses.replace(fast, keys=())
+                writer._decoded[m.frame_id] = dataclasses.replace(fast, fields=())
                 want = writer._decode(msg)  # through the dict and the json module
                 writer._decoded[m.frame_id] = fast
                 assert got == want, m.name
+        # both kinds of signal were written: raw integers and converted (scaled) values
+        assert {conversion is None for entry in writer._decoded.values()
+                for _, _, conversion in entry.fields} == {True, False}
     finally:
         writer.stop()
 

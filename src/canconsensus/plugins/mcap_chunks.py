@@ -17,7 +17,7 @@ from mcap.opcode import Opcode
 from mcap.records import Message, MessageIndex
 from mcap.writer import Writer
 
-__all__ = ["FastChunkBuilder", "use_fast_chunks"]
+__all__ = ["FastChunkBuilder", "MessageAppender", "use_fast_chunks"]
 
 # mcap's Writer writes a message record field by field (a struct.pack, a buffer write and,
 # for its length, a seek back per field) and its message index entry by entry: with two
@@ -62,13 +62,66 @@ class FastChunkBuilder(ChunkBuilder):
         writer.write(data)
 
 
-def use_fast_chunks(writer: Writer) -> None:
-    """Give an mcap Writer that chunks (and has not started a chunk) the fast builder.
+class MessageAppender:
+    """``Writer.add_message`` of a chunked Writer that has the fast builder, made lighter.
+
+    mcap's ``add_message`` builds a ``Message`` record object, then updates the statistics
+    and the chunk through name-mangled attributes, for each of a frame's two records. This
+    does the same updates in the same order, on the Writer's own statistics, builder and
+    chunk size, and closes a chunk where ``add_message`` would: after a message that takes
+    the chunk past its size. The file is the same, byte for byte (the test that compares
+    the fast builder with mcap's covers it).
+    """
+
+    def __init__(self, writer: Writer, builder: FastChunkBuilder) -> None:
+        self._statistics = writer._Writer__statistics  # type: ignore[attr-defined]
+        self._chunk_size: int = writer._Writer__chunk_size  # type: ignore[attr-defined]
+        self._finalize_chunk = writer._Writer__finalize_chunk  # type: ignore[attr-defined]
+        self._builder = builder
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int = 0) -> None:
+        statistics = self._statistics
+        if statistics.message_count == 0 or log_time < statistics.message_start_time:
+            statistics.message_start_time = log_time
+        if log_time > statistics.message_end_time:  # noqa: PLR1730 (cheaper than max)
+            statistics.message_end_time = log_time
+        statistics.channel_message_counts[channel_id] += 1
+        statistics.message_count += 1
+        builder = self._builder
+        if builder.num_messages == 0 or log_time < builder.message_start_time:
+            builder.message_start_time = log_time
+        if log_time > builder.message_end_time:  # noqa: PLR1730 (cheaper than max)
+            builder.message_end_time = log_time
+        index = builder.message_indices.get(channel_id)
+        if index is None:
+            index = builder.message_indices[channel_id] = FastMessageIndex(
+                channel_id=channel_id, records=[])
+        buffer = builder.record_writer._buffer  # mcap's RecordBuilder writes to it
+        index.records.append((log_time, buffer.tell()))
+        builder.num_messages += 1
+        buffer.write(MESSAGE_HEADER.pack(
+            Opcode.MESSAGE, MESSAGE_FIELDS + len(data), channel_id, sequence, log_time,
+            publish_time))
+        buffer.write(data)
+        if buffer.tell() > self._chunk_size:
+            self._finalize_chunk()
+
+
+def use_fast_chunks(writer: Writer) -> MessageAppender | None:
+    """Give an mcap Writer that chunks (and has not started a chunk) the fast builder, and
+    return the appender that adds messages to it (None: the Writer keeps its own builder).
 
     The Writer keeps its builder in a private attribute (mcap 1.x): one of another
     layout keeps its own, which writes the same file more slowly.
     """
     attribute = "_Writer__chunk_builder"
     builder = getattr(writer, attribute, None)
-    if type(builder) is ChunkBuilder and builder.num_messages == 0 and builder.count == 0:
-        setattr(writer, attribute, FastChunkBuilder())
+    if type(builder) is not ChunkBuilder or builder.num_messages or builder.count:
+        return None
+    if not all(hasattr(writer, name) for name in (
+            "_Writer__statistics", "_Writer__chunk_size", "_Writer__finalize_chunk")):
+        return None
+    fast = FastChunkBuilder()
+    setattr(writer, attribute, fast)
+    return MessageAppender(writer, fast)

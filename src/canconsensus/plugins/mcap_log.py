@@ -272,14 +272,16 @@ def _json_number(value: Any) -> str:
 # --------------------------------------------------------------------------------------
 
 
-def _use_fast_chunks(writer: Writer) -> None:
+def _use_fast_chunks(writer: Writer) -> Callable[..., None] | None:
     """Give an mcap Writer the fast chunk builder of :mod:`.mcap_chunks`, where this
-    mcap's layout is the one it was written for (else the Writer keeps its own)."""
+    mcap's layout is the one it was written for, and return the ``add_message`` that
+    writes to it (None: the Writer keeps its own builder and ``add_message``)."""
     try:
         from canconsensus.plugins.mcap_chunks import use_fast_chunks
     except ImportError:  # mcap without its private _chunk_builder module
-        return
-    use_fast_chunks(writer)
+        return None
+    appender = use_fast_chunks(writer)
+    return None if appender is None else appender.add_message
 
 
 @dataclass(frozen=True)
@@ -288,15 +290,17 @@ class _DecodedChannel:
 
     ``packing`` (plain little-endian integer signals) reads the raw values
     without cantools' general decoder; cantools' own per-signal conversions
-    then scale them, exactly as ``Message.decode(decode_choices=False)`` does,
-    and ``keys`` (``"name":`` of each, when the names are unique) write the JSON.
+    then scale them, exactly as ``Message.decode(decode_choices=False)`` does.
+    When the names are unique, ``fields`` write the JSON: each signal's ``"name":``, its
+    name and its conversion, None for an integer signal's identity conversion, whose
+    value is the raw integer itself (most of ours).
     """
 
     message: Any  # cantools.database.can.Message
     channel_id: int
     packing: SignalPacking | None = None
     conversions: tuple[tuple[str, Any], ...] = ()
-    keys: tuple[str, ...] = ()
+    fields: tuple[tuple[str, str, Any], ...] = ()
 
 
 def _load_database(
@@ -318,6 +322,13 @@ def _load_database(
         db = cantools.database.load_string(dbc_text, database_format="dbc")
         return db, dbc_text.encode("utf-8")
     return database, None
+
+
+def _is_integer_identity(signal: Any) -> bool:
+    """A cantools signal whose decoded value is its raw integer (scale 1, offset 0)."""
+    from cantools.database.conversion import IdentityConversion
+
+    return type(signal.conversion) is IdentityConversion and not signal.is_float
 
 
 class McapWriter(BinaryIOMessageWriter):
@@ -382,7 +393,8 @@ class McapWriter(BinaryIOMessageWriter):
             self._writer = Writer(
                 cast(IO[bytes], self.file), chunk_size=chunk_size, compression=mcap_compression
             )
-            _use_fast_chunks(self._writer)
+            self._add_message: Callable[..., None] = (
+                _use_fast_chunks(self._writer) or self._writer.add_message)
             self._writer.start(profile="", library=f"canconsensus; {LIBRARY_IDENTIFIER}")
             self._write_attachments_and_metadata(
                 db=db,
@@ -520,8 +532,9 @@ class McapWriter(BinaryIOMessageWriter):
                 message, channel_id,
                 SignalPacking(message) if packed else None,
                 tuple((sig.name, sig.conversion) for sig in message.signals) if packed else (),
-                tuple(encode_basestring_ascii(name) + ":" for name in names)
-                if packed and unique else (),
+                tuple((encode_basestring_ascii(sig.name) + ":", sig.name,
+                       None if _is_integer_identity(sig) else sig.conversion)
+                      for sig in message.signals) if packed and unique else (),
             )
 
     def write_events(
@@ -567,19 +580,12 @@ class McapWriter(BinaryIOMessageWriter):
             if self._closed:
                 LOG.debug("McapWriter: message after stop() dropped")
                 return
-            self._writer.add_message(
-                self._frame_channel,
-                log_time=log_time,
-                data=payload,
-                publish_time=log_time,
-                sequence=self.frame_count & 0xFFFFFFFF,
-            )
+            self._add_message(self._frame_channel, log_time, payload, log_time,
+                              self.frame_count & 0xFFFFFFFF)
             self.frame_count += 1
             if decoded is not None:
                 channel_id, data = decoded
-                self._writer.add_message(
-                    channel_id, log_time=log_time, data=data, publish_time=log_time
-                )
+                self._add_message(channel_id, log_time, data, log_time)
                 self.decoded_count += 1
             self._pending += 1
             if (
@@ -600,10 +606,11 @@ class McapWriter(BinaryIOMessageWriter):
             if len(data) < entry.packing.length:
                 return None  # as cantools: a frame too short for its message
             raw = entry.packing.unpack(data)
-            if entry.keys:
+            if entry.fields:
                 return entry.channel_id, ("{" + ",".join([
-                    key + _json_number(_finite_or_none(conversion.raw_to_scaled(raw[name], False)))
-                    for key, (name, conversion) in zip(entry.keys, entry.conversions, strict=True)
+                    key + (int.__repr__(raw[name]) if conversion is None else _json_number(
+                        _finite_or_none(conversion.raw_to_scaled(raw[name], False))))
+                    for key, name, conversion in entry.fields
                 ]) + "}").encode()
             values = {name: conversion.raw_to_scaled(raw[name], False)
                       for name, conversion in entry.conversions}
