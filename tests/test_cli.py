@@ -140,6 +140,50 @@ def test_log_writer_failure_is_reported(tmp_path: Path) -> None:
         run_cosim(load_scenario("single").with_overrides(duration_s=1.0), log_paths=[bad])
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="the pool forks its drawing processes on Linux")
+def test_plot_pool_forks_one_worker_that_draws_every_figure_with_its_child(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On Linux the pool has one worker (one matplotlib import); it forks a child for the
+    second CPU, and together they draw the traffic and trajectory figures, byte for byte
+    the ones drawn here, in the order asked. A folder that is not there fails loudly."""
+    from canconsensus.api import reference
+    from canconsensus.report import plot_pool
+    from canconsensus.report.figure_files import TRAFFIC_FIGURE_FILES, TRAJECTORY_FIGURE_FILES
+    from canconsensus.report.plots import plot_bus_traffic, plot_trajectory
+
+    monkeypatch.setattr(plot_pool, "_available_cpus", lambda: 2)
+    traj = reference("single", duration_s=2.0).trajectory
+    bits = {"SYNC": [47.0, 47.0, 94.0], "STATE": [130.0, 0.0, 260.0]}
+    here, there = tmp_path / "here", tmp_path / "pool"
+    here.mkdir()
+    there.mkdir()
+    with plot_pool.PlotPool() as pool:
+        assert pool._fork
+        assert pool._pool is not None
+        assert pool._pool._max_workers == 1  # type: ignore[attr-defined]
+        pool.bus_traffic(0.1, bits, 500_000, there)
+        pool.trajectory(traj, there, "(single)")
+        drawn = pool.paths()
+        pool.trajectory(traj, tmp_path / "not-there", "(single)")
+        with pytest.raises((OSError, RuntimeError)):
+            pool.paths()
+    assert [p.name for p in drawn] == [*TRAFFIC_FIGURE_FILES, *TRAJECTORY_FIGURE_FILES]
+    for path in [*plot_bus_traffic(0.1, bits, 500_000, here), *plot_trajectory(traj, here,
+                                                                               "(single)")]:
+        assert (there / path.name).read_bytes() == path.read_bytes(), path.name
+
+
+def test_plot_pool_shares_weigh_the_traffic_task_double() -> None:
+    from canconsensus.report.plot_pool import _shares
+
+    tasks = [("traffic", ()), *[("trajectory", ())] * 6]
+    shares = _shares(tasks, 2)
+    assert sorted(i for share in shares for i in share) == list(range(7))
+    assert [sum(2 if tasks[i][0] == "traffic" else 1 for i in share) for share in shares] == [
+        4, 4]
+
+
 def test_plot_pool_draws_what_plot_trajectory_draws(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -428,3 +428,20 @@ def test_fast_frame_length_matches_bitwise_definition(
     expected = reference_frame_bits(arbitration_id, data, is_extended, is_remote, dlc=dlc)
     assert _fast_frame_bits(arbitration_id, is_extended, is_remote, dlc, data) == expected
     assert frame_bits(arbitration_id, data, is_extended, is_remote, dlc=dlc) == expected
+
+
+def test_crc15_word_tables_equal_the_tables_built_word_by_word() -> None:
+    """The fast path's CRC-15 tables (built by doubling, from 16 basis values each) are the
+    tables that looking up every word one by one gives."""
+    from canconsensus.network import wire
+
+    byte_table = wire._crc15_table()
+    high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
+    word = [h ^ low for h in high for low in byte_table]
+    expected = [word]
+    for _ in range(3):
+        expected.append([word[c << 1] for c in expected[-1]])
+    got = wire._crc15_word_tables()
+    assert [list(table) for table in got] == expected
+    assert [list(table) for table in (wire._CRC_W0, wire._CRC_W1, wire._CRC_W2,
+                                      wire._CRC_W3)] == expected

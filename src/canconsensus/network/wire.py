@@ -101,6 +101,7 @@ that :mod:`canconsensus.plugins.timedbus`, a python-can plugin loaded by every
 
 from __future__ import annotations
 
+import sys
 from array import array
 from collections.abc import Sequence
 from functools import lru_cache
@@ -244,15 +245,35 @@ def _crc15_table() -> tuple[int, ...]:
     return tuple(table)
 
 
+def _linear_word_table(basis: Sequence[int]) -> array[int]:
+    """``table[w]`` for every 16-bit ``w``: the XOR of ``basis[b]`` over the bits ``b`` set
+    in ``w`` (a CRC's contribution is linear in its input bits).
+
+    Built by doubling, ``table[2**b + v] = table[v] ^ basis[b]``, each new half as one XOR
+    of two big integers: a loop over the 65,536 words in Python cost some 20 ms per table,
+    at every import of this module (every process of a run).
+    """
+    table = array("H", [0])
+    order = sys.byteorder  # array("H") holds native-order words
+    for value in basis:
+        n = len(table)
+        upper = int.from_bytes(table.tobytes(), order) ^ int.from_bytes(
+            value.to_bytes(2, order) * n, order)
+        table.frombytes(upper.to_bytes(2 * n, order))
+    return table
+
+
 def _crc15_word_tables() -> tuple[array[int], ...]:
     """``tables[j][w]``: CRC-15 contribution of the 16-bit word ``w`` followed by ``16 j`` zeros."""
     byte_table = _crc15_table()
     # CRC of (hi, 0x00) and, by linearity, of (hi, lo) = that ^ CRC of (lo)
     high = [((c << 8) & 0x7FFF) ^ byte_table[(c >> 7) & 0xFF] for c in byte_table]
-    word = array("H", [h ^ low for h in high for low in byte_table])
+    basis = [byte_table[1 << b] for b in range(8)] + [high[1 << b] for b in range(8)]
+    word = _linear_word_table(basis)
     tables = [word]
     for _ in range(3):  # feeding 16 zero bits into register r = looking up (r << 1)
-        tables.append(array("H", [word[c << 1] for c in tables[-1]]))
+        basis = [word[value << 1] for value in basis]
+        tables.append(_linear_word_table(basis))
     return tuple(tables)
 
 

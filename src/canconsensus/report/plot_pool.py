@@ -9,10 +9,14 @@ this one, and after the run each draws its share of the figures. The files are t
 :func:`canconsensus.report.plots.plot_trajectory` and ``plot_bus_traffic``, byte for
 byte: the same functions draw them.
 
-There is one worker per CPU, at a lower priority than the run (they import in what the
-run and its log writer leave, and draw on every core once the run is done). On a machine
-with one CPU there is no other core to draw on: the pool then draws in this process,
-after the run, as before.
+On Linux one worker imports matplotlib, at a lower priority than the run (in what the run
+and its log writer leave of the CPUs); once the run is done it forks a child per further
+CPU, which has matplotlib loaded already, and they draw their shares of the figures side
+by side. (A second worker importing matplotlib beside the first, as elsewhere, cost the
+run's co-simulation about 0.4 s of a 3 s share of the two CPUs: the paper on the timed bus,
+two interleaved runs each.) Where there is no fork, there is one worker per CPU, each
+importing matplotlib. On a machine with one CPU there is no other core to draw on: the
+pool then draws in this process, after the run.
 """
 
 from __future__ import annotations
@@ -22,10 +26,12 @@ import logging
 import multiprocessing
 import os
 import signal
+import sys
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from canconsensus.consensus.trajectory import Trajectory
 from canconsensus.report.figure_files import TRAJECTORY_FIGURE_FILES
@@ -83,6 +89,83 @@ def _traffic_figures(
     return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir)
 
 
+#: One figure job for a worker: ``("trajectory", (traj, out_dir, title, (name,)))`` or
+#: ``("traffic", (window_s, bits_by_class, bitrate, out_dir))`` (its two figures).
+FigureTask = tuple[str, tuple[Any, ...]]
+
+#: A task's weight when shares are made: the traffic task draws two figures.
+_TASK_WEIGHT = {"trajectory": 1, "traffic": 2}
+
+
+def _draw(task: FigureTask) -> list[Path]:
+    kind, args = task
+    return _trajectory_figures(*args) if kind == "trajectory" else _traffic_figures(*args)
+
+
+def _shares(tasks: Sequence[FigureTask], parts: int) -> list[list[int]]:
+    """The tasks' indices in ``parts`` shares of about equal weight (heaviest first, each
+    to the lightest share so far)."""
+    shares: list[list[int]] = [[] for _ in range(parts)]
+    weights = [0] * parts
+    for i in sorted(range(len(tasks)), key=lambda i: -_TASK_WEIGHT[tasks[i][0]]):
+        lightest = weights.index(min(weights))
+        shares[lightest].append(i)
+        weights[lightest] += _TASK_WEIGHT[tasks[i][0]]
+    return shares
+
+
+def _draw_forked(tasks: Sequence[FigureTask], parts: int) -> list[Path]:
+    """Draw ``tasks`` in this worker and ``parts - 1`` children forked from it (which
+    inherit its matplotlib); every figure's paths, in the tasks' order.
+
+    Written by hand because a pool's workers each start by importing what they need,
+    and the point here is that one import serves every process that draws. The worker
+    has no threads (a process pool's worker runs its jobs in its main thread), so a fork
+    of it is safe; a child draws its share, writes its paths (or its error) to a pipe and
+    ends at once, without running any exit handler.
+    """
+    shares = _shares(tasks, parts)
+    children: list[tuple[int, int]] = []  # (pid, read end of its pipe)
+    for share in shares[1:]:
+        if not share:
+            continue
+        read_end, write_end = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child
+            os.close(read_end)
+            status = 0
+            try:
+                lines = [f"{i}\t{path}" for i in share for path in _draw(tasks[i])]
+            except BaseException as exc:  # reported to the worker, which raises it
+                lines, status = [f"error\t{type(exc).__name__}: {exc}"], 1
+            with os.fdopen(write_end, "w", encoding="utf-8") as out:
+                out.write("\n".join(lines))
+            os._exit(status)
+        os.close(write_end)
+        children.append((pid, read_end))
+    drawn: dict[int, list[Path]] = {i: [] for i in range(len(tasks))}
+    errors: list[str] = []
+    try:
+        for i in shares[0]:
+            drawn[i] = _draw(tasks[i])
+    finally:
+        for pid, read_end in children:
+            with os.fdopen(read_end, encoding="utf-8") as answer:
+                text = answer.read()
+            _, status = os.waitpid(pid, 0)
+            for line in filter(None, text.split("\n")):
+                key, _, value = line.partition("\t")
+                if key == "error":
+                    errors.append(value)
+                else:
+                    drawn[int(key)].append(Path(value))
+            if status and not errors:
+                errors.append(f"a plot process ended with status {status}")
+    if errors:
+        raise RuntimeError(f"drawing the plots failed: {errors[0]}")
+    return [path for i in range(len(tasks)) for path in drawn[i]]
+
+
 class PlotPool:
     """Draws a run's figures; :meth:`paths` waits for them, in the order they were asked.
 
@@ -91,24 +174,27 @@ class PlotPool:
     """
 
     def __init__(self, workers: int = 2) -> None:
-        # One worker per CPU, at a lower priority (PLOT_NICENESS): while the run goes on they
-        # import matplotlib in what the run and its log writer leave of the CPUs, and after
-        # it they draw on all of them. (At equal priority a second worker's start came out
-        # of the log writer's core; one worker drew the eight figures on one core after the
-        # run. Two at nice 10: about 3% off the whole command, in three interleaved runs on
-        # each bus.) On one CPU there is no other core: the figures are drawn in this
-        # process after the run.
+        # ``workers`` processes draw (at most one per CPU), at a lower priority
+        # (PLOT_NICENESS): while the run goes on the pool's worker imports matplotlib in
+        # what the run and its log writer leave of the CPUs, and after it they draw on all
+        # of them. (At equal priority a worker's start came out of the log writer's core.)
+        # On Linux the pool has one worker, which forks the others when there is work (see
+        # the module's docstring); elsewhere one worker per drawing process. On one CPU
+        # there is no other core: the figures are drawn in this process after the run.
         cpus = _available_cpus()
         self._workers = min(workers, cpus) if cpus > 1 else 0
+        self._fork = self._workers > 1 and sys.platform == "linux"
         self._pool: ProcessPoolExecutor | None = None
         self._jobs: list[Future[list[Path]]] = []
+        self._pending: list[FigureTask] = []  # fork: asked for, sent with the trajectory
         self._drawn: list[Path] = []
         if self._workers >= 1:
+            processes = 1 if self._fork else self._workers
             self._pool = ProcessPoolExecutor(
-                self._workers, mp_context=multiprocessing.get_context("spawn"),
+                processes, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_warm_up,
             )
-            for _ in range(self._workers):  # start them now: they import while the run goes
+            for _ in range(processes):  # start them now: they import while the run goes
                 self._pool.submit(_ready)
 
     def __enter__(self) -> PlotPool:
@@ -125,12 +211,22 @@ class PlotPool:
         if self._pool is None:
             self._drawn += _trajectory_figures(traj, out_dir, title)
             return
+        tasks: list[FigureTask] = [("trajectory", (traj, out_dir, title, (name,)))
+                                   for name in TRAJECTORY_FIGURE_FILES]
+        if self._fork:  # one job: the worker and its forks share every figure asked for
+            self._submit_pending(tasks)
+            return
         # One job per figure: a worker that is done takes the next, so the two end
         # together (in shares of three, the worker that drew the traffic figures first
         # drew three more after them, while the other waited).
-        for name in TRAJECTORY_FIGURE_FILES:
-            self._jobs.append(self._pool.submit(_trajectory_figures, traj, out_dir, title,
-                                                (name,)))
+        for task in tasks:
+            self._jobs.append(self._pool.submit(_draw, task))
+
+    def _submit_pending(self, tasks: Sequence[FigureTask] = ()) -> None:
+        assert self._pool is not None
+        pending, self._pending = [*self._pending, *tasks], []
+        if pending:
+            self._jobs.append(self._pool.submit(_draw_forked, pending, self._workers))
 
     def bus_traffic(
         self, window_s: float, bits_by_class: Mapping[str, Sequence[float]], bitrate: float,
@@ -141,10 +237,16 @@ class PlotPool:
         if self._pool is None:
             self._drawn += _traffic_figures(window_s, bits, bitrate, out_dir)
             return
-        self._jobs.append(self._pool.submit(_traffic_figures, window_s, bits, bitrate, out_dir))
+        task: FigureTask = ("traffic", (window_s, bits, bitrate, out_dir))
+        if self._fork:  # drawn with the trajectory's figures, or by paths()
+            self._pending.append(task)
+            return
+        self._jobs.append(self._pool.submit(_draw, task))
 
     def paths(self) -> list[Path]:
         """Every figure asked for, once drawn (a worker's error is raised here)."""
+        if self._pending:
+            self._submit_pending()
         for job in self._jobs:
             self._drawn += job.result()
         self._jobs = []
