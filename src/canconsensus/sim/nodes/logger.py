@@ -78,14 +78,22 @@ class LoggerNode(Node):
 
     def receive_all(self, bus: can.BusABC) -> None:
         """:meth:`receive` every frame waiting on ``bus`` (what a lockstep driver calls)."""
-        if self.writer_process is None and not self.writers:
-            # Nothing to write: the frames go to the meter as one batch, the channel and
-            # the end of the run looked up once per poll rather than once per frame (a
-            # closing SYNC ends it the same: nothing looks at done in between).
+        writer = self.writer_process
+        if not self.writers and (writer is None or not self.realtime):
+            # Nothing to write here (none, or the writer process's, unpaced): the frames go
+            # to the meter (and the writer) as one batch, the channel and the end of the
+            # run looked up once per poll rather than once per frame (a closing SYNC ends
+            # it the same: nothing looks at done in between).
             channel = self._channel_names.get(id(bus), BACKBONE)
             add = self.meter.add
-            while (msg := bus.recv(0)) is not None:
-                add(msg, channel)
+            if writer is None:
+                while (msg := bus.recv(0)) is not None:
+                    add(msg, channel)
+            else:
+                record = writer.add
+                while (msg := bus.recv(0)) is not None:
+                    record(msg, channel)
+                    add(msg, channel)
             if self.meter.closed:
                 self.done = True
             return
