@@ -174,7 +174,6 @@ def _compile_packing(
     return namespace["pack"], namespace["unpack"]
 
 
-@mypyc_attr(allow_interpreted_subclasses=True)  # compiled; replay's site codec extends it
 @mypyc_attr(native_class=False)
 class SentFrame(CanMessage):  # from can.message: mypyc 1.19 needs the module named
     """A frame this package builds to send: a ``can.Message`` that copies itself cheaply.
@@ -210,6 +209,7 @@ class SentFrame(CanMessage):  # from can.message: mypyc 1.19 needs the module na
 _new_can_message = CanMessage.__new__
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # compiled; replay's site codec extends it
 class FrameCodec:
     """Encode a node's quantities into frames and decode frames back, through the DBC.
 
