@@ -44,22 +44,28 @@ class FastChunkBuilder(ChunkBuilder):
     """mcap's chunk builder, with each message record written by one pack."""
 
     def add_message(self, message: Message) -> None:
-        log_time = message.log_time
+        self.add_record(message.channel_id, message.log_time, message.data,
+                        message.publish_time, message.sequence)
+
+    def add_record(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
+                   sequence: int) -> int:
+        """Add a message record from its fields; returns the chunk's size after it."""
         if self.num_messages == 0 or log_time < self.message_start_time:
             self.message_start_time = log_time
-        self.message_end_time = max(self.message_end_time, log_time)
-        index = self.message_indices.get(message.channel_id)
+        if log_time > self.message_end_time:  # noqa: PLR1730 (cheaper than max)
+            self.message_end_time = log_time
+        index = self.message_indices.get(channel_id)
         if index is None:
-            index = self.message_indices[message.channel_id] = FastMessageIndex(
-                channel_id=message.channel_id, records=[])
-        writer = self.record_writer
-        index.records.append((log_time, writer.count))
+            index = self.message_indices[channel_id] = FastMessageIndex(
+                channel_id=channel_id, records=[])
+        buffer = self.record_writer._buffer  # mcap's RecordBuilder writes to it
+        index.records.append((log_time, buffer.tell()))
         self.num_messages += 1
-        data = message.data
-        writer.write(MESSAGE_HEADER.pack(
-            Opcode.MESSAGE, MESSAGE_FIELDS + len(data), message.channel_id, message.sequence,
-            log_time, message.publish_time))
-        writer.write(data)
+        buffer.write(MESSAGE_HEADER.pack(
+            Opcode.MESSAGE, MESSAGE_FIELDS + len(data), channel_id, sequence, log_time,
+            publish_time))
+        buffer.write(data)
+        return buffer.tell()
 
 
 class MessageAppender:
@@ -69,8 +75,9 @@ class MessageAppender:
     and the chunk through name-mangled attributes, for each of a frame's two records. This
     does the same updates in the same order, on the Writer's own statistics, builder and
     chunk size, and closes a chunk where ``add_message`` would: after a message that takes
-    the chunk past its size. The file is the same, byte for byte (the test that compares
-    the fast builder with mcap's covers it).
+    the chunk past its size; the record itself goes through the builder's
+    :meth:`FastChunkBuilder.add_record`. The file is the same, byte for byte (the test that
+    compares the fast builder with mcap's covers it).
     """
 
     def __init__(self, writer: Writer, builder: FastChunkBuilder) -> None:
@@ -88,23 +95,8 @@ class MessageAppender:
             statistics.message_end_time = log_time
         statistics.channel_message_counts[channel_id] += 1
         statistics.message_count += 1
-        builder = self._builder
-        if builder.num_messages == 0 or log_time < builder.message_start_time:
-            builder.message_start_time = log_time
-        if log_time > builder.message_end_time:  # noqa: PLR1730 (cheaper than max)
-            builder.message_end_time = log_time
-        index = builder.message_indices.get(channel_id)
-        if index is None:
-            index = builder.message_indices[channel_id] = FastMessageIndex(
-                channel_id=channel_id, records=[])
-        buffer = builder.record_writer._buffer  # mcap's RecordBuilder writes to it
-        index.records.append((log_time, buffer.tell()))
-        builder.num_messages += 1
-        buffer.write(MESSAGE_HEADER.pack(
-            Opcode.MESSAGE, MESSAGE_FIELDS + len(data), channel_id, sequence, log_time,
-            publish_time))
-        buffer.write(data)
-        if buffer.tell() > self._chunk_size:
+        if self._builder.add_record(channel_id, log_time, data, publish_time,
+                                    sequence) > self._chunk_size:
             self._finalize_chunk()
 
 
