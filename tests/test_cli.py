@@ -175,13 +175,18 @@ def test_plot_pool_forks_one_worker_that_draws_every_figure_with_its_child(
 
 
 def test_plot_pool_shares_weigh_the_traffic_task_double() -> None:
-    from canconsensus.report.plot_pool import _shares
+    from canconsensus.report.plot_pool import (
+        FigureTask,
+        _shares,
+        _traffic_figures,
+        _trajectory_figures,
+    )
 
-    tasks = [("traffic", ()), *[("trajectory", ())] * 6]
+    tasks = [FigureTask(_traffic_figures, (), 2), *[FigureTask(_trajectory_figures, ())] * 6]
     shares = _shares(tasks, 2)
     assert sorted(i for share in shares for i in share) == list(range(7))
-    assert [sum(2 if tasks[i][0] == "traffic" else 1 for i in share) for share in shares] == [
-        4, 4]
+    assert [sum(2 if tasks[i].draw is _traffic_figures else 1 for i in share)
+            for share in shares] == [4, 4]
 
 
 def test_plot_pool_draws_what_plot_trajectory_draws(

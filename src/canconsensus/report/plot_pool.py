@@ -27,14 +27,14 @@ import multiprocessing
 import os
 import signal
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, NamedTuple
 
 from canconsensus.consensus.trajectory import Trajectory
-from canconsensus.report.figure_files import TRAJECTORY_FIGURE_FILES
+from canconsensus.report.figure_files import TRAFFIC_FIGURE_FILES, TRAJECTORY_FIGURE_FILES
 
 __all__ = ["PlotPool"]
 
@@ -89,28 +89,28 @@ def _traffic_figures(
     return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir)
 
 
-#: One figure job for a worker: ``("trajectory", (traj, out_dir, title, (name,)))`` or
-#: ``("traffic", (window_s, bits_by_class, bitrate, out_dir))`` (its two figures).
-FigureTask = tuple[str, tuple[Any, ...]]
+class FigureTask(NamedTuple):
+    """One job for a drawing process: ``draw(*args)`` (a module-level function, so that
+    the task pickles), which draws ``figures`` figures."""
 
-#: A task's weight when shares are made: the traffic task draws two figures.
-_TASK_WEIGHT = {"trajectory": 1, "traffic": 2}
+    draw: Callable[..., list[Path]]
+    args: tuple[Any, ...]
+    figures: int = 1
 
 
 def _draw(task: FigureTask) -> list[Path]:
-    kind, args = task
-    return _trajectory_figures(*args) if kind == "trajectory" else _traffic_figures(*args)
+    return task.draw(*task.args)
 
 
 def _shares(tasks: Sequence[FigureTask], parts: int) -> list[list[int]]:
-    """The tasks' indices in ``parts`` shares of about equal weight (heaviest first, each
-    to the lightest share so far)."""
+    """The tasks' indices in ``parts`` shares of about as many figures each (the tasks
+    with the most figures first, each to the share with the fewest so far)."""
     shares: list[list[int]] = [[] for _ in range(parts)]
     weights = [0] * parts
-    for i in sorted(range(len(tasks)), key=lambda i: -_TASK_WEIGHT[tasks[i][0]]):
+    for i in sorted(range(len(tasks)), key=lambda i: -tasks[i].figures):
         lightest = weights.index(min(weights))
         shares[lightest].append(i)
-        weights[lightest] += _TASK_WEIGHT[tasks[i][0]]
+        weights[lightest] += tasks[i].figures
     return shares
 
 
@@ -211,8 +211,8 @@ class PlotPool:
         if self._pool is None:
             self._drawn += _trajectory_figures(traj, out_dir, title)
             return
-        tasks: list[FigureTask] = [("trajectory", (traj, out_dir, title, (name,)))
-                                   for name in TRAJECTORY_FIGURE_FILES]
+        tasks = [FigureTask(_trajectory_figures, (traj, out_dir, title, (name,)))
+                 for name in TRAJECTORY_FIGURE_FILES]
         if self._fork:  # one job: the worker and its forks share every figure asked for
             self._submit_pending(tasks)
             return
@@ -237,7 +237,8 @@ class PlotPool:
         if self._pool is None:
             self._drawn += _traffic_figures(window_s, bits, bitrate, out_dir)
             return
-        task: FigureTask = ("traffic", (window_s, bits, bitrate, out_dir))
+        task = FigureTask(_traffic_figures, (window_s, bits, bitrate, out_dir),
+                          len(TRAFFIC_FIGURE_FILES))
         if self._fork:  # drawn with the trajectory's figures, or by paths()
             self._pending.append(task)
             return
