@@ -11,7 +11,7 @@ import cantools
 import pytest
 
 from canconsensus.errors import DbcError
-from canconsensus.network.codec import FrameCodec, SentFrame
+from canconsensus.network.codec import FrameCodec, SentFrame, sent_frame
 from canconsensus.network.dbc import build_database, dbc_text, load_database
 from canconsensus.network.ids import CMD_BASE, SENSOR_BASE, STATE_BASE, SYNC_ID
 from canconsensus.scenario.model import Scenario
@@ -160,6 +160,22 @@ def test_a_sent_frame_copies_as_python_can_copies_a_message(fd: bool) -> None:
     assert mine.data is not sent.data
     mine.data[0] ^= 0xFF
     assert sent.data[0] == 0
+
+
+@pytest.mark.parametrize(("fd", "brs"), [(False, False), (True, False), (True, True)])
+def test_sent_frame_sets_what_the_constructor_sets(fd: bool, brs: bool) -> None:
+    """The codec's frames are built without can.Message's constructor: every attribute,
+    and its type, as the constructor gives them."""
+    data = bytes(range(12 if fd else 8))
+    fast = sent_frame(0x181, data, 1.25, fd, brs)
+    slow = SentFrame(arbitration_id=0x181, data=data, is_extended_id=False, timestamp=1.25,
+                     is_fd=fd, bitrate_switch=brs)
+    assert type(fast) is SentFrame
+    for name in can.Message.__slots__:
+        if name != "__weakref__":
+            assert getattr(fast, name) == getattr(slow, name), name
+            assert type(getattr(fast, name)) is type(getattr(slow, name)), name
+    assert fast.equals(slow, timestamp_delta=None)
 
 
 def test_the_codec_sends_sent_frames(paper: Scenario) -> None:

@@ -32,6 +32,7 @@ HOT_PATH: tuple[str, ...] = (
     "canconsensus.consensus.hanging_point",
     "canconsensus.consensus.quantizers",
     "canconsensus.consensus.statecodec",
+    "canconsensus.consensus.zoom",
     "canconsensus.network.codec",
     "canconsensus.network.e2e",
     "canconsensus.network.traffic",

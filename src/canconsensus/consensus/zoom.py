@@ -54,7 +54,11 @@ class ZoomSchedule:
             raise ParameterError(f"pi: zooming in needs 0 < pi < 1, got {self.pi!r}")
         if self.enabled and not self.psi > 0:
             raise ParameterError(f"psi: must be > 0, got {self.psi!r}")
+        # Set here too: compiled (mypyc), a dataclass's init=False fields get no default.
+        self.beta = 0
+        self.phase = HOLD
         self._next_in = self.psi
+        self._k_of = {}
 
     def k(self, beta: int | None = None) -> float:
         b = self.beta if beta is None else beta

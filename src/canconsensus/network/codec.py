@@ -38,6 +38,7 @@ if TYPE_CHECKING:  # the SecOC module (and cryptography) only where frames are s
 
 __all__ = [
     "CatalogueEntry", "Decoded", "FrameCodec", "SentFrame", "SignalField", "SignalPacking",
+    "sent_frame",
 ]
 
 #: The message classes the codec reads (by the DBC message's name before ``_``).
@@ -209,6 +210,27 @@ class SentFrame(CanMessage):  # from can.message: mypyc 1.19 needs the module na
 _new_can_message = CanMessage.__new__
 
 
+def sent_frame(frame_id: int, data: bytes, timestamp: float, fd: bool = False,
+               brs: bool = False) -> SentFrame:
+    """``SentFrame(arbitration_id=frame_id, data=data, is_extended_id=False,
+    timestamp=timestamp, is_fd=fd, bitrate_switch=brs)``, every attribute as that
+    constructor sets it, without its keyword parsing (once for every frame a node sends)."""
+    frame: SentFrame = _new_can_message(SentFrame)
+    frame.timestamp = timestamp
+    frame.arbitration_id = frame_id
+    frame.is_extended_id = False
+    frame.is_remote_frame = False
+    frame.is_error_frame = False
+    frame.channel = None
+    frame.is_fd = fd
+    frame.is_rx = True  # can.Message's default
+    frame.bitrate_switch = brs
+    frame.error_state_indicator = False
+    frame.data = bytearray(data)
+    frame.dlc = len(data)
+    return frame
+
+
 @mypyc_attr(allow_interpreted_subclasses=True)  # compiled; replay's site codec extends it
 class FrameCodec:
     """Encode a node's quantities into frames and decode frames back, through the DBC.
@@ -284,6 +306,11 @@ class FrameCodec:
         self._fd = any(m.is_fd for m in db.messages)
         self._brs = scenario.brs
         self._recent: dict[tuple[int, bytes], Decoded] = {}
+        # the frame decode() saw last, its bytes then and what they decoded to
+        self._last_msg: can.Message | None = None
+        self._last_id = -1
+        self._last_data = b""
+        self._last_decoded: Decoded | None = None
 
     def _crc_of(self, frame_id: int, data: bytes, counter: int) -> int:
         # over the payload after the CRC byte (an authenticator after it is not covered:
@@ -385,12 +412,7 @@ class FrameCodec:
             data = encode(values)
         if secured and self._signers is not None:
             data = self._authenticate(frame_id, data, step)
-        if self._fd:
-            return SentFrame(arbitration_id=frame_id, data=data, is_extended_id=False,
-                             timestamp=timestamp, is_fd=True, bitrate_switch=self._brs)
-        return SentFrame(
-            arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=timestamp
-        )
+        return sent_frame(frame_id, data, timestamp, self._fd, self._fd and self._brs)
 
     def sync(self, step: int, beta: int, timestamp: float) -> can.Message:
         return self._frame(
@@ -445,9 +467,17 @@ class FrameCodec:
         for the most recent frames (the values are shared: read them, do not
         change them).
         """
+        if (msg is self._last_msg and msg.data == self._last_data
+                and msg.arbitration_id == self._last_id):
+            # the same frame again (the timed bus hands every receiver one shared copy)
+            return self._last_decoded
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             return None
-        return self.decode_data(msg.arbitration_id, bytes(msg.data))
+        data = bytes(msg.data)
+        decoded = self.decode_data(msg.arbitration_id, data)
+        self._last_msg, self._last_id, self._last_data = msg, msg.arbitration_id, data
+        self._last_decoded = decoded
+        return decoded
 
     def decode_data(self, arbitration_id: int, data: bytes) -> Decoded | None:
         """:meth:`decode` of a standard data frame given by its ID and bytes."""

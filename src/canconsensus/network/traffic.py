@@ -126,6 +126,7 @@ class TrafficMeter:
         for m in self.codec.db.messages:
             self._info_bits_by_id[m.frame_id] = sum(sig.length for sig in m.signals)
         self._acc: dict[tuple[str, Any], list[int]] = {}
+        self._n_steps = self.scenario.n_steps  # a property of the scenario, read per SYNC
         # the last windowed() result, keyed on (frames counted, window)
         self._windowed: tuple[tuple[int, float], dict[str, list[int]]] | None = None
         self._known: dict[int, _Known] = {}
@@ -149,7 +150,8 @@ class TrafficMeter:
             self.add_generic(msg, ch)
             return
         self.add_standard(
-            float(msg.timestamp), ch if isinstance(ch, str | int) else str(ch or ""),
+            # a tuple, not ``str | int``: compiled, that union is built again every call
+            float(msg.timestamp), ch if isinstance(ch, (str, int)) else str(ch or ""),
             msg.arbitration_id, bytes(msg.data),
         )
 
@@ -279,7 +281,7 @@ class TrafficMeter:
             else:
                 self._sync_step += (counter - self._sync_step) % 65536
             self._sync_steps.append(self._sync_step)
-            if self._sync_step > self.scenario.n_steps:
+            if self._sync_step > self._n_steps:
                 self.closed = True
         elif kind == _SENSOR and self._sync_step is not None:
             s = self.scenario

@@ -45,6 +45,7 @@ __all__ = [
     "StateWord",
     "make_state_codec",
     "refresh_value",
+    "state_word",
 ]
 
 StateCodec = DifferentialCodec | Float32Codec
@@ -63,6 +64,17 @@ class StateWord(NamedTuple):
     c1: int | float
     c2: int | float
     saturated: bool
+
+
+_new_tuple = tuple.__new__
+
+
+def state_word(kind: MessageClass | None, c1: int | float, c2: int | float,
+               saturated: bool) -> StateWord:
+    """``StateWord(kind, c1, c2, saturated)`` without the NamedTuple's ``__new__``, a Python
+    function even in compiled code (a word is made for every STATE sent and taken)."""
+    word: StateWord = _new_tuple(StateWord, (kind, c1, c2, saturated))
+    return word
 
 
 def make_state_codec(scenario: Scenario) -> StateCodec:
@@ -182,7 +194,7 @@ class AgentController:
             rp, _ = sensor_raw(x1, REFRESH_POSITION_RESOLUTION, REFRESH_POSITION_BITS)
             rv, _ = sensor_raw(x2, REFRESH_VELOCITY_RESOLUTION, REFRESH_VELOCITY_BITS)
             self.own.reset(*refresh_value(rp, rv))  # type: ignore[union-attr]
-            return StateWord(MessageClass.REFRESH, rp, rv, False)
+            return state_word(MessageClass.REFRESH, rp, rv, False)
         own = self.own
         c1: int | float
         c2: int | float
@@ -204,8 +216,8 @@ class AgentController:
             and step % s.heartbeat_steps != 0
         ):
             self.states_suppressed += 1
-            return StateWord(None, c1, c2, False)
-        return StateWord(MessageClass.STATE, c1, c2, saturated)
+            return state_word(None, c1, c2, False)
+        return state_word(MessageClass.STATE, c1, c2, saturated)
 
     def receive(self, j: int, word: StateWord | None, k: float, step: int) -> None:
         """Neighbour j's word of this step (None: nothing arrived by the deadline)."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import can
 
@@ -17,7 +17,7 @@ from canconsensus.network.ids import message_class
 from canconsensus.scenario.faults import BusFault
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.buses import BusConfig
-from canconsensus.sim.nodes.base import BACKBONE, Node
+from canconsensus.sim.nodes.base import BACKBONE, Node, Waker
 from canconsensus.sim.nodes.logger import LoggerNode
 from canconsensus.sim.nodes.plant import PlantNode
 
@@ -31,7 +31,7 @@ def segments_of(config: BusConfig) -> list[Any]:
     return [get_segment(str(c)) for c in channels]
 
 
-class _Release:
+class _Release(Waker):
     """A node's delayed frames as a wake-up of their own."""
 
     def __init__(self, node: Node) -> None:
@@ -45,7 +45,7 @@ class _Release:
         self.node.release(t)
 
 
-class BusFaults:
+class BusFaults(Waker):
     """Faults of the bus itself on the timed bus: babbling and bus-off, at their times."""
 
     def __init__(self, scenario: Scenario, nodes: Sequence[Node], channel: str) -> None:
@@ -128,19 +128,23 @@ class Wakeups:
         delayed = any(n.faults is not None and (n.faults.plan.delay_s or n.faults.plan.jitter_s)
                       for n in self.workers)
         # Everything that acts on its own at a time, and the node whose state sets it.
-        self.sources: list[tuple[Node | None, Any]] = [(n, n) for n in self.workers]
+        pairs: list[tuple[Node | None, Waker]] = [(n, n) for n in self.workers]
         if bus_faults is not None:
-            self.sources.append((None, bus_faults))
+            pairs.append((None, bus_faults))
         if delayed:
-            self.sources += [(n, _Release(n)) for n in self.workers]
+            pairs += [(n, _Release(n)) for n in self.workers]
+        self.sources = pairs
+        self._wakers: list[Waker] = [src for _, src in pairs]
         self.owned: dict[int, list[int]] = {}
-        for index, (owner, _) in enumerate(self.sources):
+        for index, (owner, _) in enumerate(pairs):
             if owner is not None:
                 self.owned.setdefault(id(owner), []).append(index)
-        self.wake = [self._next(index) for index in range(len(self.sources))]
+        self.wake = [self._next(index) for index in range(len(pairs))]
+        #: min(wake), kept up to date by refresh(): the driver asks for it once a frame
+        self._soonest = min(self.wake, default=math.inf)
 
     def _next(self, index: int) -> float:
-        t = self.sources[index][1].next_wakeup()
+        t = self._wakers[index].next_wakeup()
         return math.inf if t is None else float(t)
 
     def slots(self, node: Node) -> list[int]:
@@ -148,12 +152,22 @@ class Wakeups:
         return self.owned[id(node)]
 
     def refresh(self, slots: Sequence[int]) -> None:
-        wake, next_ = self.wake, self._next
+        wake, wakers = self.wake, self._wakers
+        soonest = self._soonest
+        stale = False  # the soonest wake-up moved later: look at them all again
         for index in slots:
-            wake[index] = next_(index)
+            t = wakers[index].next_wakeup()
+            new = math.inf if t is None else float(t)
+            old = wake[index]
+            wake[index] = new
+            if new < soonest:
+                soonest = new
+            elif old == soonest and new != old:
+                stale = True
+        self._soonest = min(wake, default=math.inf) if stale else soonest
 
     def earliest(self) -> float:
-        return min(self.wake, default=math.inf)
+        return self._soonest
 
     def fire(self, limit: float, busy: Callable[[], bool]) -> None:
         """Wake every source due by ``limit``, each at its own time, in a fixed order;
@@ -210,17 +224,6 @@ def drive_timed(
     # The logger takes what waits on all its buses at once, in delivery order: drained bus
     # by bus, a run with its plant I/O on a second segment would log the two interleaved.
     logger_buses = {id(n): n.unique_buses() for n in nodes if isinstance(n, LoggerNode)}
-    refresh = wakeups.refresh
-
-    def drain(node: Any, bus: Any, slots: list[int] | None, now: float) -> None:
-        node._now = now
-        if slots is None:
-            node.receive_all_in_order(logger_buses[id(node)])
-            return
-        inbox = bus.inbox
-        while inbox:
-            node.handle(bus.recv(0))
-        refresh(slots)
 
     def busy() -> bool:
         return any(seg.pending() for seg in segments)
@@ -233,7 +236,7 @@ def drive_timed(
             now = segments[0].now
             for node, bus, slots in polls:
                 if bus.inbox:
-                    drain(node, bus, slots, now)
+                    _drain(node, bus, slots, now, wakeups, logger_buses)
             poll_all = False
         if plant.done and all(n.done for n in workers):
             if busy():  # let the closing SYNC reach the logger
@@ -256,7 +259,7 @@ def drive_timed(
                 for receiver in single.last_receivers:
                     entry = polled.get(id(receiver))  # None: a bus of no node (babbler)
                     if entry is not None and entry[2] is not None:
-                        drain(*entry, now)
+                        _drain(entry[0], entry[1], entry[2], now, wakeups, logger_buses)
                 continue
         else:
             t_delivery = math.inf
@@ -284,6 +287,22 @@ def drive_timed(
             seg.advance_until(t_wake)  # delivers whatever ends by then, moves the clock
         poll_all = True
         wakeups.fire(t_wake, busy)
+
+
+def _drain(node: Node, bus: Any, slots: list[int] | None, now: float, wakeups: Wakeups,
+           logger_buses: dict[int, list[can.BusABC]]) -> None:
+    """``node`` takes every frame waiting on ``bus`` (a TimedBus in virtual time) at ``now``;
+    then its wake-up slots are asked again (None: the logger, which takes all its buses at
+    once). A module function with typed arguments, and the inbox popped directly (what the
+    bus's ``recv(0)`` does in virtual time): this runs for every frame a node receives."""
+    node._now = now
+    if slots is None:
+        cast("LoggerNode", node).receive_all_in_order(logger_buses[id(node)])
+        return
+    inbox = bus.inbox
+    while inbox:
+        node.handle(inbox.popleft())
+    wakeups.refresh(slots)
 
 
 def timing_summary(segments: Sequence[Any], scenario: Scenario) -> dict[str, Any]:

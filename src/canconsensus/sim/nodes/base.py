@@ -34,7 +34,7 @@ from canconsensus.scenario.model import Scenario
 if TYPE_CHECKING:  # cryptography only where frames are verified
     from canconsensus.network.secoc import SecocReceiver
 
-__all__ = ["BACKBONE", "PLANT_BUS", "Node", "bus_for_class"]
+__all__ = ["BACKBONE", "PLANT_BUS", "Node", "Waker", "bus_for_class"]
 
 BACKBONE = "backbone"
 PLANT_BUS = "plant"
@@ -51,8 +51,22 @@ def bus_for_class(kind: str) -> str:
     return BACKBONE if kind in BACKBONE_CLASSES else PLANT_BUS
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)
+class Waker:
+    """Anything a timed driver wakes at a virtual time of its own choosing: the nodes, their
+    delayed frames and the bus's own faults (one base, so that the driver's calls of
+    :meth:`next_wakeup`, once for every frame a node takes, are direct in compiled code)."""
+
+    def next_wakeup(self) -> float | None:
+        """The virtual time at which this acts on its own (None: never)."""
+        return None
+
+    def wakeup(self, t: float) -> None:
+        """Virtual time reached :meth:`next_wakeup`."""
+
+
 @mypyc_attr(allow_interpreted_subclasses=True)  # compiled (mypyc), still open to subclasses
-class Node:
+class Node(Waker):
     """Base of the plant, leader, follower and logger nodes."""
 
     role: ClassVar[str] = "node"
@@ -285,13 +299,6 @@ class Node:
     # -- to override --------------------------------------------------------
     def late(self, decoded: Decoded, step: int | None) -> None:
         """A frame of a step already closed (``step`` None: too old to place)."""
-
-    def next_wakeup(self) -> float | None:
-        """Timed bus: the virtual time at which this node acts on its own (None: never)."""
-        return None
-
-    def wakeup(self, t: float) -> None:
-        """Timed bus: virtual time reached :meth:`next_wakeup`."""
 
     def accepts(self, decoded: Decoded) -> bool:
         """Whether this node listens to a decoded frame."""

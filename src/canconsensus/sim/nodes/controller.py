@@ -20,7 +20,7 @@ from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import MessageClass
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.nodes.base import Node
-from canconsensus.sim.roles import AgentController, StateWord, measured
+from canconsensus.sim.roles import AgentController, StateWord, measured, state_word
 
 # Message classes as module globals: cheaper per frame than the enum's attributes.
 _SYNC, _STATE, _REFRESH, _SENSOR = (
@@ -252,7 +252,7 @@ class FollowerNode(_AgentNode):
             return
         if (decoded.kind == _REFRESH and step == self.step - 1
                 and decoded.agent in self.listens):
-            self.ctrl.receive(decoded.agent, StateWord(_REFRESH, int(decoded.values["POS"]),
+            self.ctrl.receive(decoded.agent, state_word(_REFRESH, int(decoded.values["POS"]),
                                                        int(decoded.values["VEL"]), False),
                               1.0, step)
             self.late_used += 1
@@ -268,13 +268,13 @@ class FollowerNode(_AgentNode):
         """Neighbour j's word of the current step and its beta, if it arrived."""
         values = self.take(_REFRESH, j)
         if values is not None:
-            return StateWord(_REFRESH, int(values["POS"]), int(values["VEL"]), False), 0
+            return state_word(_REFRESH, int(values["POS"]), int(values["VEL"]), False), 0
         values = self.take(_STATE, j)
         if values is None:
             return None
         if self._float_states:
-            return StateWord(_STATE, float(values["POS"]), float(values["VEL"]), False), 0
-        return (StateWord(_STATE, int(values["POS"]), int(values["VEL"]), bool(values["SAT"])),
+            return state_word(_STATE, float(values["POS"]), float(values["VEL"]), False), 0
+        return (state_word(_STATE, int(values["POS"]), int(values["VEL"]), bool(values["SAT"])),
                 int(values["BETA"]))
 
     def _deadline_after_state(self) -> bool:
