@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import math
 from collections import Counter, defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -56,6 +57,18 @@ class _Known:
     length: int
     info_bits: int
     decode_always: bool  # values needed (SYNC, SENSOR) or decoding might fail
+
+
+class _Sums:
+    """Frames, wire bits, payload bytes and information bits of one (class, channel) since
+    the last :meth:`TrafficMeter.flush` (a class of plain ints: compiled, its fields are
+    machine integers, where a list's items are objects)."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.bits = 0
+        self.nbytes = 0
+        self.info = 0
 
 
 def as_sent(msg: can.Message) -> can.Message:
@@ -125,7 +138,7 @@ class TrafficMeter:
     def __post_init__(self) -> None:
         for m in self.codec.db.messages:
             self._info_bits_by_id[m.frame_id] = sum(sig.length for sig in m.signals)
-        self._acc: dict[tuple[str, Any], list[int]] = {}
+        self._acc: dict[tuple[str, Any], _Sums] = {}
         self._n_steps = self.scenario.n_steps  # a property of the scenario, read per SYNC
         # the last windowed() result, keyed on (frames counted, window)
         self._windowed: tuple[tuple[int, float], dict[str, list[int]]] | None = None
@@ -143,17 +156,34 @@ class TrafficMeter:
     def add(self, msg: can.Message, channel: str | int | None = None) -> None:
         """Account for one frame; never raises on a frame it cannot read."""
         ch = channel if channel is not None else msg.channel
+        data = msg.data
+        arbitration_id = msg.arbitration_id
         if (
             msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
-            or msg.dlc != len(msg.data) or msg.arbitration_id > _MAX_STANDARD_ID
+            or msg.dlc != len(data) or arbitration_id > _MAX_STANDARD_ID
         ):
             self.add_generic(msg, ch)
             return
         self.add_standard(
             # a tuple, not ``str | int``: compiled, that union is built again every call
             float(msg.timestamp), ch if isinstance(ch, (str, int)) else str(ch or ""),
-            msg.arbitration_id, bytes(msg.data),
+            arbitration_id, bytes(data),
         )
+
+    def add_all(
+        self, bus: can.BusABC, channel: str,
+        also: Callable[[can.Message, str], None] | None = None,
+    ) -> None:
+        """:meth:`add` every frame waiting on ``bus`` (``recv(0)`` until it has none), each
+        handed to ``also`` first if given (the logger's writer process): a logger's poll
+        in one call, the loop compiled with the meter."""
+        while True:
+            msg = bus.recv(0)
+            if msg is None:
+                return
+            if also is not None:
+                also(msg, channel)
+            self.add(msg, channel)
 
     def add_standard(
         self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes
@@ -186,12 +216,12 @@ class TrafficMeter:
         cls = self._unreadable(misfit) if known is None else known.cls
         acc = self._acc.get((cls, channel))
         if acc is None:
-            acc = self._acc[(cls, channel)] = [0, 0, 0, 0]
-        acc[0] += 1
-        acc[1] += bits
-        acc[2] += len(data)
+            acc = self._acc[(cls, channel)] = _Sums()
+        acc.frames += 1
+        acc.bits += bits
+        acc.nbytes += len(data)
         if known is not None:
-            acc[3] += known.info_bits
+            acc.info += known.info_bits
         self._record("" if channel is None else str(channel), timestamp, bits, cls, decoded)
 
     def add_generic(self, msg: can.Message, channel: Channel | None = None) -> None:
@@ -299,7 +329,8 @@ class TrafficMeter:
 
     def flush(self) -> None:
         """Fold the per-(class, channel) sums of :meth:`add_standard` into the totals."""
-        for (cls, channel), (n, bits, nbytes, info) in self._acc.items():
+        for (cls, channel), sums in self._acc.items():
+            n, bits, nbytes, info = sums.frames, sums.bits, sums.nbytes, sums.info
             self.frames += n
             self.wire_bits += bits
             self.payload_bits += 8 * nbytes

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any, cast
+from typing import Any, Final, cast
 
 import can
 
@@ -22,6 +22,8 @@ from canconsensus.sim.nodes.logger import LoggerNode
 from canconsensus.sim.nodes.plant import PlantNode
 
 __all__ = ["BusFaults", "Wakeups", "drive_timed", "timing_summary"]
+
+_INF: Final = math.inf  # compiled, a Final constant is inlined (math.inf: a module look-up)
 
 
 def segments_of(config: BusConfig) -> list[Any]:
@@ -145,7 +147,7 @@ class Wakeups:
 
     def _next(self, index: int) -> float:
         t = self._wakers[index].next_wakeup()
-        return math.inf if t is None else float(t)
+        return _INF if t is None else float(t)
 
     def slots(self, node: Node) -> list[int]:
         """The wake-up slots ``node``'s state sets (pass them to :meth:`refresh`)."""
@@ -157,14 +159,21 @@ class Wakeups:
         stale = False  # the soonest wake-up moved later: look at them all again
         for index in slots:
             t = wakers[index].next_wakeup()
-            new = math.inf if t is None else float(t)
+            new = _INF if t is None else float(t)
             old = wake[index]
+            if new == old:
+                continue
             wake[index] = new
             if new < soonest:
                 soonest = new
-            elif old == soonest and new != old:
+            elif old == soonest:
                 stale = True
-        self._soonest = min(wake, default=math.inf) if stale else soonest
+        if stale:
+            soonest = _INF
+            for t_wake in wake:
+                if t_wake < soonest:  # noqa: PLR1730 (hot path)
+                    soonest = t_wake
+        self._soonest = soonest
 
     def earliest(self) -> float:
         return self._soonest
@@ -262,7 +271,7 @@ def drive_timed(
                         _drain(entry[0], entry[1], entry[2], now, wakeups, logger_buses)
                 continue
         else:
-            t_delivery = math.inf
+            t_delivery = _INF
             first = None
             for seg in segments:
                 t = seg.next_delivery_time()
@@ -278,7 +287,7 @@ def drive_timed(
                         seg.advance_until(first.now)
                 poll_all = True
                 continue
-        if t_wake == math.inf:
+        if t_wake == _INF:
             if not wakeups.stuck(bus_faults):
                 continue
             raise NodeTimeoutError(

@@ -85,15 +85,7 @@ class LoggerNode(Node):
             # run looked up once per poll rather than once per frame (a closing SYNC ends
             # it the same: nothing looks at done in between).
             channel = self._channel_names.get(id(bus), BACKBONE)
-            add = self.meter.add
-            if writer is None:
-                while (msg := bus.recv(0)) is not None:
-                    add(msg, channel)
-            else:
-                record = writer.add
-                while (msg := bus.recv(0)) is not None:
-                    record(msg, channel)
-                    add(msg, channel)
+            self.meter.add_all(bus, channel, None if writer is None else writer.add)
             if self.meter.closed:
                 self.done = True
             return
