@@ -202,3 +202,35 @@ def test_two_timed_segments_share_one_clock(paper_short: Scenario, tmp_path) -> 
     stamps = [m.timestamp for m in can.LogReader(str(log))]
     assert stamps == sorted(stamps)
     assert replay(log, scenario=s)["timestamps_backwards"] == 0
+
+
+@pytest.mark.parametrize("bus", ["virtual", "timed"])
+def test_a_run_freezes_the_callers_heap_and_gives_it_back(paper_short: Scenario,
+                                                          bus: str) -> None:
+    """The run keeps what the process held out of the collector's reach while it runs, and
+    leaves the collector as it found it: nothing frozen after, a caller's freeze kept."""
+    import gc
+
+    seen: list[int] = []
+
+    def note(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            seen.append(gc.get_freeze_count())
+
+    held = [object() for _ in range(10)]  # something of the caller's, tracked by gc
+    assert gc.get_freeze_count() == 0
+    gc.callbacks.append(note)
+    try:
+        run_cosim(paper_short, bus=BusConfig(bus))
+    finally:
+        gc.callbacks.remove(note)
+    assert gc.get_freeze_count() == 0
+    assert max(seen, default=0) > 0  # the collections while it drove saw a frozen heap
+    gc.freeze()  # a caller's own freeze stays its own
+    try:
+        count = gc.get_freeze_count()
+        run_cosim(paper_short, bus=BusConfig(bus))
+        assert gc.get_freeze_count() >= count
+    finally:
+        gc.unfreeze()
+    assert held

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from copy import deepcopy
-from typing import TYPE_CHECKING, Any, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, cast
 
 import can
 from can.message import Message as CanMessage
@@ -57,7 +57,8 @@ class Decoded(NamedTuple):
     crc_ok: bool | None = None  # E2E check of a protected frame (None: unprotected)
 
 
-_new_decoded = tuple.__new__
+# Final: compiled, a C static rather than a look-up in the module dict (once per frame)
+_new_decoded: Final = tuple.__new__
 
 
 def _no_unpack(data: bytes) -> dict[str, Any] | None:  # pragma: no cover - replaced in init
@@ -207,7 +208,11 @@ class SentFrame(CanMessage):  # from can.message: mypyc 1.19 needs the module na
         return copy
 
 
-_new_can_message = CanMessage.__new__
+_new_can_message: Final = CanMessage.__new__
+
+
+_SENT_FRAME: Final = SentFrame
+_DECODED: Final = Decoded  # (compiled, a C static: the class is named once per frame)
 
 
 def sent_frame(frame_id: int, data: bytes, timestamp: float, fd: bool = False,
@@ -215,7 +220,7 @@ def sent_frame(frame_id: int, data: bytes, timestamp: float, fd: bool = False,
     """``SentFrame(arbitration_id=frame_id, data=data, is_extended_id=False,
     timestamp=timestamp, is_fd=fd, bitrate_switch=brs)``, every attribute as that
     constructor sets it, without its keyword parsing (once for every frame a node sends)."""
-    frame: SentFrame = _new_can_message(SentFrame)
+    frame: SentFrame = _new_can_message(_SENT_FRAME)
     frame.timestamp = timestamp
     frame.arbitration_id = frame_id
     frame.is_extended_id = False
@@ -507,7 +512,7 @@ class FrameCodec:
         if entry.protected:
             crc_ok = self._crc_of(arbitration_id, data, int(values["CNT"])) == values["CRC"]
         # tuple.__new__: a NamedTuple's own __new__ is a Python function (once per frame)
-        return _new_decoded(Decoded, (entry.kind, entry.agent, values, crc_ok))
+        return _new_decoded(_DECODED, (entry.kind, entry.agent, values, crc_ok))
 
     def knows(self, arbitration_id: int) -> bool:
         return arbitration_id in self._by_id

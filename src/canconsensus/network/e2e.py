@@ -50,6 +50,7 @@ from __future__ import annotations
 import enum
 from collections import Counter
 from collections.abc import Callable
+from typing import Final
 
 __all__ = [
     "CRC8_POLY",
@@ -157,10 +158,11 @@ class E2EStatus(enum.Enum):
     NO_NEW_DATA = "no_new_data"
 
 
-_OK = E2EStatus.OK
-_REPEATED = E2EStatus.REPEATED
-_WRONG_SEQUENCE = E2EStatus.WRONG_SEQUENCE
-_ERROR = E2EStatus.ERROR
+# (Final: compiled, C statics rather than look-ups in the module dict)
+_OK: Final = E2EStatus.OK
+_REPEATED: Final = E2EStatus.REPEATED
+_WRONG_SEQUENCE: Final = E2EStatus.WRONG_SEQUENCE
+_ERROR: Final = E2EStatus.ERROR
 _STATUS_ORDER = (_OK, _REPEATED, _WRONG_SEQUENCE, _ERROR, E2EStatus.NO_NEW_DATA)
 _AT_OK, _AT_REPEATED, _AT_WRONG_SEQUENCE, _AT_ERROR = range(4)  # their places in it
 

@@ -14,7 +14,7 @@ from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any, Final
 
 import can
 import numpy as np
@@ -30,11 +30,15 @@ from canconsensus.scenario.model import Scenario
 
 __all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter", "as_sent"]
 
-_OTHER = MessageClass.OTHER  # per frame: a module global is cheaper than the enum's attribute
-_SYNC = MessageClass.SYNC
-_SENSOR = MessageClass.SENSOR
+# Per frame: module constants rather than the enum's attributes, Final so that compiled
+# they are C statics rather than look-ups in the module dict.
+_OTHER: Final = MessageClass.OTHER
+_SYNC: Final = MessageClass.SYNC
+_SENSOR: Final = MessageClass.SENSOR
+_COUNTER_MOD: Final = COUNTER_MOD
+_data_frame_bits: Final = data_frame_bits
 PEAK_WINDOW_S = 0.1
-_MAX_STANDARD_ID = 0x7FF
+_MAX_STANDARD_ID: Final = 0x7FF
 #: A log is paced when its SYNC frames keep to one schedule, t = t0 + step * h, within this
 #: many control periods (5th to 95th percentile of their offsets from it)
 PACED_SPREAD_PERIODS = 1.0
@@ -198,7 +202,7 @@ class TrafficMeter:
         channel) and folded in by :meth:`flush`.
         """
         try:
-            bits = data_frame_bits(arbitration_id, data, False)  # memoised, as the timed bus
+            bits = _data_frame_bits(arbitration_id, data, False)  # memoised, as the timed bus
         except ValueError:
             self.frames += 1
             self.malformed_frames += 1
@@ -317,11 +321,11 @@ class TrafficMeter:
             s = self.scenario
             step = self._sync_step
             cnt = values.get("CNT")
-            if cnt is not None and int(cnt) != step % COUNTER_MOD:
+            if cnt is not None and int(cnt) != step % _COUNTER_MOD:
                 # A SENSOR frame delivered ahead of its SYNC, or behind the next one on
                 # a saturated bus: file it by its counter, at the nearest step it names.
-                delta = (int(cnt) - step) % COUNTER_MOD
-                step += delta - COUNTER_MOD if delta >= COUNTER_MOD // 2 else delta
+                delta = (int(cnt) - step) % _COUNTER_MOD
+                step += delta - _COUNTER_MOD if delta >= _COUNTER_MOD // 2 else delta
             self._sensor.setdefault(step, {})[agent] = (
                 int(values["POS"]) * s.sensor_position_resolution,
                 int(values["VEL"]) * s.sensor_velocity_resolution,

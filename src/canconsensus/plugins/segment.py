@@ -53,10 +53,12 @@ DEFAULT_DATA_BITRATE: Final = 2_000_000
 #: The clocks a segment can run on (see the module docstring, "Clocks").
 CLOCKS: Final = ("wall", "virtual")
 
-_heappush = heapq.heappush
-_heappop = heapq.heappop
-_new_message = Message.__new__
-_new_tuple = tuple.__new__  # a NamedTuple from a tuple, without its Python-level __new__
+# Final: compiled, C statics rather than look-ups in the module dict (once per frame)
+_heappush: Final = heapq.heappush
+_heappop: Final = heapq.heappop
+_new_message: Final = Message.__new__
+_MESSAGE: Final = Message
+_new_tuple: Final = tuple.__new__  # a NamedTuple from a tuple, without its Python-level __new__
 
 class ErrorState(Enum):
     """Fault-confinement state of a CAN node (ISO 11898-1)."""
@@ -112,6 +114,11 @@ class _Arrival(NamedTuple):
     ready: int
     seq: int
     entry: _Entry
+
+
+# the classes as C statics too (compiled), for the tuple.__new__ calls once per frame
+_ENTRY: Final = _Entry
+_ARRIVAL: Final = _Arrival
 
 
 class _Route(NamedTuple):
@@ -476,7 +483,7 @@ class Segment:
         now = self._now
         # one private copy per frame, shared by all receivers
         copy = _copy_message(msg, data, self.channel)
-        entry: _Entry = _new_tuple(_Entry, (priority, now, seq, bits, ticks, bus, copy))
+        entry: _Entry = _new_tuple(_ENTRY, (priority, now, seq, bits, ticks, bus, copy))
         arb = self._arb
         if arb:
             floor = self._arb_floor
@@ -489,7 +496,7 @@ class Segment:
             _heappush(arb, entry)  # the bus is idle: a round starts now
             self._arb_floor = now
             return
-        _heappush(self._arrivals, _Arrival(now, seq, entry))
+        _heappush(self._arrivals, _new_tuple(_ARRIVAL, (now, seq, entry)))
 
     def _reopen_round(self) -> None:
         """Send the frames admitted to a round back to the arrivals (the round is undecided)."""
@@ -684,7 +691,7 @@ class Segment:
 
 def _copy_message(msg: Message, data: bytes | bytearray, channel: Channel) -> Message:
     """A cheap copy of a CAN message (no constructor checks), marked as received."""
-    copy = _new_message(Message)
+    copy = _new_message(_MESSAGE)
     copy.timestamp = msg.timestamp
     copy.arbitration_id = msg.arbitration_id
     copy.is_extended_id = msg.is_extended_id

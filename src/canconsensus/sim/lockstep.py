@@ -9,8 +9,10 @@ and :mod:`.wall_lockstep` on the wall clock when the run is paced (``realtime``)
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Mapping, Sequence
+import gc
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -158,16 +160,17 @@ def run_cosim(
                 "delay, jitter, babbling and bus-off faults need the timed bus (--bus timed): "
                 "python-can's virtual bus has no time, no arbitration and no error counters"
             )
-        if timed:
-            segments = segments_of(config)
-            bus_faults = BusFaults(scenario, nodes, str(config.channel))
-            try:
-                (drive_wall if realtime else drive_timed)(nodes, segments, bus_faults)
-            finally:
-                bus_faults.shutdown()
-        else:
-            segments = []
-            _drive(nodes, max_idle_rounds)
+        with _heap_frozen(not realtime):  # paced, the plant freezes it itself (Node.start)
+            if timed:
+                segments = segments_of(config)
+                bus_faults = BusFaults(scenario, nodes, str(config.channel))
+                try:
+                    (drive_wall if realtime else drive_timed)(nodes, segments, bus_faults)
+                finally:
+                    bus_faults.shutdown()
+            else:
+                segments = []
+                _drive(nodes, max_idle_rounds)
         results = {n.name: n.result() for n in nodes}
         if bus_faults is not None:
             results["plant"]["fault_events"].extend(bus_faults.events)
@@ -185,6 +188,23 @@ def run_cosim(
             node.shutdown()
     mode = "virtual" if config.interface == "virtual" else config.interface
     return assemble(scenario, results, mode), results
+
+
+@contextlib.contextmanager
+def _heap_frozen(freeze: bool) -> Iterator[None]:
+    """What the process holds before the run, out of the garbage collector's reach while it
+    runs (``gc.freeze``), unless someone froze it already: the run's collections then walk
+    only the run's own objects. A full collection walks the whole heap; in a process that
+    holds much (a notebook, a benchmark's recorded frames) one took 57 ms of a 1.5 s timed
+    run."""
+    if not freeze or gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def _drive(nodes: Sequence[Node], max_idle_rounds: int) -> None:

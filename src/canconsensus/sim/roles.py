@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Final, NamedTuple
 
 from canconsensus.consensus.hanging_point import HangingPoint, zoh_step
 from canconsensus.consensus.law import consensus_input
@@ -66,14 +66,17 @@ class StateWord(NamedTuple):
     saturated: bool
 
 
-_new_tuple = tuple.__new__
+_new_tuple: Final = tuple.__new__  # Final: compiled, a C static
+
+
+_STATE_WORD: Final = StateWord  # compiled, a C static rather than a module look-up
 
 
 def state_word(kind: MessageClass | None, c1: int | float, c2: int | float,
                saturated: bool) -> StateWord:
     """``StateWord(kind, c1, c2, saturated)`` without the NamedTuple's ``__new__``, a Python
     function even in compiled code (a word is made for every STATE sent and taken)."""
-    word: StateWord = _new_tuple(StateWord, (kind, c1, c2, saturated))
+    word: StateWord = _new_tuple(_STATE_WORD, (kind, c1, c2, saturated))
     return word
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import gc
 from collections import Counter
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Final
 
 import can
 from mypy_extensions import mypyc_attr
@@ -38,12 +38,15 @@ __all__ = ["BACKBONE", "PLANT_BUS", "Node", "Waker", "bus_for_class"]
 
 BACKBONE = "backbone"
 PLANT_BUS = "plant"
-_REPEATED = E2EStatus.REPEATED
-_SYNC = MessageClass.SYNC  # per frame: a module global is cheaper than the enum's attribute
+# Per frame: module constants rather than the enums' attributes, Final so that compiled
+# they are C statics rather than look-ups in the module dict.
+_REPEATED: Final = E2EStatus.REPEATED
+_SYNC: Final = MessageClass.SYNC
 # the counters' moduli and half cycles, folded once (per frame in handle())
-_SYNC_MOD = 1 << SYNC_COUNTER_BITS
-_SYNC_HALF = _SYNC_MOD // 2
-_COUNTER_HALF = COUNTER_MOD // 2
+_SYNC_MOD: Final = 1 << SYNC_COUNTER_BITS
+_SYNC_HALF: Final = _SYNC_MOD // 2
+_COUNTER_MOD: Final = COUNTER_MOD
+_COUNTER_HALF: Final = COUNTER_MOD // 2
 
 
 def bus_for_class(kind: str) -> str:
@@ -265,9 +268,9 @@ class Node(Waker):
         elif "CNT" in values:
             # Within half the counter's cycle ahead it is a current or coming step;
             # otherwise a past one (late).
-            delta = (int(values["CNT"]) - current) % COUNTER_MOD
+            delta = (int(values["CNT"]) - current) % _COUNTER_MOD
             if delta >= _COUNTER_HALF:
-                delta -= COUNTER_MOD
+                delta -= _COUNTER_MOD
             step = current + delta
         else:  # no counter (float32 baseline): the first step this source has not filled
             step = current

@@ -11,7 +11,7 @@ holding its last estimate of that neighbour (and is counted).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Final
 
 import can
 from mypy_extensions import mypyc_attr
@@ -23,9 +23,11 @@ from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.roles import AgentController, StateWord, measured, state_word
 
 # Message classes as module globals: cheaper per frame than the enum's attributes.
-_SYNC, _STATE, _REFRESH, _SENSOR = (
-    MessageClass.SYNC, MessageClass.STATE, MessageClass.REFRESH, MessageClass.SENSOR
-)
+# (Final: compiled, C statics rather than look-ups in the module dict)
+_SYNC: Final = MessageClass.SYNC
+_STATE: Final = MessageClass.STATE
+_REFRESH: Final = MessageClass.REFRESH
+_SENSOR: Final = MessageClass.SENSOR
 
 __all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
 

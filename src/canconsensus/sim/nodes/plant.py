@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Final
 
 import can
 from mypy_extensions import mypyc_attr
@@ -24,9 +24,10 @@ from canconsensus.sim.nodes.base import Node
 from canconsensus.sim.roles import PlantSimulator, measured
 
 # Message classes as module globals: cheaper per frame than the enum's attributes.
-_STATE, _REFRESH, _CMD = (
-    MessageClass.STATE, MessageClass.REFRESH, MessageClass.CMD
-)
+# (Final: compiled, C statics rather than look-ups in the module dict)
+_STATE: Final = MessageClass.STATE
+_REFRESH: Final = MessageClass.REFRESH
+_CMD: Final = MessageClass.CMD
 
 __all__ = ["PlantNode"]
 
