@@ -14,6 +14,7 @@ import can
 
 from canconsensus.errors import NodeTimeoutError
 from canconsensus.network.ids import message_class
+from canconsensus.plugins.segment import Segment  # typed: compiled, its calls are direct
 from canconsensus.scenario.faults import BusFault
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.buses import BusConfig
@@ -210,7 +211,7 @@ class Wakeups:
 
 
 def drive_timed(
-    nodes: Sequence[Node], segments: Sequence[Any], bus_faults: BusFaults | None = None
+    nodes: Sequence[Node], segments: Sequence[Segment], bus_faults: BusFaults | None = None
 ) -> None:
     """Lockstep on the timed bus: frames take their wire time, nodes act at their deadlines.
 
