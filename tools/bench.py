@@ -431,25 +431,58 @@ def _canconsensus(*args: str) -> None:
         raise RuntimeError(f"canconsensus {' '.join(args)}: exit {proc.returncode}: {tail}")
 
 
+def _children_cpu_seconds() -> float | None:
+    """User + system CPU seconds of this process's children that have ended and been
+    waited for, and of theirs (the log writer, the plot workers and their forks, which
+    each command waits for); None off Unix."""
+    try:
+        import resource
+    except ImportError:  # not on Unix
+        return None
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def bench_command(repeats: int) -> dict[str, Any]:
     """The whole ``canconsensus run`` command (start-up, run, logs, plots, run folder) from
-    the shell against the co-simulation alone in this process, on each bus."""
+    the shell against the co-simulation alone in this process, on each bus.
+
+    Beside each ratio, its floor on this machine: the CPU seconds of the command's whole
+    process tree spread over every CPU this process may use, over the same co-simulation
+    time. No scheduling of the same work can take the command's wall time below that;
+    a ratio at its floor can fall only with less work.
+    """
     paper = load_scenario("paper")
     timed = BusConfig("timed", bitrate=paper.bitrate)  # 500,000: the paper's own bitrate
+    cpu: dict[str, list[float]] = {"virtual": [], "timed": []}
     with tempfile.TemporaryDirectory() as tmp:
         runs = iter(range(1_000_000))
 
         def command(*extra: str) -> None:  # a fresh run folder each time
+            before = _children_cpu_seconds()
             _canconsensus("run", "paper", *extra, "--out", str(Path(tmp) / str(next(runs))))
+            after = _children_cpu_seconds()
+            if before is not None and after is not None:
+                cpu["timed" if extra else "virtual"].append(after - before)
 
         t_cmd, t_cosim, t_cmd_timed, t_cosim_timed = median_times(
             [command, lambda: run_cosim(paper),
              lambda: command("--bus", "timed", "--bitrate", str(timed.bitrate)),
              lambda: run_cosim(paper, bus=timed)], repeats)
-    return {"command_overhead": t_cmd / t_cosim,
-            "command_overhead_timed": t_cmd_timed / t_cosim_timed,
-            "seconds": {"command": t_cmd, "cosim": t_cosim,
-                        "command_timed": t_cmd_timed, "cosim_timed": t_cosim_timed}}
+    out: dict[str, Any] = {"command_overhead": t_cmd / t_cosim,
+                           "command_overhead_timed": t_cmd_timed / t_cosim_timed}
+    seconds: dict[str, Any] = {"command": t_cmd, "cosim": t_cosim,
+                               "command_timed": t_cmd_timed, "cosim_timed": t_cosim_timed}
+    if cpu["virtual"] and cpu["timed"]:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        cpu_cmd, cpu_cmd_timed = (statistics.median(cpu[bus]) for bus in ("virtual", "timed"))
+        out["command_overhead_floor"] = cpu_cmd / cpus / t_cosim
+        out["command_overhead_timed_floor"] = cpu_cmd_timed / cpus / t_cosim_timed
+        seconds.update({"command_cpu": cpu_cmd, "command_timed_cpu": cpu_cmd_timed,
+                        "cpus": cpus})
+    out["seconds"] = seconds
+    return out
 
 
 REALTIME_DURATION_S = 5.0
