@@ -49,3 +49,15 @@ def test_phases_a_run_without_plots_does_not_have(tmp_path: Path) -> None:
     phases = [p["phase"] for p in report["phases"]]
     assert "the co-simulation (its drive loop)" in phases
     assert "figures: drawn after the run" not in phases
+
+
+def test_a_failed_command_is_its_one_line_and_no_timeline() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "command_timeline.py"), "--json", "nosuch"],
+        capture_output=True, text=True, check=False, timeout=300,
+    )
+    assert proc.returncode == 1
+    assert proc.stdout == ""
+    assert proc.stderr.strip().splitlines() == [
+        "canconsensus run: error: nosuch: no such scenario file "
+        "(built-in scenarios: paper, single)"]

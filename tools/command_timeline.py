@@ -38,6 +38,7 @@ class Timeline:
 
     def __init__(self) -> None:
         self.ends: list[tuple[str, float]] = []
+        self._wrapped: list[tuple[Any, str, Any]] = []  # (owner, name, the original)
 
     def mark(self, phase: str) -> None:
         self.ends.append((phase, time.perf_counter() - T0))
@@ -49,13 +50,19 @@ class Timeline:
         @functools.wraps(fn)
         def wrapped(*args: Any, **kwargs: Any) -> Any:
             self.mark(before)
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                if after is not None:
-                    self.mark(after)
+            result = fn(*args, **kwargs)
+            if after is not None:  # a phase that raised did not end: the command failed
+                self.mark(after)
+            return result
 
+        self._wrapped.append((owner, name, fn))
         setattr(owner, name, wrapped)
+
+    def unwrap(self) -> None:
+        """Put back every function :meth:`wrap` replaced."""
+        while self._wrapped:
+            owner, name, fn = self._wrapped.pop()
+            setattr(owner, name, fn)
 
     def phases(self) -> list[tuple[str, float, float]]:
         """(phase, its end, its length), each phase running from the end before it."""
@@ -85,7 +92,10 @@ def instrumented(timeline: Timeline) -> Iterator[None]:
     timeline.wrap(canconsensus.api, "write_run_outputs", "summary assembled")
     timeline.wrap(PlotPool, "paths", "trajectory.csv", "figures: drawn after the run")
     timeline.wrap(PlotPool, "close", "summary.json", "plot workers ended")
-    yield
+    try:
+        yield
+    finally:
+        timeline.unwrap()
 
 
 def main() -> int:
@@ -103,6 +113,8 @@ def main() -> int:
             args += ["--out", os.path.join(tmp, "run")]
         with contextlib.redirect_stdout(sys.stderr):  # the headline
             status = canconsensus_main(["run", *args])
+        if status != 0:  # the command said what went wrong: no timeline of a failed run
+            return status
         timeline.mark("the rest: run folder tidied, the command returned")
     own = resource.getrusage(resource.RUSAGE_SELF)
     helpers = resource.getrusage(resource.RUSAGE_CHILDREN)
