@@ -30,6 +30,7 @@ PURE_PYTHON_ENV = "CANCONSENSUS_PURE_PYTHON"
 #: the modules mypyc compiles: what every frame of a run goes through
 HOT_PATH: tuple[str, ...] = (
     "canconsensus.consensus.hanging_point",
+    "canconsensus.consensus.law",
     "canconsensus.consensus.quantizers",
     "canconsensus.consensus.statecodec",
     "canconsensus.consensus.zoom",

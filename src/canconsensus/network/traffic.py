@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import math
 from collections import Counter, defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, Final
@@ -185,6 +185,17 @@ class TrafficMeter:
             msg = bus.recv(0)
             if msg is None:
                 return
+            if also is not None:
+                also(msg, channel)
+            self.add(msg, channel)
+
+    def add_frames(
+        self, frames: Iterable[can.Message], channel: str,
+        also: Callable[[can.Message, str], None] | None = None,
+    ) -> None:
+        """:meth:`add_all` of frames already taken off a bus (a lockstep driver that pops a
+        timed bus's inbox at once)."""
+        for msg in frames:
             if also is not None:
                 also(msg, channel)
             self.add(msg, channel)

@@ -275,10 +275,17 @@ class AgentController:
     @property
     def safe_mode(self) -> bool:
         """Timed out on a neighbour, or back from a time-out without a fresh REFRESH."""
+        # loops rather than any() over generators: compiled, once a step, several times
+        # cheaper
         timeout = self.scenario.timeout_steps
-        if any(m >= timeout for m in self.missed.values()):
-            self._safe = True
-        elif self._safe and not any(d is not None for d in self.desync_since.values()):
+        for m in self.missed.values():
+            if m >= timeout:
+                self._safe = True
+                return True
+        if self._safe:
+            for d in self.desync_since.values():
+                if d is not None:
+                    return True
             self._safe = False
         return self._safe
 
@@ -295,7 +302,7 @@ class AgentController:
             u = -(x2 - self.scenario.leader_velocity)
         else:
             u = consensus_input(
-                x1, x2, ((a_ij, codec.x1, codec.x2) for a_ij, codec in self.neighbours.values())
+                x1, x2, [(a_ij, codec.x1, codec.x2) for a_ij, codec in self.neighbours.values()]
             )
         if not math.isfinite(u):
             u = math.copysign(self.quantizer.range(k) * 2, u) if not math.isnan(u) else 0.0

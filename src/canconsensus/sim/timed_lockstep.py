@@ -307,7 +307,14 @@ def _drain(node: Node, bus: Any, slots: list[int] | None, now: float, wakeups: W
     bus's ``recv(0)`` does in virtual time): this runs for every frame a node receives."""
     node._now = now
     if slots is None:
-        cast("LoggerNode", node).receive_all_in_order(logger_buses[id(node)])
+        logger = cast("LoggerNode", node)
+        buses = logger_buses[id(node)]
+        if len(buses) == 1:  # its frames in one batch, straight from the inbox
+            frames = list(buses[0].inbox)  # type: ignore[attr-defined]
+            buses[0].inbox.clear()  # type: ignore[attr-defined]
+            logger.receive_frames(frames, buses[0])
+        else:
+            logger.receive_all_in_order(buses)
         return
     inbox = bus.inbox
     while inbox:

@@ -34,19 +34,37 @@ from canconsensus.scenario.model import Scenario
 if TYPE_CHECKING:  # cryptography only where frames are verified
     from canconsensus.network.secoc import SecocReceiver
 
-__all__ = ["BACKBONE", "PLANT_BUS", "Node", "Waker", "bus_for_class"]
+__all__ = ["BACKBONE", "PLANT_BUS", "SLOT_BITS", "Node", "Waker", "bus_for_class", "slot_of"]
 
 BACKBONE = "backbone"
 PLANT_BUS = "plant"
 # Per frame: module constants rather than the enums' attributes, Final so that compiled
 # they are C statics rather than look-ups in the module dict.
 _REPEATED: Final = E2EStatus.REPEATED
-_SYNC: Final = MessageClass.SYNC
 # the counters' moduli and half cycles, folded once (per frame in handle())
 _SYNC_MOD: Final = 1 << SYNC_COUNTER_BITS
 _SYNC_HALF: Final = _SYNC_MOD // 2
 _COUNTER_MOD: Final = COUNTER_MOD
 _COUNTER_HALF: Final = COUNTER_MOD // 2
+
+#: A filed frame's key in a node's pending table is one integer, ``step << SLOT_BITS | slot``,
+#: where the slot (:func:`slot_of`) names its class and agent: built, hashed and compared as
+#: one machine word, several times a frame, where a ``(class, agent, step)`` tuple cost an
+#: allocation and three hashes each time.
+SLOT_BITS: Final = 11
+_AGENT_BITS: Final = 8  # agents 0..255 (SENSOR_BASE + 0xFF is the last SENSOR ID)
+_SLOT_MASK: Final = (1 << SLOT_BITS) - 1
+_CLASS_CODE: Final[dict[str, int]] = {
+    MessageClass.SYNC: 1, MessageClass.STATE: 2, MessageClass.REFRESH: 3, MessageClass.CMD: 4,
+    MessageClass.SENSOR: 5}
+_SYNC_SLOT: Final = 1 << _AGENT_BITS  # slot_of(SYNC, 0)
+
+
+def slot_of(kind: str, agent: int) -> int:
+    """The low bits of a pending-table key: the frame's class and agent."""
+    if not 0 <= agent < 1 << _AGENT_BITS:
+        raise ValueError(f"agent {agent} is out of range 0..{(1 << _AGENT_BITS) - 1}")
+    return (_CLASS_CODE[kind] << _AGENT_BITS) | agent
 
 
 def bus_for_class(kind: str) -> str:
@@ -87,7 +105,6 @@ class Node(Waker):
     ) -> None:
         self.scenario = scenario
         self.codec = codec
-        self._decode = codec.decode  # bound once: handle() calls it for every frame
         self.buses = dict(buses)
         if PLANT_BUS not in self.buses:
             self.buses[PLANT_BUS] = self.buses[BACKBONE]
@@ -98,12 +115,14 @@ class Node(Waker):
         self.step = 0  # the step this node is assembling
         self.last_step = scenario.n_steps
         self.period = scenario.control_period_s
-        self._pending: dict[tuple[str, int, int], dict[str, Any]] = {}
+        #: the values of filed frames by ``step << SLOT_BITS | slot`` (see SLOT_BITS)
+        self._pending: dict[int, dict[str, Any]] = {}
         plan = scenario.faults
         self.faults = FaultInjector(plan, scenario.seed, self.name) if plan.active else None
         self.crc_rejected: list[tuple[int, float]] = []
         self._crc_errors = 0
         self._wanted: frozenset[int] | None = None
+        self._slots: dict[int, int] | None = None  # frame ID -> slot, for the wanted IDs
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
@@ -195,11 +214,19 @@ class Node(Waker):
         """IDs this node listens to, so other frames are dropped before decoding."""
         wanted = self._wanted
         if wanted is None:
-            wanted = self._wanted = frozenset(
-                i for i, kind, agent in self.codec.catalogue()
-                if self.accepts(Decoded(kind, agent, {}))
-            )
+            slots = {i: slot_of(kind, agent) for i, kind, agent in self.codec.catalogue()
+                     if self.accepts(Decoded(kind, agent, {}))}
+            wanted = self._wanted = frozenset(slots)
+            self._slots = slots
         return wanted
+
+    def _wanted_slots(self) -> dict[int, int]:
+        slots = self._slots
+        if slots is None:
+            _ = self.wanted_ids
+            slots = self._slots
+            assert slots is not None
+        return slots
 
     def install_filters(self) -> None:
         """Give the wanted IDs to every bus that filters in hardware or in the kernel.
@@ -228,18 +255,20 @@ class Node(Waker):
     def handle(self, msg: can.Message) -> None:
         """React to one frame: decode it, check it, file it under its step, progress."""
         aid = msg.arbitration_id
-        wanted = self._wanted
-        if wanted is None:
-            wanted = self.wanted_ids
-        if aid not in wanted:  # on a bus without acceptance filters: most frames
+        slots = self._slots
+        if slots is None:
+            slots = self._wanted_slots()
+        slot = slots.get(aid)
+        if slot is None:  # on a bus without acceptance filters: most frames
             if not self.codec.knows(aid):
                 self.frames_unknown += 1
             return
-        decoded = self._decode(msg)
+        decoded = self.codec.decode(msg)  # compiled, a direct call (the codec is typed)
         if decoded is None:
             self.frames_unknown += 1
             return
-        kind, agent, values, crc_ok = decoded
+        _, _, values, crc_ok = decoded
+        cnt: Any = values.get("CNT")  # E2E and filing both read it
         if self.secoc is not None:
             auth = self.codec.authenticator(aid, bytes(msg.data), values)
             if auth is not None:
@@ -257,30 +286,30 @@ class Node(Waker):
                 # Up to 2 lost frames in a row are OK (with the loss counted); a longer gap
                 # is WRONG_SEQUENCE. Either way the frame is current by its counter.
                 receiver = self._e2e[aid] = E2EReceiver(3, 16)
-            if receiver.check(int(values["CNT"]), True) is _REPEATED:
+            if receiver.check(int(cnt), True) is _REPEATED:
                 return  # never apply a repeated value
         current = self.step
         pending = self._pending
         step: int | None
-        if kind == _SYNC:
+        if slot == _SYNC_SLOT:
             delta = (int(values["COUNTER"]) - current) % _SYNC_MOD
             step = current + delta if delta < _SYNC_HALF else None
-        elif "CNT" in values:
+        elif cnt is not None:
             # Within half the counter's cycle ahead it is a current or coming step;
             # otherwise a past one (late).
-            delta = (int(values["CNT"]) - current) % _COUNTER_MOD
+            delta = (int(cnt) - current) % _COUNTER_MOD
             if delta >= _COUNTER_HALF:
                 delta -= _COUNTER_MOD
             step = current + delta
         else:  # no counter (float32 baseline): the first step this source has not filled
             step = current
-            while (kind, agent, step) in pending:
+            while ((step << SLOT_BITS) | slot) in pending:
                 step += 1
         if step is None or step < current:
             self.frames_late += 1
             self.late(decoded, step)
             return
-        key = (kind, agent, step)
+        key = (step << SLOT_BITS) | slot
         if key in pending:  # the first frame filed for a step wins
             self.frames_repeated += 1
             return
@@ -290,13 +319,28 @@ class Node(Waker):
         self.advance()
 
     def take(self, kind: str, agent: int, step: int | None = None) -> dict[str, Any] | None:
-        return self._pending.pop((kind, agent, self.step if step is None else step), None)
+        """The values of the frame of ``kind`` and ``agent`` filed under ``step`` (default:
+        the current one), taken out of the table; None if none came."""
+        return self.take_slot(slot_of(kind, agent), self.step if step is None else step)
+
+    def take_slot(self, slot: int, step: int) -> dict[str, Any] | None:
+        """:meth:`take` by slot (:func:`slot_of`, computed once by the caller)."""
+        return self._pending.pop((step << SLOT_BITS) | slot, None)
 
     def has(self, kind: str, agent: int, step: int | None = None) -> bool:
-        return (kind, agent, self.step if step is None else step) in self._pending
+        return self.has_slot(slot_of(kind, agent), self.step if step is None else step)
+
+    def has_slot(self, slot: int, step: int) -> bool:
+        return ((step << SLOT_BITS) | slot) in self._pending
+
+    def filed_steps(self, slot: int) -> list[int]:
+        """The steps under which a frame of ``slot`` is filed."""
+        return [key >> SLOT_BITS for key in self._pending if key & _SLOT_MASK == slot]
 
     def drop_step(self, step: int) -> None:
-        for key in [key for key in self._pending if key[2] <= step]:
+        """Forget every frame filed under ``step`` or before it."""
+        limit = (step + 1) << SLOT_BITS  # the keys of those steps are below it
+        for key in [key for key in self._pending if key < limit]:
             del self._pending[key]
 
     # -- to override --------------------------------------------------------

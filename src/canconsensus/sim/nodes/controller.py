@@ -19,7 +19,7 @@ from mypy_extensions import mypyc_attr
 from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import MessageClass
 from canconsensus.scenario.model import Scenario
-from canconsensus.sim.nodes.base import Node
+from canconsensus.sim.nodes.base import SLOT_BITS, Node, slot_of
 from canconsensus.sim.roles import AgentController, StateWord, measured, state_word
 
 # Message classes as module globals: cheaper per frame than the enum's attributes.
@@ -28,6 +28,7 @@ _SYNC: Final = MessageClass.SYNC
 _STATE: Final = MessageClass.STATE
 _REFRESH: Final = MessageClass.REFRESH
 _SENSOR: Final = MessageClass.SENSOR
+_SYNC_SLOT: Final = slot_of(MessageClass.SYNC, 0)
 
 __all__ = ["FollowerNode", "LeaderNode", "make_agent_node"]
 
@@ -52,6 +53,9 @@ class _AgentNode(Node):
         self.ctrl = AgentController(self.scenario, agent)
         self.zoom = self.scenario.make_zoom()  # only to turn beta into k
         self.listens = tuple(self.ctrl.neighbours)
+        self._sensor_slot = slot_of(_SENSOR, agent)
+        #: per neighbour listened to: its agent and the slots of its STATE and its REFRESH
+        self._links = [(j, slot_of(_STATE, j), slot_of(_REFRESH, j)) for j in self.listens]
         self._float_states = self.scenario.state_coding == "float32"
         self.state_sent = False
         self.measurement = (0.0, 0.0)
@@ -75,15 +79,15 @@ class _AgentNode(Node):
         """Progress on the current step; True when the step closed."""
         if not self.state_sent:
             pending = self._pending
-            sync = pending.get((_SYNC, 0, self.step))
+            sync = pending.get((self.step << SLOT_BITS) | _SYNC_SLOT)
             if sync is None:
                 if not self._skip_to_latest_sync():
                     return False
-                sync = pending[(_SYNC, 0, self.step)]
+                sync = pending[(self.step << SLOT_BITS) | _SYNC_SLOT]
             if self.step > self.last_step:  # the closing SYNC
                 self.done = True
                 return False
-            sensor = pending.pop((_SENSOR, self.agent, self.step), None)
+            sensor = pending.pop((self.step << SLOT_BITS) | self._sensor_slot, None)
             if sensor is None:
                 return False
             self.beta = int(sync["BETA"])
@@ -95,7 +99,7 @@ class _AgentNode(Node):
     def _skip_to_latest_sync(self) -> bool:
         """SYNC frames of later steps came while this step's never did (a flooded or
         bus-off bus): go on from the latest of them, counting the steps skipped."""
-        later = [key[2] for key in self._pending if key[0] == _SYNC and key[2] > self.step]
+        later = [step for step in self.filed_steps(_SYNC_SLOT) if step > self.step]
         if not later:
             return False
         target = max(later)
@@ -111,7 +115,8 @@ class _AgentNode(Node):
 
     def _send_state(self) -> None:
         k = self.zoom.k(self.beta)
-        word = self.ctrl.encode_state(*self.measurement, k, self.step)
+        x1, x2 = self.measurement  # (compiled, a *-call would go the generic way)
+        word = self.ctrl.encode_state(x1, x2, k, self.step)
         ts = self.timestamp(self.step)
         if word.kind == _STATE:
             self.send(self.codec.state(self.agent, self.step, self.beta, word.c1, word.c2,
@@ -133,7 +138,7 @@ class _AgentNode(Node):
     DEADLINE = 0.5
 
     def next_wakeup(self) -> float | None:
-        if self.done or (_SYNC, 0, self.step) not in self._pending:
+        if self.done or ((self.step << SLOT_BITS) | _SYNC_SLOT) not in self._pending:
             return None
         return (self.step + self.DEADLINE) * self.period
 
@@ -142,13 +147,13 @@ class _AgentNode(Node):
 
     def on_deadline(self) -> bool:
         # Without SYNC nothing starts; a missing SENSOR keeps the last measurement.
-        if self.done or not self.has(_SYNC, 0):
+        if self.done or not self.has_slot(_SYNC_SLOT, self.step):
             return False
         if not self.state_sent:
             if self.step > self.last_step:
                 self.done = True
                 return True
-            sync = self._pending[(_SYNC, 0, self.step)]
+            sync = self._pending[(self.step << SLOT_BITS) | _SYNC_SLOT]
             self.beta = int(sync["BETA"])
             self.frames_missing += 1
             self._send_state()
@@ -204,16 +209,16 @@ class FollowerNode(_AgentNode):
 
     def _after_state(self) -> bool:
         pending = self._pending
-        step = self.step
-        for j in self.listens:
-            if (_STATE, j, step) not in pending and (_REFRESH, j, step) not in pending:
+        base = self.step << SLOT_BITS
+        for _, state, refresh in self._links:
+            if (base | state) not in pending and (base | refresh) not in pending:
                 return False
         self._command()
         return True
 
     def _command(self) -> None:
-        for j in self.listens:
-            word = self._word(j)
+        for j, state, refresh in self._links:
+            word = self._word(state, refresh)
             if word is None:
                 if self.event_triggered:
                     # Silence is a zero innovation; a whole heartbeat period of it is loss.
@@ -230,7 +235,8 @@ class FollowerNode(_AgentNode):
                 k_j = self.zoom.k(word[1])
             self.ctrl.receive(j, None if word is None else word[0], k_j, self.step)
         k = self.zoom.k(self.beta)
-        u, index, qu, sat = self.ctrl.compute_input(*self.measurement, k)
+        x1, x2 = self.measurement
+        u, index, qu, sat = self.ctrl.compute_input(x1, x2, k)
         self.u.append(u)
         self.qu.append(qu)
         self.send(self.codec.cmd(self.agent, self.step, self.beta, index, sat,
@@ -266,12 +272,13 @@ class FollowerNode(_AgentNode):
                                    int(decoded.values["VEL"]), k)
             self.late_used += 1
 
-    def _word(self, j: int) -> tuple[StateWord, int] | None:
-        """Neighbour j's word of the current step and its beta, if it arrived."""
-        values = self.take(_REFRESH, j)
+    def _word(self, state: int, refresh: int) -> tuple[StateWord, int] | None:
+        """A neighbour's word of the current step and its beta, if it arrived (given the
+        slots of its STATE and its REFRESH)."""
+        values = self.take_slot(refresh, self.step)
         if values is not None:
             return state_word(_REFRESH, int(values["POS"]), int(values["VEL"]), False), 0
-        values = self.take(_STATE, j)
+        values = self.take_slot(state, self.step)
         if values is None:
             return None
         if self._float_states:

@@ -92,6 +92,19 @@ class LoggerNode(Node):
         while (msg := bus.recv(0)) is not None:
             self.receive(msg, bus)
 
+    def receive_frames(self, frames: Sequence[can.Message], bus: can.BusABC) -> None:
+        """:meth:`receive_all` of ``frames``, already taken off ``bus`` in delivery order
+        (the timed driver pops its bus's inbox at once)."""
+        writer = self.writer_process
+        if not self.writers and (writer is None or not self.realtime):
+            channel = self._channel_names.get(id(bus), BACKBONE)
+            self.meter.add_frames(frames, channel, None if writer is None else writer.add)
+            if self.meter.closed:
+                self.done = True
+            return
+        for msg in frames:
+            self.receive(msg, bus)
+
     def receive_all_in_order(self, buses: list[can.BusABC]) -> None:
         """:meth:`receive_all` of several buses at once, merged by timestamp (stable: equal
         times keep the buses' order), as one capture of the whole network would list them."""

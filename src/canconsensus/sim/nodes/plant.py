@@ -20,7 +20,7 @@ from mypy_extensions import mypyc_attr
 from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import MessageClass
 from canconsensus.scenario.model import Scenario
-from canconsensus.sim.nodes.base import Node
+from canconsensus.sim.nodes.base import SLOT_BITS, Node, slot_of
 from canconsensus.sim.roles import PlantSimulator, measured
 
 # Message classes as module globals: cheaper per frame than the enum's attributes.
@@ -74,6 +74,10 @@ class PlantNode(Node):
         # that arrived with the step's commands.
         self._wait_states = s.state_coding != "float32" and not s.event_triggered
         self._read_states = s.state_coding != "float32"
+        self._cmd_slots = [slot_of(_CMD, i) for i in self.followers]
+        #: per agent: the slots of its STATE and its REFRESH
+        self._state_slots = [(slot_of(_STATE, j), slot_of(_REFRESH, j))
+                             for j in range(self.n_agents)]
         self.beta = 0
         self.saturated = False
         self.saturated_steps = 0
@@ -181,13 +185,13 @@ class PlantNode(Node):
 
     def _complete(self) -> bool:
         pending = self._pending
-        step = self.step
-        for i in self.followers:
-            if (_CMD, i, step) not in pending:
+        base = self.step << SLOT_BITS
+        for cmd in self._cmd_slots:
+            if (base | cmd) not in pending:
                 return False
         if self._wait_states:
-            for j in range(self.n_agents):
-                if (_STATE, j, step) not in pending and (_REFRESH, j, step) not in pending:
+            for state, refresh in self._state_slots:
+                if (base | state) not in pending and (base | refresh) not in pending:
                     return False
         return True
 
