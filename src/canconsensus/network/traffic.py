@@ -97,6 +97,15 @@ def as_sent(msg: can.Message) -> can.Message:
     return sent
 
 
+def _standard_data_frame(msg: can.Message, data: bytes | bytearray) -> bool:
+    """A classic standard data frame whose DLC is its length (``data``: ``msg.data``), which
+    :meth:`TrafficMeter.add_standard` takes; anything else goes the generic way."""
+    return not (
+        msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
+        or msg.dlc != len(data) or msg.arbitration_id > _MAX_STANDARD_ID
+    )
+
+
 @mypyc_attr(allow_interpreted_subclasses=True)  # compiled, still open to subclasses
 @dataclass
 class TrafficMeter:
@@ -161,17 +170,13 @@ class TrafficMeter:
         """Account for one frame; never raises on a frame it cannot read."""
         ch = channel if channel is not None else msg.channel
         data = msg.data
-        arbitration_id = msg.arbitration_id
-        if (
-            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd
-            or msg.dlc != len(data) or arbitration_id > _MAX_STANDARD_ID
-        ):
+        if not _standard_data_frame(msg, data):
             self.add_generic(msg, ch)
             return
         self.add_standard(
             # a tuple, not ``str | int``: compiled, that union is built again every call
             float(msg.timestamp), ch if isinstance(ch, (str, int)) else str(ch or ""),
-            arbitration_id, bytes(data),
+            msg.arbitration_id, bytes(data),
         )
 
     def add_all(
@@ -194,11 +199,15 @@ class TrafficMeter:
         also: Callable[[can.Message, str], None] | None = None,
     ) -> None:
         """:meth:`add_all` of frames already taken off a bus (a lockstep driver that pops a
-        timed bus's inbox at once)."""
+        timed bus's inbox at once): :meth:`add` of each, its checks inline."""
         for msg in frames:
             if also is not None:
                 also(msg, channel)
-            self.add(msg, channel)
+            data = msg.data
+            if _standard_data_frame(msg, data):
+                self.add_standard(float(msg.timestamp), channel, msg.arbitration_id, bytes(data))
+            else:
+                self.add_generic(msg, channel)
 
     def add_standard(
         self, timestamp: float, channel: str | int | None, arbitration_id: int, data: bytes

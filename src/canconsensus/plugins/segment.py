@@ -399,6 +399,20 @@ class Segment:
 
         Returns whether a frame was delivered (the lockstep driver's step).
         """
+        arb = self._arb
+        if arb and not self._arrivals and not self._off:
+            # what _select() finds in one round without bus-off (once for every frame of a
+            # timed run), as advance()'s fast path
+            idle = self._idle
+            floor = self._arb_floor
+            start = floor if floor > idle else idle
+            self._arb_floor = start
+            entry = arb[0]
+            if (start + entry.ticks) / self.ticks_per_second > t:
+                return False
+            _heappop(arb)
+            self._deliver(entry, start)
+            return True
         selected = self._select()
         if selected is None:
             return False
