@@ -59,6 +59,10 @@ class Decoded(NamedTuple):
 
 # Final: compiled, a C static rather than a look-up in the module dict (once per frame)
 _new_decoded: Final = tuple.__new__
+#: decoded frames kept per message: every receiver of a frame decodes the same bytes, and
+#: on python-can's virtual bus each gets a copy of its own (the meter reads SYNC and SENSOR
+#: frames again a poll later)
+_RECENT_PER_MESSAGE: Final = 64
 
 
 def _no_unpack(data: bytes) -> dict[str, Any] | None:  # pragma: no cover - replaced in init
@@ -94,6 +98,8 @@ class _MessageEntry(NamedTuple):
     #: the values of a frame's bytes (:meth:`SignalPacking.unpack`, or through cantools)
     unpack: Callable[[bytes], dict[str, Any] | None]
     protected: bool  # E2E: a CRC and counter to check
+    #: the latest frames' bytes -> what they decoded to (see FrameCodec.decode_data)
+    recent: dict[bytes, Decoded]
 
 
 class _TxPlan(NamedTuple):
@@ -268,7 +274,7 @@ class FrameCodec:
             short = {sig.name: sig.name[len(prefix):] for sig in m.signals}
             # (unpack and protected are filled in below, once every table is built)
             self._by_id[m.frame_id] = _MessageEntry(m, kind, agent, short, m.length,
-                                                    _no_unpack, False)
+                                                    _no_unpack, False, {})
             self._full[m.frame_id] = {v: k for k, v in short.items()}
             if SignalPacking.fits(m):
                 self._packing[m.frame_id] = SignalPacking(m, short)
@@ -310,7 +316,6 @@ class FrameCodec:
         # CAN FD frames (the DBC marks them so; the scenario says whether BRS is set)
         self._fd = any(m.is_fd for m in db.messages)
         self._brs = scenario.brs
-        self._recent: dict[tuple[int, bytes], Decoded] = {}
         # the frame decode() saw last, its bytes then and what they decoded to
         self._last_msg: can.Message | None = None
         self._last_id = -1
@@ -486,18 +491,20 @@ class FrameCodec:
 
     def decode_data(self, arbitration_id: int, data: bytes) -> Decoded | None:
         """:meth:`decode` of a standard data frame given by its ID and bytes."""
-        key = (arbitration_id, data)
-        cached = self._recent.get(key)
-        if cached is not None:
-            return cached
         entry = self._by_id.get(arbitration_id)
         if entry is None:
             return None
+        # A cache per message, keyed by the bytes alone: no (ID, bytes) tuple to build and
+        # hash for every frame, and small tables, cleared whole when full.
+        recent = entry.recent
+        cached = recent.get(data)
+        if cached is not None:
+            return cached
         decoded = self._decode(entry, arbitration_id, data)
         if decoded is not None:
-            if len(self._recent) >= 1024:
-                self._recent.clear()
-            self._recent[key] = decoded
+            if len(recent) >= _RECENT_PER_MESSAGE:
+                recent.clear()
+            recent[data] = decoded
         return decoded
 
     def _decode(
