@@ -234,3 +234,47 @@ def test_a_run_freezes_the_callers_heap_and_gives_it_back(paper_short: Scenario,
     finally:
         gc.unfreeze()
     assert held
+
+
+def test_pending_keys_name_class_agent_and_step_apart() -> None:
+    """A node files each frame under ``step << SLOT_BITS | slot``: every (class, agent) has
+    its own slot below SLOT_BITS, so no two frames of different class, agent or step share
+    a key, and drop_step(n) forgets exactly the steps up to n."""
+    from canconsensus.network.ids import MessageClass
+    from canconsensus.sim.nodes.base import SLOT_BITS, slot_of
+
+    kinds = (MessageClass.SYNC, MessageClass.STATE, MessageClass.REFRESH, MessageClass.CMD,
+             MessageClass.SENSOR)
+    slots = {slot_of(kind, agent) for kind in kinds for agent in range(256)}
+    assert len(slots) == len(kinds) * 256
+    assert min(slots) > 0
+    assert max(slots) < 1 << SLOT_BITS
+    for bad in (-1, 256):
+        with pytest.raises(ValueError, match="out of range"):
+            slot_of(MessageClass.STATE, bad)
+
+
+def test_node_files_takes_and_drops_by_step(paper: Scenario) -> None:
+    """take(), has(), filed_steps() and drop_step() on a real node's table."""
+    from canconsensus.network.codec import FrameCodec
+    from canconsensus.network.dbc import build_database
+    from canconsensus.network.ids import MessageClass
+    from canconsensus.sim.nodes.base import SLOT_BITS, slot_of
+    from canconsensus.sim.nodes.plant import PlantNode
+
+    bus = can.Bus(interface="virtual", channel="pending-keys", receive_own_messages=False)
+    try:
+        node = PlantNode(paper, FrameCodec(build_database(paper), paper), {"backbone": bus})
+        cmd = slot_of(MessageClass.CMD, 1)
+        for step in (3, 4, 5):
+            node._pending[(step << SLOT_BITS) | cmd] = {"Q": step}
+        node._pending[(4 << SLOT_BITS) | slot_of(MessageClass.STATE, 2)] = {"POS": 0}
+        assert node.filed_steps(cmd) == [3, 4, 5]
+        assert node.has(MessageClass.CMD, 1, 4)
+        assert not node.has(MessageClass.CMD, 2, 4)
+        assert node.take(MessageClass.CMD, 1, 5) == {"Q": 5}
+        assert node.take(MessageClass.CMD, 1, 5) is None
+        node.drop_step(4)
+        assert node._pending == {}
+    finally:
+        bus.shutdown()
