@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import gc
 import json
 import os
 import random
@@ -46,10 +47,14 @@ def median_time(fn: Callable[[], Any], repeats: int) -> float:
 
 def median_times(fns: Sequence[Callable[[], Any]], repeats: int) -> list[float]:
     """Median wall time of each function, run in turn (a, b, a, b, ...) so that a noisy
-    neighbour on a shared machine slows both sides of a ratio alike."""
+    neighbour on a shared machine slows both sides of a ratio alike. Each starts after a
+    full garbage collection: the garbage a run before it left would otherwise be collected
+    inside whichever measurement crosses the collector's threshold (a cold 20,000-frame
+    FD length loop took 0.13 s or 0.19 s by that alone)."""
     times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
         for fn, out in zip(fns, times, strict=True):
+            gc.collect()
             t0 = time.perf_counter()
             fn()
             out.append(time.perf_counter() - t0)
