@@ -179,27 +179,13 @@ class TrafficMeter:
             msg.arbitration_id, bytes(data),
         )
 
-    def add_all(
-        self, bus: can.BusABC, channel: str,
-        also: Callable[[can.Message, str], None] | None = None,
-    ) -> None:
-        """:meth:`add` every frame waiting on ``bus`` (``recv(0)`` until it has none), each
-        handed to ``also`` first if given (the logger's writer process): a logger's poll
-        in one call, the loop compiled with the meter."""
-        while True:
-            msg = bus.recv(0)
-            if msg is None:
-                return
-            if also is not None:
-                also(msg, channel)
-            self.add(msg, channel)
-
     def add_frames(
         self, frames: Iterable[can.Message], channel: str,
         also: Callable[[can.Message, str], None] | None = None,
     ) -> None:
-        """:meth:`add_all` of frames already taken off a bus (a lockstep driver that pops a
-        timed bus's inbox at once): :meth:`add` of each, its checks inline."""
+        """:meth:`add` of each of ``frames`` (all of one channel), each handed to ``also``
+        first if given (the logger's writer process): a logger's poll in one call, the loop
+        compiled with the meter and the checks of :meth:`add` inline."""
         for msg in frames:
             if also is not None:
                 also(msg, channel)

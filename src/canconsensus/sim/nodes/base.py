@@ -121,8 +121,7 @@ class Node(Waker):
         self.faults = FaultInjector(plan, scenario.seed, self.name) if plan.active else None
         self.crc_rejected: list[tuple[int, float]] = []
         self._crc_errors = 0
-        self._wanted: frozenset[int] | None = None
-        self._slots: dict[int, int] | None = None  # frame ID -> slot, for the wanted IDs
+        self._slots: dict[int, int] | None = None  # wanted frame ID -> its slot
         self._e2e: dict[int, E2EReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
@@ -212,20 +211,15 @@ class Node(Waker):
     @property
     def wanted_ids(self) -> frozenset[int]:
         """IDs this node listens to, so other frames are dropped before decoding."""
-        wanted = self._wanted
-        if wanted is None:
-            slots = {i: slot_of(kind, agent) for i, kind, agent in self.codec.catalogue()
-                     if self.accepts(Decoded(kind, agent, {}))}
-            wanted = self._wanted = frozenset(slots)
-            self._slots = slots
-        return wanted
+        return frozenset(self._wanted_slots())
 
     def _wanted_slots(self) -> dict[int, int]:
+        """The slot (:func:`slot_of`) of every frame ID this node listens to, made once."""
         slots = self._slots
         if slots is None:
-            _ = self.wanted_ids
-            slots = self._slots
-            assert slots is not None
+            slots = self._slots = {
+                i: slot_of(kind, agent) for i, kind, agent in self.codec.catalogue()
+                if self.accepts(Decoded(kind, agent, {}))}
         return slots
 
     def install_filters(self) -> None:

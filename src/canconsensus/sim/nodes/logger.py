@@ -8,7 +8,8 @@ python-can finds through the ``can.io.message_writer`` entry point).
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+import functools
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -77,26 +78,19 @@ class LoggerNode(Node):
             self.done = True
 
     def receive_all(self, bus: can.BusABC) -> None:
-        """:meth:`receive` every frame waiting on ``bus`` (what a lockstep driver calls)."""
+        """:meth:`receive` every frame waiting on ``bus`` (what a lockstep driver calls):
+        ``recv(0)`` until it has none, each frame taken as the previous one is done."""
+        self.receive_frames(iter(functools.partial(bus.recv, 0), None), bus)
+
+    def receive_frames(self, frames: Iterable[can.Message], bus: can.BusABC) -> None:
+        """:meth:`receive` each of ``frames``, from ``bus`` in delivery order (the timed
+        driver pops its bus's inbox at once; :meth:`receive_all` reads it as it goes)."""
         writer = self.writer_process
         if not self.writers and (writer is None or not self.realtime):
             # Nothing to write here (none, or the writer process's, unpaced): the frames go
             # to the meter (and the writer) as one batch, the channel and the end of the
             # run looked up once per poll rather than once per frame (a closing SYNC ends
             # it the same: nothing looks at done in between).
-            channel = self._channel_names.get(id(bus), BACKBONE)
-            self.meter.add_all(bus, channel, None if writer is None else writer.add)
-            if self.meter.closed:
-                self.done = True
-            return
-        while (msg := bus.recv(0)) is not None:
-            self.receive(msg, bus)
-
-    def receive_frames(self, frames: Sequence[can.Message], bus: can.BusABC) -> None:
-        """:meth:`receive_all` of ``frames``, already taken off ``bus`` in delivery order
-        (the timed driver pops its bus's inbox at once)."""
-        writer = self.writer_process
-        if not self.writers and (writer is None or not self.realtime):
             channel = self._channel_names.get(id(bus), BACKBONE)
             self.meter.add_frames(frames, channel, None if writer is None else writer.add)
             if self.meter.closed:
