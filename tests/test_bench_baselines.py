@@ -77,3 +77,22 @@ def test_codec_floor_notices_a_frame_it_cannot_rebuild(bench, short) -> None:
                       timestamp=msg.timestamp)
     with pytest.raises(RuntimeError, match=r"codec_floor: frame 0x1[0-9A-F]{2} does not decode"):
         bench.codec_floor([(src, bad)], short)
+
+
+def test_bare_pacing_floor_is_the_plants_wait_alone(bench, monkeypatch) -> None:
+    monkeypatch.setattr(bench, "REALTIME_DURATION_S", 0.1)  # ten periods of h = 10 ms
+    jitter = bench._bare_pacing_jitter()
+    assert set(jitter) == {"p50", "p99", "max"}
+    assert 0.0 <= jitter["p50"] <= jitter["p99"] <= jitter["max"]
+
+
+@pytest.mark.skipif(not Path("/proc/stat").exists(), reason="/proc/stat is Linux's")
+def test_cpu_ticks_read_the_machines_steal(bench) -> None:
+    before = bench._cpu_ticks()
+    after = bench._cpu_ticks()
+    assert before is not None
+    assert after is not None
+    (stolen_0, all_0), (stolen_1, all_1) = before, after
+    assert 0 <= stolen_0 <= all_0
+    assert stolen_0 <= stolen_1
+    assert all_0 <= all_1

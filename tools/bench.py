@@ -512,27 +512,79 @@ REALTIME_RUNS: dict[str, tuple[str, ...]] = {
 }
 
 
+def _bare_pacing_jitter() -> dict[str, float]:
+    """The machine's own pacing floor: the plant's :func:`~canconsensus.sim.nodes.plant.
+    wait_until` at h = 10 ms for as long as a paced run, alone (no run, no bus, no other
+    process of ours), in ms. Pacing cannot beat this: a period late here was taken by the
+    machine (another task, or the hypervisor running another guest on this core)."""
+    from canconsensus.sim.assemble import jitter_summary
+    from canconsensus.sim.nodes.plant import wait_until
+
+    period = load_scenario("paper").control_period_s
+    t0 = time.perf_counter()
+    wall = []
+    for n in range(round(REALTIME_DURATION_S / period) + 1):
+        wait_until(t0 + n * period)
+        wall.append(time.perf_counter() - t0)
+    jitter = jitter_summary(wall, period)
+    return {key: 1e3 * float(jitter[key]) for key in ("p50", "p99", "max")}
+
+
+def _cpu_ticks() -> tuple[int, int] | None:
+    """(stolen, all) CPU ticks of this machine since boot, from /proc/stat (None off
+    Linux): stolen ticks are those the hypervisor gave another guest while this one had
+    work to run."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        ticks = [int(f) for f in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError):
+        return None
+    return (ticks[7], sum(ticks)) if len(ticks) == 8 else None
+
+
+def _steal_share(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """The share of CPU ticks stolen between two :func:`_cpu_ticks` readings."""
+    total = after[1] - before[1]
+    return (after[0] - before[0]) / total if total else 0.0
+
+
 def bench_realtime(repeats: int) -> dict[str, Any]:
     """Real-time pacing (h = 10 ms): the SYNC period jitter |actual period - h| of a 5 s
     paced run, in one process and with ``--processes``, on the virtual and on the timed
     bus, in turn; medians over repeats of each run's p50, p99 and max. Not a ratio: it is
-    the wall clock, so the figures are this machine's at this moment, and the load average
-    before each run is reported beside."""
-    runs: dict[str, list[dict[str, float]]] = {name: [] for name in REALTIME_RUNS}
+    the wall clock, so the figures are this machine's at this moment. Beside them, the
+    machine's own floor, measured before each round of runs (``realtime_jitter_bare``:
+    the plant's sleep-and-spin alone), the load average before each run, and the share of
+    CPU time the hypervisor took over all of them (``realtime_steal_share``, Linux) and
+    over each (under ``seconds``): a late period in a run with nothing stolen is ours."""
+    names = ("realtime_jitter_bare", *REALTIME_RUNS)
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name in names}
+    steal: dict[str, list[float]] = {name: [] for name in names}  # each run's share
     load: list[float] = []
+    ticks_before = _cpu_ticks()
     with tempfile.TemporaryDirectory() as tmp:
         index = 0
         for _ in range(repeats):
-            for name, flags in REALTIME_RUNS.items():
+            for name in names:
                 load.append(os.getloadavg()[0])
-                runs[name].append(_realtime_jitter(flags, Path(tmp), index))
-                index += 1
+                before = _cpu_ticks()
+                if name == "realtime_jitter_bare":
+                    runs[name].append(_bare_pacing_jitter())
+                else:
+                    runs[name].append(_realtime_jitter(REALTIME_RUNS[name], Path(tmp), index))
+                    index += 1
+                after = _cpu_ticks()
+                if before is not None and after is not None:
+                    steal[name].append(_steal_share(before, after))
+    ticks_after = _cpu_ticks()
     out: dict[str, Any] = {}
-    for prefix in REALTIME_RUNS:
+    for prefix, figures in runs.items():
         for key in ("p50", "p99", "max"):
-            out[f"{prefix}_{key}_ms"] = statistics.median(r[key] for r in runs[prefix])
+            out[f"{prefix}_{key}_ms"] = statistics.median(r[key] for r in figures)
     out["realtime_loadavg"] = statistics.median(load)
-    out["seconds"] = {"runs_ms": runs, "loadavg_1min": load}
+    if ticks_before is not None and ticks_after is not None:
+        out["realtime_steal_share"] = _steal_share(ticks_before, ticks_after)
+    out["seconds"] = {"runs_ms": runs, "loadavg_1min": load, "steal_share": steal}
     return out
 
 
