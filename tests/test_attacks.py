@@ -198,3 +198,36 @@ def test_a_key_file_without_a_nodes_key_is_one_line(tmp_path: Path, capsys: Any)
 def test_secoc_in_a_scenario_needs_can_fd() -> None:
     with pytest.raises(ScenarioError, match=r"protection\.secoc: needs can\.fd = true"):
         load_scenario("paper").with_overrides(extra={"protection": {"secoc": True}})
+
+
+@pytest.mark.parametrize("followers", [14, 15, 30])
+def test_secoc_numbers_every_frame_of_the_plants_step(followers: int) -> None:
+    """The plant sends a SYNC and a SENSOR per agent each step: past 14 followers that is more
+    than 16 frames, and a 4-bit frame counter in the freshness value ran out at step 0."""
+    from canconsensus.scenario.model import with_followers
+
+    base = load_scenario("paper").with_overrides(zoom=False, duration_s=0.2, extra={
+        "can": {"fd": True}, "protection": {"secoc": {"mac_bits": 24, "freshness_bits": 8}}})
+    sc = with_followers(base, followers)
+    assert sc.secoc is not None
+    assert 2 ** sc.secoc.counter_bits >= followers + 2
+    nodes = sending_nodes(sc.graph.n_agents)
+    keys = generate_keys(nodes, random.Random(7).randbytes).keys_for(nodes)
+    sim, results = run_cosim(sc, keys=keys)
+    assert sim.trajectory.equal(run_cosim(sc.with_overrides(extra={
+        "protection": {"secoc": False}}))[0].trajectory)
+    for name, result in results.items():
+        assert not sum(result.get("secoc_rejected", {}).values()), name
+
+
+@pytest.mark.parametrize(("followers", "freshness", "least"), [(3, 5, 6), (63, 8, 9)])
+def test_secoc_freshness_too_short_for_the_counter_is_named(
+    followers: int, freshness: int, least: int
+) -> None:
+    from canconsensus.scenario.model import with_followers
+
+    base = load_scenario("paper").with_overrides(zoom=False, extra={"can": {"fd": True}})
+    with pytest.raises(ScenarioError, match=(
+            rf"protection\.secoc\.freshness_bits: {freshness} bits .* at least {least}")):
+        with_followers(base.with_overrides(extra={"protection": {"secoc": {
+            "mac_bits": 24, "freshness_bits": freshness}}}), followers)

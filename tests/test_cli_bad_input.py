@@ -151,6 +151,8 @@ def test_scenario_folder_is_named_as_a_folder(
         (["run", "single", "--bus-off", "leader@nan"], "argument --bus-off"),
         (["run", "--duration", "-3"], "argument --duration"),
         (["replay", "x.log", "--speed", "0"], "argument --speed"),
+        # so slow that the frames' wall-clock times overflow what the OS can sleep to
+        (["replay", "x.log", "--speed", "1e-300"], "argument --speed: must be in 1e-06..1e+06"),
         (["run", "-i", "nosuch"], "argument -i/--interface"),
         (["sweep", "--jobs", "0"], "argument --jobs"),
         # the same rule said two ways before ("must be >= 0" for -3, "must be > 0" for 0)
@@ -165,6 +167,15 @@ def test_usage_error_is_one_line(
     code, line = main_line(*args)
     assert code == 2
     assert expected in line
+
+
+def test_a_hardware_bus_without_a_channel_asks_for_c(tmp_path: Path,
+                                                      main_line: MainLine) -> None:
+    """-i socketcan without -c named an interface 'None' (and told to create it)."""
+    code, line = main_line("run", "paper", "-i", "socketcan", "--duration", "0.2",
+                           "--out", str(tmp_path / "out"))
+    assert code == 1
+    assert line.endswith("-i socketcan: give the bus channel with -c (e.g. -c vcan0)"), line
 
 
 def test_run_out_is_a_file(tmp_path: Path, main_line: MainLine) -> None:
@@ -468,6 +479,9 @@ def test_sweep_empty_study_axis_names_the_study(
          "--delay (sets faults.delay_s of paper.toml): delay_s + jitter_s must be shorter"),
         (["--bus", "timed", "-b", "7"],
          "--bitrate (sets can.bitrate of paper.toml): must be an integer in 1000..1000000"),
+        # 0 == False: a 0 given was taken for a flag left off, and paper.toml blamed
+        (["-b", "0"],
+         "--bitrate (sets can.bitrate of paper.toml): must be an integer in 1000..1000000"),
         (["--silent", "nobody@1+1"], "--silent (sets faults.silent[0].node of paper.toml)"),
         # named --states before, whose key prefixes states.event_triggered
         (["--event-triggered", "--states", "float32"],
@@ -514,14 +528,30 @@ def test_sweep_input_bits_beyond_any_codebook_is_one_line(
     assert not (tmp_path / "sw").exists()
 
 
+def _spawned_children(pid: int) -> list[int]:
+    """The children of ``pid`` that multiprocessing spawned (Linux /proc; none elsewhere)."""
+    found = []
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+                if b"spawn_main" in cmdline:
+                    found.append(int(child))
+    except OSError:
+        pass
+    return found
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("earlier_run", [False, True])
+@pytest.mark.parametrize(("earlier_run", "plots"), [(False, False), (True, False), (True, True)])
 def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(one_line: OneLine, tmp_path: Path,
-                                                           earlier_run: bool) -> None:
+                                                           earlier_run: bool,
+                                                           plots: bool) -> None:
     """SIGINT to the whole process group (what a terminal's Ctrl-C sends): the log writer
-    child no longer dies with a traceback of its own; the run says it was interrupted, exits
-    130, takes away its partial logs, and leaves an earlier run's files alone (or no folder
-    of its own)."""
+    child and the plot worker (spawned, still importing matplotlib when the log begins) no
+    longer die with tracebacks of their own; the run says it was interrupted, exits 130,
+    takes away its partial logs, and leaves an earlier run's files alone (or no folder of
+    its own)."""
     import os
     import signal
     import textwrap
@@ -536,21 +566,27 @@ def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(one_line: OneLine, tm
     # A background job of a non-interactive shell starts with SIGINT ignored, and Python
     # keeps it ignored: give the child what a terminal gives it.
     script = tmp_path / "run.py"
+    flags = [] if plots else ["--no-plots"]
     script.write_text(textwrap.dedent(f"""
         import signal, sys
-        signal.signal(signal.SIGINT, signal.default_int_handler)
         from canconsensus.cli.main import main
-        if __name__ == "__main__":
-            sys.exit(main(["run", "paper", "--duration", "300", "--no-plots",
+        if __name__ == "__main__":  # not in the spawned children, which re-run this file
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            sys.exit(main(["run", "paper", "--duration", "300", *{flags!r},
                            "--out", {str(out)!r}]))
     """), encoding="utf-8")
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     partial = out / "run.partial.mcap"
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (partial.exists() and partial.stat().st_size):
-        time.sleep(0.05)
-    assert partial.exists(), "the run never started writing its log"
+    if plots:  # the interrupt while the plot worker, the second spawned child, imports
+        while time.monotonic() < deadline and len(_spawned_children(proc.pid)) < 2:
+            time.sleep(0.01)
+        time.sleep(0.1)
+    else:
+        while time.monotonic() < deadline and not (partial.exists() and partial.stat().st_size):
+            time.sleep(0.05)
+        assert partial.exists(), "the run never started writing its log"
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
@@ -560,3 +596,98 @@ def test_ctrl_c_during_a_run_is_one_line_and_loses_nothing(one_line: OneLine, tm
         assert (out / "summary.json").read_text("utf-8") == "{}\n"
     else:
         assert not out.exists()
+
+
+def test_a_full_disk_at_the_trajectory_names_it_and_keeps_the_earlier_run(
+    main_line: MainLine, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """No space left while trajectory.csv is written: one line naming the file (in the
+    run's staging folder inside --out), nothing of the new run left behind, the earlier
+    run's files untouched."""
+    import errno
+
+    from canconsensus.consensus.trajectory import Trajectory
+
+    out = tmp_path / "out"
+    args = ("run", "paper", "--duration", "0.2", "--no-plots", "--out", str(out))
+    assert main(list(args)) == 0
+    before = (out / "trajectory.csv").read_bytes()
+
+    def full(self: Trajectory, path: Path) -> None:
+        path.write_text("t,k\n", encoding="utf-8")  # a start, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Trajectory, "write_csv", full)
+    code, line = main_line(*args[:3], "0.3", *args[4:])
+    assert code == 1
+    assert line.endswith("trajectory.csv: cannot write: No space left on device"), line
+    assert str(out) in line
+    assert sorted(p.name for p in out.iterdir()) == ["run.log", "run.mcap", "summary.json",
+                                                     "trajectory.csv"]
+    assert (out / "trajectory.csv").read_bytes() == before
+
+
+@pytest.mark.parametrize("command", [
+    ("run", "{deep}", "--out", "{out}"), ("design", "{deep}"),
+    ("sweep", "--study", "{deep}", "--out", "{out}"),
+    ("run", "paper", "--secoc", "--keys", "{deep}", "--out", "{out}"),
+])
+def test_a_toml_file_nested_too_deeply_is_one_line(
+    main_line: MainLine, tmp_path: Path, command: tuple[str, ...]
+) -> None:
+    """tomllib parses nested arrays by recursion: 5,000 of them are a RecursionError,
+    which is bad input, not an internal error."""
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n", encoding="utf-8")
+    code, line = main_line(*(a.format(deep=deep, out=tmp_path / "out") for a in command))
+    assert code == 1
+    assert line.endswith(f"{deep}: not valid TOML: nested too deeply"), line
+
+
+def test_a_node_gives_up_after_its_start_timeout(main_line: MainLine) -> None:
+    """--start-timeout S: no first frame within S seconds (here 1, below the 30 s idle
+    timeout, which used to win) is one line, exit 1."""
+    code, line = main_line("node", "leader", "paper", "-i", "virtual", "-c",
+                           "start-timeout-test", "--start-timeout", "1")
+    assert code == 1
+    assert line.endswith("leader: no first frame for 1 s"), line
+
+
+def test_a_logger_that_never_hears_a_frame_leaves_its_log_files_alone(
+    main_line: MainLine, tmp_path: Path
+) -> None:
+    """`node logger --log FILE` on a silent bus gives up after --start-timeout; the files it
+    was given, an earlier capture, are as they were (they used to be emptied at its start)."""
+    logs = {tmp_path / "keep.log": b"(0.000000) can0 080#0000 R\n",
+            tmp_path / "keep.mcap": b"an earlier capture"}
+    for path, data in logs.items():
+        path.write_bytes(data)
+    code, line = main_line("node", "logger", "paper", "-i", "virtual", "-c", "silent-logger",
+                           "--start-timeout", "1", *[a for p in logs for a in ("--log", str(p))])
+    assert code == 1
+    assert line.endswith("logger: no first frame for 1 s"), line
+    for path, data in logs.items():
+        assert path.read_bytes() == data, path
+
+
+def test_ctrl_c_while_the_run_folder_is_written_keeps_the_earlier_run_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An interrupt after the new trajectory.csv is written, while the figures are drawn:
+    the folder still holds the earlier run, every file of it, byte for byte (it used to
+    hold the new trajectory and figures beside the old summary and logs)."""
+    from canconsensus.api import STAGING
+    from canconsensus.report.plot_pool import PlotPool
+
+    out = tmp_path / "out"
+    assert main(["run", "paper", "--duration", "0.3", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def interrupted(self: PlotPool) -> list[Path]:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(PlotPool, "paths", interrupted)
+    assert main(["run", "paper", "--duration", "0.5", "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "canconsensus: interrupted"
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not (out / STAGING).exists()

@@ -90,6 +90,22 @@ def test_separate_plant_bus_keeps_backbone_apart(paper_short: Scenario) -> None:
     assert channels["plant"]["frames"] == by_class["CMD"]["frames"] + by_class["SENSOR"]["frames"]
 
 
+@pytest.mark.parametrize("fd", [False, True])
+def test_separate_plant_bus_load_is_the_busiest_bus(paper_short: Scenario, fd: bool) -> None:
+    """Two buses, each with its own bitrate's worth of time: the headline load is the
+    busier one's (the plant bus: a SENSOR per agent and a CMD per follower each step),
+    not the two added up, and so is the peak."""
+    s = paper_short.with_overrides(extra={"can": {"plant_io": "separate", "fd": fd}})
+    shared = run_cosim(paper_short.with_overrides(extra={"can": {"fd": fd}}))[1]
+    traffic = run_cosim(s)[1]["logger"]["traffic"]
+    loads = {k: v["bus_load"] for k, v in traffic["by_channel"].items()}
+    assert traffic["bus_load"] == max(loads.values()) == loads["plant"]
+    assert loads["backbone"] < loads["plant"] < traffic["bus_load"] + loads["backbone"]
+    assert traffic["bus_load"] < shared["logger"]["traffic"]["bus_load"]
+    # each 100 ms window of the plant bus carries about its mean share
+    assert loads["plant"] <= traffic["peak_bus_load"] < 1.1 * loads["plant"]
+
+
 def test_missing_frames_hold_the_last_estimate(paper_short: Scenario) -> None:
     """A node that never answers: its neighbours time out, count it and go on."""
     from canconsensus.sim.nodes import controller
@@ -278,3 +294,19 @@ def test_node_files_takes_and_drops_by_step(paper: Scenario) -> None:
         assert node._pending == {}
     finally:
         bus.shutdown()
+
+
+def test_separate_plant_bus_windows_per_bus_add_up(paper_short: Scenario) -> None:
+    """The bus load figure of a two-bus run draws each bus: the run's windows by class,
+    grouped by the bus each class goes on, add up to the windows of all its frames."""
+    from canconsensus.api import _bits_by_bus
+
+    s = paper_short.with_overrides(extra={"can": {"plant_io": "separate"}})
+    _, nodes = run_cosim(s)
+    by_class = nodes["logger"]["windowed_bits"]
+    by_bus = _bits_by_bus(s, by_class)
+    assert by_bus is not None
+    assert set(by_bus) == {"backbone", "plant"}
+    totals = [sum(col) for col in zip(*by_class.values(), strict=True)]
+    assert [a + b for a, b in zip(by_bus["backbone"], by_bus["plant"], strict=True)] == totals
+    assert _bits_by_bus(paper_short, by_class) is None  # one bus: one line, as before

@@ -11,6 +11,7 @@ from canconsensus.network.e2e import (
     P01_COUNTER_MODULUS,
     E2EReceiver,
     E2EStatus,
+    StepStampedReceiver,
     crc8_sae_j1850,
     e2e_crc,
     e2e_crc_for,
@@ -256,3 +257,41 @@ def test_receiver_rejects_non_nibble_counter() -> None:
 @given(st.integers(0, 0xFFFF), st.binary(min_size=1, max_size=7))
 def test_crc_for_a_data_id_equals_e2e_crc(data_id: int, payload: bytes) -> None:
     assert e2e_crc_for(data_id)(payload) == e2e_crc(data_id, payload, payload[0] & 0x0F)
+
+
+# --- StepStampedReceiver: the node's check, on the full steps the counters stand for ---
+
+
+@FAST
+@given(st.lists(st.integers(min_value=0, max_value=15), min_size=1, max_size=40))
+def test_step_check_agrees_with_the_counter_check_for_gaps_below_16(gaps: list[int]) -> None:
+    """A message every step, gaps shorter than the counter's cycle: E2EReceiver(3, 16) on
+    the 4-bit counters and the step check on the steps give the same verdicts."""
+    by_counter, by_step = E2EReceiver(3, 16), StepStampedReceiver(3)
+    step = 100
+    for gap in gaps:
+        step += gap
+        assert by_step.check(step) is by_counter.check(step % 16, True)
+    assert by_step.stats == by_counter.stats
+
+
+@pytest.mark.parametrize("period", [1, 15, 16, 32, 50])
+def test_a_message_every_period_is_ok_whatever_the_period(period: int) -> None:
+    receiver = StepStampedReceiver(3 * period)
+    assert [receiver.check(period * n) for n in range(1, 40)] == [OK] * 39
+    assert receiver.check(39 * period) is REPEATED  # the same step again
+    assert receiver.check(39 * period + 3 * period) is OK  # two lost in a row
+    assert receiver.check(42 * period + 3 * period + 1) is WRONG  # a longer gap
+
+
+def test_an_earlier_step_is_wrong_sequence_and_leaves_the_state() -> None:
+    receiver = StepStampedReceiver()
+    assert receiver.check(10) is OK
+    assert receiver.check(7) is WRONG
+    assert receiver.last_step == 10
+    assert receiver.check(11) is OK
+
+
+def test_step_check_rejects_a_gap_below_one() -> None:
+    with pytest.raises(ValueError, match="max_gap_steps"):
+        StepStampedReceiver(0)

@@ -225,3 +225,23 @@ def test_delay_and_jitter_make_frames_late_on_the_timed_bus(
     assert a.trajectory.equal(b.trajectory)  # seeded jitter: deterministic
     with pytest.raises(CanConsensusError, match="need the timed bus"):
         run_cosim(short)
+
+
+@pytest.mark.parametrize(("section", "keys"), [
+    ("protection", {"refresh_steps": 16}),  # a REFRESH every 16 steps: the same 4-bit counter
+    ("states", {"event_triggered": True, "heartbeat_steps": 16}),  # a heartbeat every 16
+])
+def test_a_message_every_16_steps_is_never_taken_for_a_repeat(
+    paper: Scenario, section: str, keys: dict[str, object]
+) -> None:
+    """E2E judges a protected frame by the step its counter stands for, not by the counter's
+    delta: a frame 16 steps after the last one of its ID carries the same 4-bit counter, and
+    counted as REPEATED it was dropped (REFRESH frames lost, heartbeats missed)."""
+    s = paper.with_overrides(duration_s=3.0, extra={section: keys})
+    _, nodes = run_cosim(s)
+    for name in ("follower_1", "follower_2", "follower_3"):
+        node = nodes[name]
+        assert "REPEATED" not in node["e2e_status"], name
+        assert node["frames_missing"] == 0, name
+        assert node["safe_steps"] == 0, name
+        assert node.get("heartbeats_missed", 0) == 0, name

@@ -821,3 +821,55 @@ def test_cli_reports_damage(run: dict[str, Any], tmp_path: Path) -> None:
 
 def test_errors_are_canconsensus_errors() -> None:
     assert issubclass(LogFormatError, CanConsensusError)
+
+
+def test_a_log_without_a_scenario_says_which_it_was_measured_as(
+    run: dict[str, Any], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Only MCAP carries the run's scenario: any other log is measured as --scenario's, and
+    the default (paper) is said aloud, since its bitrates and SecOC shape the figures."""
+    with caplog.at_level("WARNING", logger="canconsensus"):
+        replay(run["paths"]["log"], plots=False)
+    assert any("no scenario attached" in r.getMessage() and "'paper'" in r.getMessage()
+               for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="canconsensus"):
+        replay(run["paths"]["log"], scenario="paper", plots=False)  # asked for: no word
+        replay(run["paths"]["mcap"], plots=False)  # the run's own, attached
+    assert not [r for r in caplog.records if "no scenario attached" in r.getMessage()]
+
+
+def test_a_sync_of_a_past_step_does_not_move_the_step(run: dict[str, Any], tmp_path: Path) -> None:
+    """A SYNC frame of an earlier step spliced into a log (or replayed on the bus) is a past
+    step, as the nodes take it: it used to move the step 65,533 on, and every rate with it."""
+    from canconsensus.network.ids import SYNC_ID
+
+    msgs = frames_of(run["paths"]["log"])
+    syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == SYNC_ID]
+    stale = msgs[syncs[3]]  # step 3's SYNC, again just after step 5's
+    spliced = [*msgs[:syncs[5] + 1], stale, *msgs[syncs[5] + 1:]]
+    path = tmp_path / "spliced.log"
+    path.write_text("".join(candump_line(m) for m in spliced))
+    original, damaged = replay(run["paths"]["log"], plots=False), replay(path, plots=False)
+    assert damaged["frames"] == original["frames"] + 1
+    assert damaged["wire_duration_s"] == original["wire_duration_s"]
+    assert damaged["bus_load"] == pytest.approx(original["bus_load"], rel=1e-3)
+    assert damaged["final_position_error"] == original["final_position_error"]
+
+
+def test_replay_windows_by_channel_add_up_to_all(tmp_path: Path) -> None:
+    """A two-bus log (plant I/O apart): the meter's windows per channel, which the bus load
+    figure draws, add up to its windows by class, window by window."""
+    s = load_scenario("paper").with_overrides(duration_s=1.0,
+                                              extra={"can": {"plant_io": "separate"}})
+    log = tmp_path / "run.mcap"
+    run_cosim(s, log_paths=[log])
+    summary = replay(log, out_dir=tmp_path / "out")
+    assert summary["bus_load"] == max(v["bus_load"] for v in summary["by_channel"].values())
+    meter = TrafficMeter(s, FrameCodec(build_database(s), s))
+    for msg in read_log(log):
+        meter.add(msg)
+    by_channel, by_class = meter.windowed_by_channel(), meter.windowed()
+    assert set(by_channel) == {"backbone", "plant"}
+    assert [sum(c) for c in zip(*by_channel.values(), strict=True)] == [
+        sum(c) for c in zip(*by_class.values(), strict=True)]

@@ -185,8 +185,9 @@ def assert_sums_equal_totals(summary: dict[str, Any]) -> None:
         assert sum(p["wire_bits_data"] for p in parts) == summary["wire_bits_data"], key
         assert sum(p["bits_per_second"] for p in parts) == pytest.approx(
             summary["bits_per_second"], rel=1e-12), key
+        # the loads of every bus added up (the headline is the busiest bus's)
         assert sum(p["bus_load"] for p in parts) == pytest.approx(
-            summary["bus_load"], rel=1e-12), key
+            sum(c["bus_load"] for c in summary["by_channel"].values()), rel=1e-12), key
     assert sum(len(s["messages"]) for s in summary["by_sender"].values()) == len(
         summary["by_message"])
 

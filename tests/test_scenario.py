@@ -457,6 +457,18 @@ def test_unknown_quantizer_kind(tmp_path: Path) -> None:
     assert "cubic" in message
 
 
+@pytest.mark.parametrize(("line", "replacement", "key"), [
+    ("omega = 0.84", "omega = []", "omega"),  # found by test_fuzz on the compiled install
+    ("M = 1600.0", 'M = "x"', "M"),
+])
+def test_quantizer_parameters_must_be_numbers(tmp_path: Path, line: str, replacement: str,
+                                              key: str) -> None:
+    """The compiled quantizers take typed parameters: a list or a string reached them as a
+    TypeError (an internal error); the scenario names the key instead, on both paths."""
+    path = write(tmp_path, "q.toml", edited(line, replacement))
+    assert scenario_error(path).startswith(f"{path}: quantizer.{key}: must be a number, got ")
+
+
 def test_bad_zoom_pi(tmp_path: Path) -> None:
     path = write(tmp_path, "pi.toml", edited("theta = 3.0", "theta = 3.0\npi = 1.2"))
     assert scenario_error(path).startswith(f"{path}: zoom.pi: ")

@@ -14,8 +14,11 @@ sections, e.g. ``extra={"faults": {"loss_state": 0.1}, "seed": 1}``).
 from __future__ import annotations
 
 import contextlib
+import shutil
+import signal
+import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +37,7 @@ from canconsensus.scenario.model import load_scenario as _load
 from canconsensus.sim.assemble import jitter_summary
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.lockstep import run_cosim
+from canconsensus.sim.nodes.base import bus_for_class
 from canconsensus.sim.processes import run_processes
 from canconsensus.sim.reference import run_reference
 
@@ -153,6 +157,43 @@ def _simulate(
                      nodes["logger"]["windowed_bits"])
 
 
+def _bits_by_bus(
+    scenario: Scenario, bits_by_class: Mapping[str, Sequence[int]]
+) -> dict[str, list[int]] | None:
+    """A run's wire bits per window and bus, where it has two (``can.plant_io =
+    "separate"``: SENSOR and CMD on the plant bus); None on one bus."""
+    if scenario.plant_io != "separate":
+        return None
+    out: dict[str, list[int]] = {}
+    for kind, bits in bits_by_class.items():
+        bus = out.setdefault(bus_for_class(kind), [0] * len(bits))
+        for k, b in enumerate(bits):
+            bus[k] += b
+    return dict(sorted(out.items()))
+
+
+#: The folder inside a run folder where a run writes summary.json, trajectory.csv and the
+#: figures until it is done (then they are moved into the run folder, and it goes).
+STAGING = ".canconsensus-partial"
+
+
+@contextlib.contextmanager
+def _interrupt_held() -> Iterator[None]:
+    """Hold off Ctrl-C (SIGINT) for a few renames, then raise it if it came meanwhile.
+    Only the main thread handles signals; elsewhere there is nothing to hold."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: came.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if came:
+        raise KeyboardInterrupt
+
+
 def partial_name(path: Path) -> Path:
     """Where a log is written until the run is done (the suffix picks the format)."""
     return path.with_name(f"{path.stem}.partial{path.suffix}")
@@ -173,10 +214,12 @@ def write_run(
 ) -> RunResult:
     """Run and write the run folder ``out`` as ``canconsensus run`` does.
 
-    Logs are written under a partial name and renamed when the run is done: a run that
-    fails leaves the previous run's logs alone and takes its partial ones away, and the
-    folders it made, if they stayed empty. A later run into the same folder takes away
-    the files of the earlier run that it does not write again, and nothing else.
+    Logs are written under a partial name, the other files in a staging folder inside
+    ``out`` (:data:`STAGING`), and all of them are moved into place when the run is done,
+    with Ctrl-C held off for those few renames: a run that fails or is interrupted leaves
+    the previous run's files alone (never half of each), takes its own partial ones away,
+    and the folders it made, if they stayed empty. A later run into the same folder takes
+    away the files of the earlier run that it does not write again, and nothing else.
     """
     created = first_missing(out)  # the top folder this run makes, if it makes one
     try:
@@ -186,8 +229,14 @@ def write_run(
     started = time.perf_counter()
     log_paths: list[Path] = []
     partials: list[Path] = []
+    staging = out / STAGING
     done = False
     try:
+        shutil.rmtree(staging, ignore_errors=True)  # an earlier run killed before its end
+        try:
+            staging.mkdir()
+        except OSError as exc:
+            raise CanConsensusError(f"{out}: cannot write in the output folder: {exc}") from None
         # the workers import matplotlib while the run goes on, and draw after it
         with PlotPool() if plots else contextlib.nullcontext() as pool:
             if reference_loop:
@@ -205,15 +254,20 @@ def write_run(
                                    keys)
                 if pool is not None and result.windowed_bits is not None:
                     pool.bus_traffic(0.1, dict(result.windowed_bits),
-                                     result._summary["bitrate"], out)
+                                     result._summary["bitrate"], staging,
+                                     _bits_by_bus(scenario, result.windowed_bits))
             result._summary["wall_time_s"] = time.perf_counter() - started
             previous = previous_run_files(out)
-            written: list[Path] = []
-            write_run_outputs(result, out, plots=pool if pool is not None else False,
-                              written=written, also=[p.name for p in log_paths])
-        for final, partial in zip(log_paths, partials, strict=True):
-            if partial.exists():
-                written.append(partial.replace(final))
+            staged: list[Path] = []
+            write_run_outputs(result, staging, plots=pool if pool is not None else False,
+                              written=staged, also=[p.name for p in log_paths])
+        written: list[Path] = []
+        with _interrupt_held():  # the whole run's files, or none of them
+            for path in staged:
+                written.append(path.replace(out / path.name))
+            for final, partial in zip(log_paths, partials, strict=True):
+                if partial.exists():
+                    written.append(partial.replace(final))
         remove_stale_outputs(out, previous, written)
         done = True
         return result
@@ -221,6 +275,7 @@ def write_run(
         for partial in partials:
             with contextlib.suppress(OSError):
                 partial.unlink(missing_ok=True)
+        shutil.rmtree(staging, ignore_errors=True)
         if created is not None and not done:  # folders this run made and never filled
             remove_empty_tree(created)
 

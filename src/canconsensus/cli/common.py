@@ -290,9 +290,9 @@ def _blame_flag(args: argparse.Namespace, source: str, exc: ScenarioError) -> Sc
     key = text[len(prefix):].partition(":")[0]
     for attr, flag, sets in _FLAG_KEYS:
         given = getattr(args, attr, None)
-        if given not in (None, [], False) and (key == sets or key.startswith((
-            f"{sets}.", f"{sets}["
-        ))):
+        if given is None or given is False or given == []:  # not given (0 is: `-b 0`)
+            continue
+        if key == sets or key.startswith((f"{sets}.", f"{sets}[")):
             return ScenarioError(f"{flag} (sets {key} of {source}): "
                                  f"{text[len(prefix) + len(key) + 1:].strip()}")
     return exc

@@ -15,6 +15,19 @@ from canconsensus.cli.common import positive_float
 from canconsensus.files import write_json
 from canconsensus.studies.replay import LOG_SUFFIXES, UNKNOWN, play, replay
 
+#: --speed's range: slower than a millionth, a second of traffic is past a week and the
+#: frames' wall-clock times overflow what the OS can sleep to; faster than a million, the
+#: whole log goes out as fast as the bus takes it anyway.
+MIN_SPEED, MAX_SPEED = 1e-6, 1e6
+
+
+def _speed(text: str) -> float:
+    value = positive_float(text)
+    if not MIN_SPEED <= value <= MAX_SPEED:
+        raise argparse.ArgumentTypeError(
+            f"must be in {MIN_SPEED:g}..{MAX_SPEED:g}, got {text!r}")
+    return value
+
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
@@ -41,8 +54,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--play", action="store_true",
                    help="also send the frames on the bus given by the bus arguments")
-    p.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
-                   help="playback speed factor (2 = twice as fast; default 1)")
+    p.add_argument("--speed", type=_speed, default=1.0, metavar="X",
+                   help=f"playback speed factor (2 = twice as fast; default 1), "
+                   f"{MIN_SPEED:g} to {MAX_SPEED:g}")
     can.cli.add_bus_arguments(p)
     p.set_defaults(func=run, interface="virtual")
 

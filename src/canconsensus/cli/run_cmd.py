@@ -57,6 +57,9 @@ def check_bus(config: BusConfig, scenario: Scenario) -> None:
     """
     if config.interface in ("virtual", "timed"):
         return
+    if config.channel is None:
+        raise CanConsensusError(
+            f"-i {config.interface}: give the bus channel with -c (e.g. -c vcan0)")
     buses = open_buses(config, scenario)
     for bus in {id(b): b for b in buses.values()}.values():
         bus.shutdown()

@@ -366,12 +366,14 @@ class FrameCodec:
         """Whether the DBC's frames carry a SecOC authenticator (FV and MAC signals)."""
         return bool(self._payload_len)
 
-    def sign_with(self, keys: Mapping[str, bytes], mac_bits: int, freshness_bits: int) -> None:
+    def sign_with(self, keys: Mapping[str, bytes], mac_bits: int, freshness_bits: int,
+                  counter_bits: int = 4) -> None:
         """Authenticate the frames of every sender in ``keys`` (node name -> AES-128 key);
         frames of other senders get a zero authenticator (as an attacker's would fail)."""
         from canconsensus.network.secoc import SecocConfig, SecocSender
 
-        config = SecocConfig(mac_bits=mac_bits, freshness_bits=freshness_bits)
+        config = SecocConfig(mac_bits=mac_bits, freshness_bits=freshness_bits,
+                             counter_bits=counter_bits)
         self._signers = {node: SecocSender(config, key, node) for node, key in keys.items()}
 
     def payload_length(self, frame_id: int) -> int | None:

@@ -57,6 +57,7 @@ __all__ = [
     "P01_COUNTER_MODULUS",
     "E2EReceiver",
     "E2EStatus",
+    "StepStampedReceiver",
     "crc8_sae_j1850",
     "e2e_crc",
     "e2e_crc_for",
@@ -272,3 +273,60 @@ class E2EReceiver:
             f"counter_modulus={self.counter_modulus}, last_counter={self.last_counter}, "
             f"lost={self.lost})"
         )
+
+
+class StepStampedReceiver:
+    """Receiver-side sequence check for a data element whose alive counter is its sender's
+    control step (mod 16), which the receiver has resolved to the full step (it knows its
+    own step, and a frame's is within half the counter's cycle of it).
+
+    :class:`E2EReceiver` reads the counter's delta as a count of transmissions: right for a
+    message sent every step, wrong for one sent every N steps or on events, whose delta is
+    N mod 16. A REFRESH every 16 steps then always looked REPEATED and was dropped, one
+    every 15 steps a WRONG_SEQUENCE. On the full steps instead: the step of the last
+    accepted frame again is REPEATED; a later one is OK if at most ``max_gap_steps`` after
+    it (three periods: up to two frames lost in a row, as ``E2EReceiver(3, 16)`` allows),
+    else WRONG_SEQUENCE; an earlier one is WRONG_SEQUENCE and leaves the state as it is
+    (the receiver's own filing then finds it late). For a message sent every step, with
+    gaps shorter than 16 steps, the verdicts are those of ``E2EReceiver(3, 16)``.
+    """
+
+    def __init__(self, max_gap_steps: int = 3) -> None:
+        if max_gap_steps < 1:
+            raise ValueError("max_gap_steps must be at least 1")
+        self.max_gap_steps = max_gap_steps
+        #: the step of the last accepted frame, None before the first
+        self.last_step: int | None = None
+        self._counts = [0] * len(_STATUS_ORDER)
+
+    @property
+    def stats(self) -> Counter[E2EStatus]:
+        """How many times each status was returned."""
+        return Counter({status: n for status, n in zip(_STATUS_ORDER, self._counts, strict=True)
+                        if n})
+
+    def check(self, step: int) -> E2EStatus:
+        """Classify one frame with a good CRC from the full step its counter stands for."""
+        last = self.last_step
+        counts = self._counts
+        if last is None:
+            self.last_step = step
+            counts[_AT_OK] += 1
+            return _OK
+        gap = step - last
+        if gap == 0:
+            counts[_AT_REPEATED] += 1
+            return _REPEATED
+        if gap < 0:
+            counts[_AT_WRONG_SEQUENCE] += 1
+            return _WRONG_SEQUENCE
+        self.last_step = step
+        if gap <= self.max_gap_steps:
+            counts[_AT_OK] += 1
+            return _OK
+        counts[_AT_WRONG_SEQUENCE] += 1
+        return _WRONG_SEQUENCE
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(max_gap_steps={self.max_gap_steps}, "
+                f"last_step={self.last_step})")

@@ -255,6 +255,8 @@ def _parse(text: str, source: str) -> dict[str, bytes]:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise KeyFileError(f"{source}: not valid TOML: {first_line(exc)}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables by recursion
+        raise KeyFileError(f"{source}: not valid TOML: nested too deeply") from None
     for top in raw:
         if top not in _TOP_KEYS:
             raise KeyFileError(

@@ -124,6 +124,7 @@ class TrafficMeter:
     _times: list[float] = field(default_factory=list)
     _bits: list[int] = field(default_factory=list)
     _classes: list[str] = field(default_factory=list)
+    _channels: list[str] = field(default_factory=list)  # per frame, its bus
     _sync_step: int | None = None
     _sensor: dict[int, dict[int, tuple[float, float]]] = field(default_factory=dict)
     _info_bits_by_id: dict[int, int] = field(default_factory=dict)
@@ -298,6 +299,7 @@ class TrafficMeter:
         self._times.append(timestamp)
         self._bits.append(bits)
         self._classes.append(cls)
+        self._channels.append(channel)
         if decoded is not None:
             self._note(decoded.kind, decoded.agent, decoded.values, timestamp)
         step = self._sync_step
@@ -314,12 +316,18 @@ class TrafficMeter:
     def _note(self, kind: str, agent: int, values: dict[str, Any], timestamp: float) -> None:
         """SYNC frames set the step; SENSOR frames give the accuracy figures."""
         if kind == _SYNC:
-            self._sync_times.append(timestamp)
             counter = int(values["COUNTER"])
             if self._sync_step is None:
                 self._sync_step = counter
             else:
-                self._sync_step += (counter - self._sync_step) % 65536
+                delta = (counter - self._sync_step) % 65536
+                if delta >= 32768:
+                    # A SYNC of a past step (a log spliced by hand, a frame replayed): as the
+                    # nodes do (within half the counter's cycle ahead, else past), it does
+                    # not move the step, or every later frame would be 65,000 steps on.
+                    return
+                self._sync_step += delta
+            self._sync_times.append(timestamp)
             self._sync_steps.append(self._sync_step)
             if self._sync_step > self._n_steps:
                 self.closed = True
@@ -474,6 +482,20 @@ class TrafficMeter:
             self._windowed = (key, self._bin_windows(window_s))
         return {kind: list(series) for kind, series in self._windowed[1].items()}
 
+    def windowed_by_channel(self, window_s: float = PEAK_WINDOW_S) -> dict[str, list[int]]:
+        """Wire bits per ``window_s`` window and bus (channel), on the windows of
+        :meth:`windowed`."""
+        times = self.frame_times()
+        start = float(times[0]) if times.size else 0.0
+        bits = np.asarray(self._bits, dtype=np.int64)
+        names = np.asarray(self._channels, dtype=object)
+        out = {name: windowed_bits(times[names == name], bits[names == name], window_s, start)
+               for name in sorted(set(self._channels))}
+        n_windows = max((len(series) for series in out.values()), default=0)
+        for series in out.values():
+            series.extend([0] * (n_windows - len(series)))
+        return out
+
     def _bin_windows(self, window_s: float) -> dict[str, list[int]]:
         times = self.frame_times()
         start = float(times[0]) if times.size else 0.0
@@ -494,6 +516,28 @@ class TrafficMeter:
             series.extend([0] * (n_windows - len(series)))
         return out
 
+    def _channel_peak(self, channel: str, bitrate: int) -> float:
+        """The largest load (time on the wire) over 100 ms windows of ``channel``'s frames,
+        on the windows of :meth:`windowed`."""
+        times = self.frame_times()
+        start = float(times[0]) if times.size else 0.0
+        on = np.fromiter((c == channel for c in self._channels), dtype=bool,
+                         count=len(self._channels))
+        bits = np.asarray(self._bits, dtype=np.int64)
+        series = np.asarray(windowed_bits(times[on], bits[on], PEAK_WINDOW_S, start), dtype=float)
+        if not series.size:
+            return 0.0
+        busy = series / bitrate
+        if self._data_bits_at:  # CAN FD: the data phases at the data bitrate
+            index = np.fromiter(self._data_bits_at, dtype=np.int64, count=len(self._data_bits_at))
+            data = np.fromiter(self._data_bits_at.values(), dtype=np.int64, count=len(index))
+            keep = on[index]
+            fast = np.zeros(series.size)
+            part = windowed_bits(times[index[keep]], data[keep], PEAK_WINDOW_S, start)
+            fast[:len(part)] = part[:series.size]
+            busy = (series - fast) / bitrate + fast / self.scenario.data_bitrate
+        return float(np.max(busy)) / PEAK_WINDOW_S
+
     def summary(self, bitrate: int | None = None) -> dict[str, Any]:
         self.flush()
         s = self.scenario
@@ -512,6 +556,23 @@ class TrafficMeter:
             peak = float(np.max(busy)) / PEAK_WINDOW_S if totals.size else 0.0
             bus_load = per_s(self.bus_time_s(self.wire_bits, data_bits, bitrate))
         backbone = sum(self.by_class[k]["wire_bits"] for k in BACKBONE_CLASSES)
+        by_channel = {
+            k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
+                "wire_bits_nominal": v["wire_bits"] - v["wire_bits_data"],
+                "wire_bits_data": v["wire_bits_data"],
+                "bus_time_s": self.bus_time_s(v["wire_bits"], v["wire_bits_data"], bitrate),
+                "bits_per_second": per_s(v["wire_bits"]),
+                "bus_load": (per_s(v["wire_bits"]) / bitrate if not v["wire_bits_data"]
+                             else per_s(self.bus_time_s(v["wire_bits"], v["wire_bits_data"],
+                                                        bitrate)))}
+            for k, v in sorted(self.by_channel.items())
+        }
+        if len(by_channel) > 1:
+            # Frames on several buses (can.plant_io = "separate", a log of two channels):
+            # each bus has its own bitrate's worth of time. The load is the busiest bus's,
+            # not the sum, which could pass 100% with room on both.
+            bus_load = max(v["bus_load"] for v in by_channel.values())
+            peak = max(self._channel_peak(k, bitrate) for k in by_channel)
 
         def phases(bits: int, data: int) -> dict[str, Any]:
             return {"wire_bits_nominal": bits - data, "wire_bits_data": data,
@@ -542,15 +603,7 @@ class TrafficMeter:
                     "bits_per_second": per_s(v["wire_bits"])}
                 for k, v in sorted(self.by_class.items())
             },
-            "by_channel": {
-                k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
-                    **phases(v["wire_bits"], v["wire_bits_data"]),
-                    "bits_per_second": per_s(v["wire_bits"]),
-                    "bus_load": (per_s(v["wire_bits"]) / bitrate if not v["wire_bits_data"]
-                                 else per_s(self.bus_time_s(v["wire_bits"],
-                                                            v["wire_bits_data"], bitrate)))}
-                for k, v in sorted(self.by_channel.items())
-            },
+            "by_channel": by_channel,
         }
         t, x1, x2 = self.sensor_arrays()
         if len(t):

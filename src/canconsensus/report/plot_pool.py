@@ -27,6 +27,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
@@ -82,11 +83,11 @@ def _trajectory_figures(
 
 def _traffic_figures(
     window_s: float, bits_by_class: Mapping[str, Sequence[float]], bitrate: float,
-    out_dir: Path,
+    out_dir: Path, bits_by_bus: Mapping[str, Sequence[float]] | None = None,
 ) -> list[Path]:
     from canconsensus.report.plots import plot_bus_traffic
 
-    return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir)
+    return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir, bits_by_bus)
 
 
 class FigureTask(NamedTuple):
@@ -194,8 +195,18 @@ class PlotPool:
                 processes, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_warm_up,
             )
-            for _ in range(processes):  # start them now: they import while the run goes
-                self._pool.submit(_ready)
+            # A worker must ignore Ctrl-C from its first instruction: the run's process
+            # handles it, and a spawned interpreter that gets it while it still imports (before
+            # _warm_up) prints a traceback of its own. It inherits an ignored SIGINT (and
+            # Python keeps it); only the main thread may set it.
+            main = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+            try:
+                for _ in range(processes):  # start them now: they import while the run goes
+                    self._pool.submit(_ready)
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGINT, previous)
 
     def __enter__(self) -> PlotPool:
         return self
@@ -230,14 +241,17 @@ class PlotPool:
 
     def bus_traffic(
         self, window_s: float, bits_by_class: Mapping[str, Sequence[float]], bitrate: float,
-        out_dir: Path,
+        out_dir: Path, bits_by_bus: Mapping[str, Sequence[float]] | None = None,
     ) -> None:
-        """Draw the bits per second and bus load figures."""
+        """Draw the bits per second and bus load figures (``bits_by_bus``: the load of each
+        bus, where there are several)."""
         bits = {name: list(values) for name, values in bits_by_class.items()}
+        buses = (None if bits_by_bus is None
+                 else {name: list(values) for name, values in bits_by_bus.items()})
         if self._pool is None:
-            self._drawn += _traffic_figures(window_s, bits, bitrate, out_dir)
+            self._drawn += _traffic_figures(window_s, bits, bitrate, out_dir, buses)
             return
-        task = FigureTask(_traffic_figures, (window_s, bits, bitrate, out_dir),
+        task = FigureTask(_traffic_figures, (window_s, bits, bitrate, out_dir, buses),
                           len(TRAFFIC_FIGURE_FILES))
         if self._fork:  # drawn with the trajectory's figures, or by paths()
             self._pending.append(task)

@@ -112,8 +112,11 @@ def plot_bus_traffic(
     bits_by_class: Mapping[str, Sequence[float]],
     bitrate: float,
     out_dir: Path,
+    bits_by_bus: Mapping[str, Sequence[float]] | None = None,
 ) -> list[Path]:
-    """Bits per second over time by message class, and the bus load."""
+    """Bits per second over time by message class, and the bus load: of each bus, given
+    ``bits_by_bus`` of more than one (bits per window, as ``bits_by_class``), else of all
+    the frames."""
     paths = []
     fig, ax = plt.subplots(figsize=(6, 3.2))
     total = None
@@ -131,9 +134,18 @@ def plot_bus_traffic(
     paths.append(save_figure(fig, out_dir / bits_file))
     if total is not None:
         fig, ax = plt.subplots(figsize=(6, 3.2))
-        t = np.arange(len(total)) * window_s
-        ax.step(t, 100 * total / (window_s * bitrate), where="post", lw=1)
-        ax.set(xlabel="t (s)", ylabel="bus load (%)", title=f"Bus load at {bitrate:g} bit/s")
+        if bits_by_bus is not None and len(bits_by_bus) > 1:  # each bus has its bitrate
+            for name, bits in bits_by_bus.items():
+                arr = np.asarray(bits, dtype=float)
+                ax.step(np.arange(len(arr)) * window_s, 100 * arr / (window_s * bitrate),
+                        where="post", lw=1, label=name)
+            ax.legend(fontsize=7)
+            title = f"Load of each bus at {bitrate:g} bit/s"
+        else:
+            t = np.arange(len(total)) * window_s
+            ax.step(t, 100 * total / (window_s * bitrate), where="post", lw=1)
+            title = f"Bus load at {bitrate:g} bit/s"
+        ax.set(xlabel="t (s)", ylabel="bus load (%)", title=title)
         ax.grid(alpha=0.3)
         paths.append(save_figure(fig, out_dir / load_file))
     return paths

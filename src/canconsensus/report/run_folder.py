@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from canconsensus.errors import CanConsensusError
 from canconsensus.files import write_json
 from canconsensus.report.plot_pool import PlotPool
 from canconsensus.report.summary import RunResult
@@ -40,7 +41,12 @@ def write_run_outputs(
     if pool is not None:
         pool.trajectory(result.trajectory, out_dir, title)
     tmp_csv = out_dir / "trajectory.csv.tmp"
-    result.trajectory.write_csv(tmp_csv)
+    try:
+        result.trajectory.write_csv(tmp_csv)
+    except OSError as exc:  # a full disk: the earlier run's trajectory.csv stays
+        tmp_csv.unlink(missing_ok=True)
+        raise CanConsensusError(
+            f"{out_dir / 'trajectory.csv'}: cannot write: {exc.strerror or exc}") from None
     paths.append(tmp_csv.replace(out_dir / "trajectory.csv"))
     if pool is not None:
         paths += pool.paths()

@@ -58,10 +58,16 @@ class Masquerade:
 
 @dataclass(frozen=True)
 class SecocParams:
-    """``[protection] secoc = {mac_bits, freshness_bits}`` (AUTOSAR SecOC)."""
+    """``[protection] secoc = {mac_bits, freshness_bits}`` (AUTOSAR SecOC).
+
+    ``counter_bits`` is not a key: the scenario derives it, enough bits to number the
+    frames its busiest sender (the plant: a SYNC and one SENSOR per agent) sends in one
+    step, at least 4.
+    """
 
     mac_bits: int = 24
     freshness_bits: int = 8
+    counter_bits: int = 4
 
     @property
     def authenticator_bits(self) -> int:

@@ -7,6 +7,7 @@ Every error names the file, the key and what is wrong, e.g.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping
@@ -243,7 +244,11 @@ class Scenario:
         kind = c.choice("quantizer", "kind", QUANTIZER_NAMES)
         qparams = {key: q[key] for key in q if key != "kind"}
         for key, value in qparams.items():
-            if isinstance(value, bool):
+            # numbers only (omega may also be "derived"): the compiled quantizers take
+            # their parameters typed, and a list or a string there is a TypeError
+            if key == "omega" and value == "derived":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float):
                 raise c.fail(f"quantizer.{key}", f"must be a number, got {value!r}")
         try:
             make_quantizer(kind, **qparams)
@@ -346,7 +351,7 @@ class Scenario:
             raise c.fail("protection.refresh_steps", "float32 states are absolute already")
         timeout = c.integer("protection", "timeout_steps", 1, 65535)
         faults = _fault_plan(c, n, duration)
-        secoc = _secoc(c, fd)
+        secoc = _secoc(c, fd, n)
         attacks = _attack_plan(c, n)
 
         scenario = cls(
@@ -464,7 +469,7 @@ def _check_sensor_range(
         )
 
 
-def _secoc(c: _Checker, fd: bool) -> SecocParams | None:
+def _secoc(c: _Checker, fd: bool, n_followers: int) -> SecocParams | None:
     raw = c.get("protection", "secoc")
     if raw is False:
         return None
@@ -482,7 +487,18 @@ def _secoc(c: _Checker, fd: bool) -> SecocParams | None:
         raise c.fail(where, f"needs can.fd = true: a {params.mac_bits}-bit MAC and "
                      f"{params.freshness_bits}-bit freshness do not fit beside the fields "
                      "of a classic 8-byte frame (--secoc sets both)")
-    return params
+    # The freshness value is the sender's step and a counter of its frames within the step
+    # (network/secoc.py). The plant sends a SYNC and a SENSOR per agent each step; the
+    # counter needs a value for each, and the truncated freshness sent must tell apart the
+    # 2 steps behind and 1 ahead a receiver accepts: 2 << counter_bits values each way.
+    frames = n_followers + 2
+    counter_bits = max(4, (frames - 1).bit_length())
+    if params.freshness_bits < counter_bits + 2:
+        raise c.fail(f"{where}.freshness_bits", (
+            f"{params.freshness_bits} bits cannot tell apart the steps a receiver accepts "
+            f"when a sender numbers {2 ** counter_bits} frames a step (the plant sends "
+            f"{frames}): at least {counter_bits + 2}"))
+    return dataclasses.replace(params, counter_bits=counter_bits)
 
 
 def _attack_plan(c: _Checker, n_followers: int) -> AttackPlan:
@@ -632,6 +648,8 @@ def load_scenario(spec: str | Path) -> Scenario:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables by recursion
+        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
     return Scenario.from_dict(raw, source)
 
 

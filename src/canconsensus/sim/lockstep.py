@@ -47,7 +47,8 @@ def secoc_keys(
     if keys is None:
         raise CanConsensusError("SecOC needs the nodes' keys: --keys FILE (made by "
                                 "canconsensus keys SCENARIO -o FILE)")
-    codec.sign_with(keys, scenario.secoc.mac_bits, scenario.secoc.freshness_bits)
+    codec.sign_with(keys, scenario.secoc.mac_bits, scenario.secoc.freshness_bits,
+                    scenario.secoc.counter_bits)
     return keys
 
 
@@ -184,10 +185,22 @@ def run_cosim(
         if segments:
             results["plant"]["timing"] = timing_summary(segments, scenario)
     finally:
-        for node in nodes:
-            node.shutdown()
+        _shut_down(nodes)
     mode = "virtual" if config.interface == "virtual" else config.interface
     return assemble(scenario, results, mode), results
+
+
+def _shut_down(nodes: Sequence[Node]) -> None:
+    """Shut every node down, its buses and log writer with it, even after one of them
+    raised (a log writer that failed); then raise the first error."""
+    error: BaseException | None = None
+    for node in nodes:
+        try:
+            node.shutdown()
+        except BaseException as exc:  # the others still close: re-raised below
+            error = error or exc
+    if error is not None:
+        raise error
 
 
 @contextlib.contextmanager

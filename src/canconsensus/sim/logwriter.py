@@ -89,13 +89,13 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
     from canconsensus.plugins.mcap_log import McapWriter
 
     writers: list[can.Listener] = []
+    opened = False
     error: str | None = None
     try:
         database = (
             cantools.database.load_string(dbc_text, database_format="dbc") if dbc_text else None
         )
-        writers = open_writers(paths, scenario_toml, dbc_text, database)
-        conn.send(("ready", None))  # imports done, files open
+        conn.send(("ready", None))  # imports done
         while True:
             try:
                 item = conn.recv()
@@ -104,6 +104,12 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
             if item is None:
                 break
             kind, payload = item
+            if not opened:
+                # The files are opened (and an earlier log of the same name replaced) by the
+                # first frames: a logger that gives up before a frame came (`node logger`
+                # with no bus traffic) leaves the files it was given as they were.
+                writers = open_writers(paths, scenario_toml, dbc_text, database)
+                opened = True
             if kind == "frames":
                 for frame in map(Frame._make, payload):
                     msg = can.Message(
@@ -183,7 +189,8 @@ class LogWriterProcess:
             self.flush()
 
     def wait_ready(self, timeout: float = 300.0) -> None:
-        """Wait until the writer process has started: imports done, files open.
+        """Wait until the writer process has started: imports done (it opens the files at
+        the first frames).
 
         A run paced by the wall clock waits for this before its first step: the writer's
         start-up takes most of a second of a core, which on a small machine it would

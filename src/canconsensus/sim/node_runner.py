@@ -40,7 +40,7 @@ def run_node(
     """
     buses = node.unique_buses()
     if isinstance(node, LoggerNode) and len(buses) > 1:
-        return _run_logger(node, buses, idle_timeout, max(start_timeout, idle_timeout))
+        return _run_logger(node, buses, idle_timeout, start_timeout)
     is_logger = isinstance(node, LoggerNode)
     node.start()
     # A paced plant keeps its period as a site's would: it closes each step at the
@@ -49,7 +49,7 @@ def run_node(
     origin = node.paced_origin if isinstance(node, PlantNode) else None
     close_at = math.inf
     last_frame = time.monotonic()
-    silence_limit = max(start_timeout, idle_timeout)
+    silence_limit, what = start_timeout, "no first frame"  # then idle_timeout, "no frame"
     # With two buses, alternate short waits; with one, block up to the deadline.
     slice_s = step_timeout if len(buses) == 1 else 0.002
     waited = 0.0
@@ -76,11 +76,10 @@ def run_node(
         if got:
             last_frame = now
             waited = 0.0
-            silence_limit = idle_timeout
+            silence_limit, what = idle_timeout, "no frame"
             continue
         waited += slice_s * len(buses)
         if now - last_frame > silence_limit:
-            what = "no frame" if silence_limit == idle_timeout else "no first frame"
             raise NodeTimeoutError(f"{node.name}: {what} for {silence_limit:g} s")
         if (origin is None and waited >= step_timeout * (1 + node.deadline_rank)
                 and node.waiting()):
@@ -138,15 +137,14 @@ def _run_logger(
         del held[:cut]
 
     last_frame = time.monotonic()
-    silence_limit = start_timeout
+    silence_limit, what = start_timeout, "no first frame"
     while not node.done:
         got = read(backbone, 0.002) + sum(read(bus, 0) for bus in others)
         emit(final=False)
         now = time.monotonic()
         if got:
-            last_frame, silence_limit = now, idle_timeout
+            last_frame, silence_limit, what = now, idle_timeout, "no frame"
         elif now - last_frame > silence_limit:
-            what = "no frame" if silence_limit == idle_timeout else "no first frame"
             raise NodeTimeoutError(f"{node.name}: {what} for {silence_limit:g} s")
     deadline = time.monotonic() + grace_s
     while time.monotonic() < deadline:

@@ -105,6 +105,8 @@ def _scenario_for(
             data = tomllib.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
+        except RecursionError:  # tomllib parses nested arrays and tables by recursion
+            raise ScenarioError(f"{where}: not valid TOML: nested too deeply") from None
         if scenario is not None:
             LOG.info("%s: using the scenario attached to the log, not %s", path, scenario)
         return Scenario.from_dict(data, where), where
@@ -547,6 +549,11 @@ def replay(
     if meter.frames == 0:
         note = f": {damage.note()}" if damage is not None else ""
         raise LogFormatError(f"{p}: no CAN frames could be read{note}")
+    if scenario is None and SCENARIO_ATTACHMENT not in attachments:
+        # The figures that depend on the scenario (bitrates, SecOC's share of a payload,
+        # the accuracy) are then the built-in paper's, whatever the run was: say so.
+        LOG.warning("%s: no scenario attached to the log: measured as the built-in 'paper' "
+                    "scenario (give --scenario SCENARIO, the run's own, if it ran another)", p)
     span = _check_time_span(p, meter)
     summary: dict[str, Any] = {
         "mode": "replay",
@@ -593,7 +600,8 @@ def plot_replay(meter: TrafficMeter, out_dir: Path, window_s: float = PEAK_WINDO
     plot_bus_traffic = plots.plot_bus_traffic
 
     paths = list(plot_bus_traffic(window_s, meter.windowed(window_s),
-                                  meter.scenario.bitrate, out_dir))
+                                  meter.scenario.bitrate, out_dir,
+                                  meter.windowed_by_channel(window_s)))
     t, x1, x2 = meter.sensor_arrays()
     if not len(t):
         return paths

@@ -20,7 +20,7 @@ from mypy_extensions import mypyc_attr
 
 from canconsensus.consensus.roles import node_name
 from canconsensus.network.codec import Decoded, FrameCodec
-from canconsensus.network.e2e import E2EReceiver, E2EStatus
+from canconsensus.network.e2e import E2EStatus, StepStampedReceiver
 from canconsensus.network.faults import FaultInjector
 from canconsensus.network.ids import (
     BACKBONE_CLASSES,
@@ -122,7 +122,7 @@ class Node(Waker):
         self.crc_rejected: list[tuple[int, float]] = []
         self._crc_errors = 0
         self._slots: dict[int, int] | None = None  # wanted frame ID -> its slot
-        self._e2e: dict[int, E2EReceiver] = {}
+        self._e2e: dict[int, StepStampedReceiver] = {}
         self.frames_sent = 0
         self.frames_bus_off = 0
         self.outbox: list[tuple[float, can.Message]] = []
@@ -150,7 +150,8 @@ class Node(Waker):
         if params is None:
             raise ValueError("the scenario has no [protection] secoc")
         self.secoc = SecocReceiver(
-            SecocConfig(mac_bits=params.mac_bits, freshness_bits=params.freshness_bits), keys)
+            SecocConfig(mac_bits=params.mac_bits, freshness_bits=params.freshness_bits,
+                        counter_bits=params.counter_bits), keys)
 
     # -- bus side ---------------------------------------------------------
     def unique_buses(self) -> list[can.BusABC]:
@@ -246,6 +247,17 @@ class Node(Waker):
             out["ERROR"] += self._crc_errors
         return out
 
+    def _e2e_max_gap(self, slot: int) -> int:
+        """The longest gap in steps between two frames of ``slot`` that is still OK for the
+        E2E check: three periods of the message (up to two frames lost in a row)."""
+        code = slot >> _AGENT_BITS
+        s = self.scenario
+        if code == _CLASS_CODE[MessageClass.REFRESH] and s.refresh_steps > 0:
+            return 3 * s.refresh_steps
+        if code == _CLASS_CODE[MessageClass.STATE] and s.event_triggered:
+            return 3 * s.heartbeat_steps  # sent on events, at least every heartbeat
+        return 3
+
     def handle(self, msg: can.Message) -> None:
         """React to one frame: decode it, check it, file it under its step, progress."""
         aid = msg.arbitration_id
@@ -270,18 +282,10 @@ class Node(Waker):
                 if status is not self._accepted:  # never act on it: as if it were lost
                     self.secoc_rejected[status.name] += 1
                     return
-        if crc_ok is not None:
-            if not crc_ok:  # never apply a corrupted value
-                self.crc_rejected.append((aid, round(float(msg.timestamp), 9)))
-                self._crc_errors += 1
-                return
-            receiver = self._e2e.get(aid)
-            if receiver is None:
-                # Up to 2 lost frames in a row are OK (with the loss counted); a longer gap
-                # is WRONG_SEQUENCE. Either way the frame is current by its counter.
-                receiver = self._e2e[aid] = E2EReceiver(3, 16)
-            if receiver.check(int(cnt), True) is _REPEATED:
-                return  # never apply a repeated value
+        if crc_ok is not None and not crc_ok:  # never apply a corrupted value
+            self.crc_rejected.append((aid, round(float(msg.timestamp), 9)))
+            self._crc_errors += 1
+            return
         current = self.step
         pending = self._pending
         step: int | None
@@ -299,6 +303,12 @@ class Node(Waker):
             step = current
             while ((step << SLOT_BITS) | slot) in pending:
                 step += 1
+        if crc_ok is not None and step is not None:  # E2E: its counter is its step
+            receiver = self._e2e.get(aid)
+            if receiver is None:
+                receiver = self._e2e[aid] = StepStampedReceiver(self._e2e_max_gap(slot))
+            if receiver.check(step) is _REPEATED:
+                return  # never apply a repeated value
         if step is None or step < current:
             self.frames_late += 1
             self.late(decoded, step)

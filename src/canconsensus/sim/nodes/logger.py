@@ -142,8 +142,10 @@ class LoggerNode(Node):
             process.close()
 
     def shutdown(self) -> None:
-        self.stop_writers()
-        super().shutdown()
+        try:
+            self.stop_writers()  # raises if the log writer failed: the buses close anyway
+        finally:
+            super().shutdown()
 
     def result(self) -> dict[str, Any]:
         out = super().result()

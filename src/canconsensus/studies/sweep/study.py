@@ -46,6 +46,8 @@ def load_study(path: Path) -> dict[str, Any]:
         raise ScenarioError(f"{source}: cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables by recursion
+        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
     table = raw.get("sweep")
     if not isinstance(table, dict):
         raise ScenarioError(f"{source}: sweep: missing [sweep] table")
