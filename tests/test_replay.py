@@ -823,20 +823,16 @@ def test_errors_are_canconsensus_errors() -> None:
     assert issubclass(LogFormatError, CanConsensusError)
 
 
-def test_a_log_without_a_scenario_says_which_it_was_measured_as(
-    run: dict[str, Any], caplog: pytest.LogCaptureFixture
-) -> None:
+def test_a_log_without_a_scenario_says_which_it_was_measured_as(run: dict[str, Any]) -> None:
     """Only MCAP carries the run's scenario: any other log is measured as --scenario's, and
     the default (paper) is said aloud, since its bitrates and SecOC shape the figures."""
-    with caplog.at_level("WARNING", logger="canconsensus"):
-        replay(run["paths"]["log"], plots=False)
-    assert any("no scenario attached" in r.getMessage() and "'paper'" in r.getMessage()
-               for r in caplog.records)
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="canconsensus"):
-        replay(run["paths"]["log"], scenario="paper", plots=False)  # asked for: no word
-        replay(run["paths"]["mcap"], plots=False)  # the run's own, attached
-    assert not [r for r in caplog.records if "no scenario attached" in r.getMessage()]
+    assumed = replay(run["paths"]["log"], plots=False)
+    assert assumed["scenario_assumed"] is True
+    assert "measured as scenario 'paper' (the log names none" in replay_cmd.headline(assumed)
+    for asked in (replay(run["paths"]["log"], scenario="paper", plots=False),  # given
+                  replay(run["paths"]["mcap"], plots=False)):  # the run's own, attached
+        assert asked["scenario_assumed"] is False
+        assert "measured as scenario" not in replay_cmd.headline(asked)
 
 
 def test_a_sync_of_a_past_step_does_not_move_the_step(run: dict[str, Any], tmp_path: Path) -> None:

@@ -83,6 +83,9 @@ def headline(summary: dict[str, Any]) -> str:
         parts.append("none of our messages in the DBC, no accuracy figures")
     else:
         parts.append("no SENSOR frames, no accuracy figures")
+    if summary.get("scenario_assumed"):
+        parts.append(f"measured as scenario {summary['scenario']!r} (the log names none; "
+                     "--scenario gives the run's own)")
     if summary.get("unknown_frames"):
         parts.append(f"{summary['unknown_frames']} frames unknown to the DBC")
     if summary.get("malformed_frames"):

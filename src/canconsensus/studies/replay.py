@@ -549,11 +549,10 @@ def replay(
     if meter.frames == 0:
         note = f": {damage.note()}" if damage is not None else ""
         raise LogFormatError(f"{p}: no CAN frames could be read{note}")
-    if scenario is None and SCENARIO_ATTACHMENT not in attachments:
-        # The figures that depend on the scenario (bitrates, SecOC's share of a payload,
-        # the accuracy) are then the built-in paper's, whatever the run was: say so.
-        LOG.warning("%s: no scenario attached to the log: measured as the built-in 'paper' "
-                    "scenario (give --scenario SCENARIO, the run's own, if it ran another)", p)
+    # The figures that depend on the scenario (bitrates, SecOC's share of a payload, the
+    # accuracy) are the built-in paper's for a log that names none, whatever the run was:
+    # the summary says so (and the command's headline).
+    assumed = scenario is None and SCENARIO_ATTACHMENT not in attachments
     span = _check_time_span(p, meter)
     summary: dict[str, Any] = {
         "mode": "replay",
@@ -561,6 +560,7 @@ def replay(
         "format": stream.format,
         "scenario": sc.name,
         "scenario_source": scenario_source,
+        "scenario_assumed": assumed,
         "dbc_source": choice.source,
         "foreign_dbc": choice.foreign,
         "damaged": damage is not None,
