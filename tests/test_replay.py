@@ -44,7 +44,13 @@ from canconsensus.network.wire import data_frame_bits, frame_bits
 from canconsensus.plugins.mcap_log import McapWriter
 from canconsensus.scenario.model import load_scenario
 from canconsensus.sim.lockstep import run_cosim
-from canconsensus.studies.replay import play, read_log, replay
+from canconsensus.studies.replay import (
+    MAX_PLOT_WINDOWS,
+    play,
+    plot_window_s,
+    read_log,
+    replay,
+)
 
 DATA = Path(__file__).parent / "data" / "replay"
 FORMATS = ("mcap", "log", "asc", "blf")
@@ -666,11 +672,36 @@ def test_not_a_log_at_all(tmp_path: Path) -> None:
 
 
 def test_stray_timestamp_is_one_clear_error(tmp_path: Path) -> None:
-    """An epoch timestamp among relative ones would need 10**10 windows for the peak load."""
+    """An epoch timestamp among times from the log's start: a span of 54 years."""
     path = tmp_path / "stray.log"
     path.write_text("(0.000100) can0 123#00 R\n(1700000000.0) can0 123#00 R\n")
     with pytest.raises(LogFormatError, match="span"):
         replay(path)
+
+
+def test_a_long_gap_costs_memory_per_frame_not_per_window(tmp_path: Path) -> None:
+    """Two frames eleven days apart took 2.4 GB and 75 s: every 0.1 s window of the span,
+    empty or not, held a Python int per class. The peak needs only the windows with frames,
+    and the figures bin coarser windows (at most MAX_PLOT_WINDOWS)."""
+    path = tmp_path / "gap.log"
+    path.write_text("(0.000000) can0 080#000000\n(1000000.000000) can0 080#010000\n")
+    got = replay(path, out_dir=tmp_path / "out")
+    bits = data_frame_bits(0x080, bytes(3))
+    assert got["frames"] == 2
+    assert got["log_span_s"] == 1e6
+    assert got["peak_bus_load"] == bits / (got["bitrate"] * 0.1)
+    assert {Path(p).name for p in got["plots"]} == {"bits_per_second.png", "bus_load.png"}
+    assert plot_window_s(1e6) == 100.0  # 10,000 windows of 100 s
+
+
+def test_the_figures_window_grows_in_steps_of_one_two_five() -> None:
+    assert plot_window_s(0.0) == plot_window_s(18.0) == plot_window_s(1000.0) == 0.1
+    assert plot_window_s(1000.1) == 0.2
+    assert plot_window_s(3000.0) == 0.5
+    assert plot_window_s(6000.0) == 1.0
+    assert plot_window_s(1e7) == 1000.0
+    for span in (1.0, 1234.5, 98765.0, 3e7):
+        assert span / plot_window_s(span) <= MAX_PLOT_WINDOWS
 
 
 def test_a_timestamp_that_is_not_a_number_is_named(tmp_path: Path) -> None:

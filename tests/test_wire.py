@@ -16,6 +16,7 @@ from canconsensus.network.wire import (
     _fast_frame_bits,
     frame_bits,
     frame_bits_for_message,
+    window_totals,
     windowed_bits,
 )
 
@@ -362,6 +363,19 @@ def test_windowed_bits_basic() -> None:
     assert windowed_bits(times, bits, 0.5, start=0.25) == [230, 270]
     assert windowed_bits([], [], 0.5) == []
     assert windowed_bits([1.0], [50], 0.25) == [0, 0, 0, 0, 50]
+
+
+def test_window_totals_are_the_windows_with_frames() -> None:
+    times = [0.0, 0.25, 0.5, 0.75, 1.0, 1e6]
+    bits = [100, 110, 120, 130, 140, 7]
+    windows, totals = window_totals(times, bits, 0.5)
+    assert windows.tolist() == [0, 1, 2, 2_000_000]
+    assert totals.tolist() == [210, 250, 140, 7]
+    dense = windowed_bits(times[:5], bits[:5], 0.5)
+    assert [dense[w] for w in windows[:3]] == totals[:3].tolist()
+    empty_windows, empty_totals = window_totals([], [], 0.5)
+    assert empty_windows.size == empty_totals.size == 0
+    assert window_totals([1.0, 2.0], [5, 6], 0.5, start=1.5)[0].tolist() == [1]
 
 
 def test_windowed_bits_takes_a_rounded_edge_timestamp_to_its_window() -> None:

@@ -25,7 +25,12 @@ from mypy_extensions import mypyc_attr
 from canconsensus.consensus.metrics import consensus_metrics
 from canconsensus.network.codec import Decoded, FrameCodec
 from canconsensus.network.ids import BACKBONE_CLASSES, COUNTER_MOD, MessageClass, message_class
-from canconsensus.network.wire import data_frame_bits, message_frame_bits, windowed_bits
+from canconsensus.network.wire import (
+    data_frame_bits,
+    message_frame_bits,
+    window_totals,
+    windowed_bits,
+)
 from canconsensus.scenario.model import Scenario
 
 __all__ = ["BACKBONE_CLASSES", "Clock", "TrafficMeter", "as_sent"]
@@ -450,19 +455,6 @@ class TrafficMeter:
             return bits / bitrate
         return (bits - data_bits) / bitrate + data_bits / s.data_bitrate
 
-    def _windowed_data_bits(self, window_s: float, n_windows: int) -> np.ndarray:
-        """Data-phase bits per window (all classes), on the windows of :meth:`windowed`."""
-        out = np.zeros(n_windows, dtype=np.int64)
-        if not self._data_bits_at:
-            return out
-        times = self.frame_times()
-        start = float(times[0]) if times.size else 0.0
-        index = np.fromiter(self._data_bits_at, dtype=np.int64, count=len(self._data_bits_at))
-        bits = np.fromiter(self._data_bits_at.values(), dtype=np.int64, count=len(index))
-        series = windowed_bits(times[index], bits, window_s, start)
-        out[:len(series)] = series[:n_windows]
-        return out
-
     def sensor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, x1, x2) over steps at which every hanging point reported."""
         n_agents = self.scenario.graph.n_agents
@@ -516,26 +508,42 @@ class TrafficMeter:
             series.extend([0] * (n_windows - len(series)))
         return out
 
-    def _channel_peak(self, channel: str, bitrate: int) -> float:
-        """The largest load (time on the wire) over 100 ms windows of ``channel``'s frames,
-        on the windows of :meth:`windowed`."""
-        times = self.frame_times()
-        start = float(times[0]) if times.size else 0.0
-        on = np.fromiter((c == channel for c in self._channels), dtype=bool,
-                         count=len(self._channels))
-        bits = np.asarray(self._bits, dtype=np.int64)
-        series = np.asarray(windowed_bits(times[on], bits[on], PEAK_WINDOW_S, start), dtype=float)
-        if not series.size:
+    def _peak_load(self, bitrate: int, channel: str | None = None) -> float:
+        """The largest load (time on the wire) over the 100 ms windows of :meth:`windowed`,
+        of every frame or of ``channel``'s.
+
+        Only windows that hold a frame are binned (:func:`window_totals`): a log with a long
+        gap between frames costs memory per frame, not per window.
+        """
+        every = self.frame_times()
+        if not every.size:
             return 0.0
-        busy = series / bitrate
-        if self._data_bits_at:  # CAN FD: the data phases at the data bitrate
-            index = np.fromiter(self._data_bits_at, dtype=np.int64, count=len(self._data_bits_at))
-            data = np.fromiter(self._data_bits_at.values(), dtype=np.int64, count=len(index))
+        start = float(every[0])
+        times, bits = every, np.asarray(self._bits, dtype=np.int64)
+        on: np.ndarray | None = None
+        if channel is not None:
+            on = np.fromiter((c == channel for c in self._channels), dtype=bool,
+                             count=len(self._channels))
+            times, bits = times[on], bits[on]
+        windows, totals = window_totals(times, bits, PEAK_WINDOW_S, start)
+        if not windows.size:
+            return 0.0
+        if not self._data_bits_at:  # classic CAN (or FD without BRS): bits at the bitrate
+            if channel is None:
+                return float(np.max(totals)) / (bitrate * PEAK_WINDOW_S)
+            return float(np.max(totals / bitrate)) / PEAK_WINDOW_S
+        # CAN FD: the data phases at the data bitrate. Every window with a data phase holds
+        # a frame, so its bits land on one of ``windows``.
+        index = np.fromiter(self._data_bits_at, dtype=np.int64, count=len(self._data_bits_at))
+        data = np.fromiter(self._data_bits_at.values(), dtype=np.int64, count=len(index))
+        at = every[index]
+        if on is not None:
             keep = on[index]
-            fast = np.zeros(series.size)
-            part = windowed_bits(times[index[keep]], data[keep], PEAK_WINDOW_S, start)
-            fast[:len(part)] = part[:series.size]
-            busy = (series - fast) / bitrate + fast / self.scenario.data_bitrate
+            at, data = at[keep], data[keep]
+        fast_windows, fast_totals = window_totals(at, data, PEAK_WINDOW_S, start)
+        fast = np.zeros(windows.size, dtype=np.int64)
+        fast[np.searchsorted(windows, fast_windows)] = fast_totals
+        busy = (totals - fast) / bitrate + fast / self.scenario.data_bitrate
         return float(np.max(busy)) / PEAK_WINDOW_S
 
     def summary(self, bitrate: int | None = None) -> dict[str, Any]:
@@ -544,16 +552,10 @@ class TrafficMeter:
         bitrate = bitrate or s.bitrate
         duration = self.duration_s()
         per_s = (lambda x: x / duration) if duration > 0 else (lambda x: math.nan)
-        windows = self.windowed(PEAK_WINDOW_S)
-        totals = np.sum(np.array(list(windows.values())), axis=0) if windows else np.zeros(1)
         data_bits = self.wire_bits_data
         if not data_bits:  # classic CAN (or FD without BRS): time on the wire is bits/bitrate
-            peak = float(np.max(totals)) / (bitrate * PEAK_WINDOW_S) if totals.size else 0.0
             bus_load = per_s(self.wire_bits) / bitrate
         else:
-            fast = self._windowed_data_bits(PEAK_WINDOW_S, totals.size)
-            busy = (totals - fast) / bitrate + fast / s.data_bitrate
-            peak = float(np.max(busy)) / PEAK_WINDOW_S if totals.size else 0.0
             bus_load = per_s(self.bus_time_s(self.wire_bits, data_bits, bitrate))
         backbone = sum(self.by_class[k]["wire_bits"] for k in BACKBONE_CLASSES)
         by_channel = {
@@ -572,7 +574,9 @@ class TrafficMeter:
             # each bus has its own bitrate's worth of time. The load is the busiest bus's,
             # not the sum, which could pass 100% with room on both.
             bus_load = max(v["bus_load"] for v in by_channel.values())
-            peak = max(self._channel_peak(k, bitrate) for k in by_channel)
+            peak = max(self._peak_load(bitrate, k) for k in by_channel)
+        else:
+            peak = self._peak_load(bitrate)
 
         def phases(bits: int, data: int) -> dict[str, Any]:
             return {"wire_bits_nominal": bits - data, "wire_bits_data": data,

@@ -94,9 +94,9 @@ are ``FrameBits(frame_bits_for_message(msg), 0)``.
 Everything here is pure computation: no I/O and no python-can import; any
 object with the attributes of a :class:`can.Message` is accepted by
 :func:`frame_bits_for_message` and :func:`message_frame_bits`.  numpy is
-imported only inside :func:`windowed_bits`, so the frame-length functions (all
-that :mod:`canconsensus.plugins.timedbus`, a python-can plugin loaded by every
-``can.Bus(interface="timed")``, needs) import nothing heavy.
+imported only inside :func:`window_totals` and :func:`windowed_bits`, so the
+frame-length functions (all that :mod:`canconsensus.plugins.timedbus`, a python-can
+plugin loaded by every ``can.Bus(interface="timed")``, needs) import nothing heavy.
 """
 
 from __future__ import annotations
@@ -129,6 +129,7 @@ __all__ = [
     "frame_bits",
     "frame_bits_for_message",
     "message_frame_bits",
+    "window_totals",
     "windowed_bits",
 ]
 
@@ -691,19 +692,17 @@ def message_frame_bits(msg: MessageLike) -> FrameBits:
 EDGE_TOLERANCE_S = 1e-6
 
 
-def windowed_bits(
+def window_totals(
     times: Sequence[float] | np.ndarray,
     bits: Sequence[int] | np.ndarray,
     window_s: float,
     start: float = 0.0,
-) -> list[int]:
-    """Total bits per consecutive window ``[start + k*window_s, start + (k+1)*window_s)``.
+) -> tuple[np.ndarray, np.ndarray]:
+    """The windows of :func:`windowed_bits` that hold a frame: (window numbers, ascending;
+    their total bits), both int64 arrays.
 
-    Each frame's bits are attributed wholly to the window containing its
-    timestamp; frames stamped before ``start`` are ignored.  The list runs from
-    window 0 up to the window holding the latest timestamp (empty if there is
-    none).  Divide by ``window_s`` for bits per second, or by
-    ``bitrate * window_s`` for bus load.
+    A peak needs only these, and they cost memory per frame rather than per window: a log
+    with two frames a week apart holds two windows here, not six million.
     """
     import numpy as np
 
@@ -716,13 +715,39 @@ def windowed_bits(
     keep = t >= start
     t, b = t[keep], b[keep]
     if t.size == 0:
-        return []
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     # A timestamp within a microsecond below a window edge belongs to the next window:
     # frames stamped n*h in floating point (n*0.01 is a hair under k*0.1 for some n), or
     # read back from a log that rounds them (BLF keeps nanoseconds from a start of its
     # own: 0.0999999990 for 0.1), would otherwise alias a whole step's frames into the
     # window before. A microsecond is one bit at 1 Mbit/s, below what a CAN timestamp means.
     index = np.floor((t - start + EDGE_TOLERANCE_S) / window_s).astype(np.int64)
-    totals = np.zeros(int(index.max()) + 1, dtype=np.int64)
-    np.add.at(totals, index, b)
-    return [int(x) for x in totals]
+    windows, slot = np.unique(index, return_inverse=True)
+    totals = np.zeros(windows.size, dtype=np.int64)
+    np.add.at(totals, slot, b)
+    return windows, totals
+
+
+def windowed_bits(
+    times: Sequence[float] | np.ndarray,
+    bits: Sequence[int] | np.ndarray,
+    window_s: float,
+    start: float = 0.0,
+) -> list[int]:
+    """Total bits per consecutive window ``[start + k*window_s, start + (k+1)*window_s)``.
+
+    Each frame's bits are attributed wholly to the window containing its
+    timestamp; frames stamped before ``start`` are ignored.  The list runs from
+    window 0 up to the window holding the latest timestamp (empty if there is
+    none).  Divide by ``window_s`` for bits per second, or by
+    ``bitrate * window_s`` for bus load.  It holds every window, empty or not:
+    for a peak over a long span, :func:`window_totals` holds only those with frames.
+    """
+    import numpy as np
+
+    windows, totals = window_totals(times, bits, window_s, start)
+    if not windows.size:
+        return []
+    dense = np.zeros(int(windows[-1]) + 1, dtype=np.int64)
+    dense[windows] = totals
+    return [int(x) for x in dense]

@@ -477,9 +477,26 @@ def _measure(p: Path, stream: LogStream, meter: TrafficMeter, tally: _Tally) -> 
     meter.flush()
 
 
-#: The peak load bins frames in 0.1 s windows from the first timestamp on; refuse spans
-#: whose window array would not fit in memory (a stray absolute timestamp, say).
-MAX_WINDOWS = 10**7
+#: Longer than any capture (three years): a span beyond it comes from a stray timestamp
+#: (an epoch time among times from the log's start), whose figures would mean nothing.
+MAX_SPAN_S = 1e8
+#: The replay's traffic figures bin frames in 0.1 s windows, or in the least coarser ones
+#: (1, 2 or 5 times a power of ten of 0.1 s) that keep a long log to this many. The peak load
+#: in summary.json stays on 0.1 s windows whatever the span.
+MAX_PLOT_WINDOWS = 10_000
+
+
+def plot_window_s(span_s: float) -> float:
+    """The window of the replay's traffic figures for a log spanning ``span_s`` seconds."""
+    window = PEAK_WINDOW_S
+    scale = 1
+    while span_s / window > MAX_PLOT_WINDOWS:
+        for factor in (2, 5, 10):
+            window = PEAK_WINDOW_S * scale * factor
+            if span_s / window <= MAX_PLOT_WINDOWS:
+                return window
+        scale *= 10
+    return window
 
 
 def _check_time_span(path: Path, meter: TrafficMeter) -> float:
@@ -493,11 +510,10 @@ def _check_time_span(path: Path, meter: TrafficMeter) -> float:
         )
     first = meter._first_ts if meter._first_ts is not None else 0.0
     span = float(np.max(times) - first) if times.size else 0.0
-    if not math.isfinite(span) or span / PEAK_WINDOW_S > MAX_WINDOWS:
+    if not math.isfinite(span) or span > MAX_SPAN_S:
         raise LogFormatError(
             f"{path}: timestamps run from {first:.6f} s to {float(np.max(times)):.6f} s; "
-            f"a span of more than {MAX_WINDOWS * PEAK_WINDOW_S:.0f} s cannot be binned "
-            "(a stray timestamp?)"
+            f"no log spans more than {MAX_SPAN_S:g} s (a stray timestamp?)"
         )
     return span
 
@@ -591,14 +607,21 @@ def replay(
     return summary
 
 
-def plot_replay(meter: TrafficMeter, out_dir: Path, window_s: float = PEAK_WINDOW_S) -> list[Path]:
-    """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay."""
+def plot_replay(
+    meter: TrafficMeter, out_dir: Path, window_s: float | None = None
+) -> list[Path]:
+    """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay;
+    the traffic figures on ``window_s`` windows (by default :func:`plot_window_s` of the
+    log's span)."""
     # matplotlib only when plotting; canconsensus.report.plots selects the Agg backend.
     from canconsensus.report import plots
 
     plt = plots.plt
     plot_bus_traffic = plots.plot_bus_traffic
 
+    if window_s is None:
+        times = meter.frame_times()
+        window_s = plot_window_s(float(times.max() - times[0]) if times.size else 0.0)
     paths = list(plot_bus_traffic(window_s, meter.windowed(window_s),
                                   meter.scenario.bitrate, out_dir,
                                   meter.windowed_by_channel(window_s)))
