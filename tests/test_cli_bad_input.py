@@ -4,6 +4,7 @@ no wait, and nothing already written lost."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -143,6 +144,48 @@ def test_scenario_folder_is_named_as_a_folder(
     assert f"{tmp_path}: is a folder, not a scenario file" in line
 
 
+def test_a_scenario_from_a_fifo_or_process_substitution_is_read(tmp_path: Path) -> None:
+    """A scenario on a FIFO, or the shell's <(...) (a /dev/fd path), is read as cat reads
+    it: the same design as from the file."""
+    text = load_scenario("paper").to_toml()
+    (tmp_path / "paper.toml").write_text(text, "utf-8")
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+
+    def design(spec: str) -> str:
+        done = subprocess.run(
+            ["bash", "-c", f'"$0" -m canconsensus design {spec}', sys.executable],
+            capture_output=True, text=True, timeout=120, check=False, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+        assert not done.stderr
+        return done.stdout
+
+    from_file = design("paper.toml")
+    assert "Lyapunov design" in from_file
+    assert design('<(cat paper.toml)') == from_file
+    writer = subprocess.Popen(["bash", "-c", "cat paper.toml > fifo.toml"], cwd=tmp_path)
+    assert design("fifo.toml") == from_file
+    assert writer.wait(30) == 0
+
+
+def test_a_reader_that_stops_early_is_no_error(tmp_path: Path) -> None:
+    """`canconsensus design paper | head -1`: no error line, the exit status of SIGPIPE.
+    The reader here (true) has closed its end long before the interpreter has started."""
+    done = subprocess.run(
+        ["bash", "-c", '"$0" -m canconsensus design paper | true; '
+         'echo "${PIPESTATUS[0]}" >&2', sys.executable],
+        capture_output=True, text=True, timeout=120, check=False, cwd=tmp_path)
+    assert done.stderr.strip() == "141", done.stderr
+
+
+def test_a_fifo_as_log_is_named(tmp_path: Path, main_line: MainLine) -> None:
+    fifo = tmp_path / "run.log"
+    os.mkfifo(fifo)
+    code, line = main_line("replay", str(fifo))
+    assert code == 1
+    assert f"{fifo}: not a regular file (a FIFO or a device); give a log file" in line
+
+
 @pytest.mark.parametrize(
     ("args", "expected"),
     [
@@ -176,6 +219,22 @@ def test_a_hardware_bus_without_a_channel_asks_for_c(tmp_path: Path,
                            "--out", str(tmp_path / "out"))
     assert code == 1
     assert line.endswith("-i socketcan: give the bus channel with -c (e.g. -c vcan0)"), line
+
+
+@pytest.mark.parametrize(("args", "expected"), [
+    (["--step-timeout", "1"], "--step-timeout: only with --processes, whose nodes wait"),
+    (["--plant-channel", "vcan1"], "--plant-channel vcan1: paper.toml puts every frame on one "
+     "bus (can.plant_io = 'shared'); set can.plant_io = 'separate' for a second"),
+    (["--processes", "--plant-channel", "vcan1"], "--plant-channel vcan1: paper.toml puts"),
+])
+def test_a_flag_that_does_nothing_here_is_refused(
+    tmp_path: Path, main_line: MainLine, args: list[str], expected: str
+) -> None:
+    """A flag this run would ignore is an error, not silence: the user meant something."""
+    code, line = main_line("run", "paper", *args, "--out", str(tmp_path / "out"))
+    assert code == 1
+    assert expected in line, line
+    assert not (tmp_path / "out").exists()
 
 
 def test_run_out_is_a_file(tmp_path: Path, main_line: MainLine) -> None:

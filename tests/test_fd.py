@@ -85,6 +85,23 @@ def test_data_bitrate_without_fd_is_one_clear_error() -> None:
         BusConfig(kwargs={"data_bitrate": 2_000_000}).agreed(load_scenario("paper"))
 
 
+@pytest.mark.parametrize(("argv", "line"), [
+    (["--fd", "--data-bitrate", "100000"],
+     "--data-bitrate 100000 (sets can.data_bitrate of paper.toml): must be >= can.bitrate"),
+    (["--fd", "--data-bitrate", "0"],
+     "--data-bitrate 0 (sets can.data_bitrate of paper.toml): must be an integer in"),
+])
+def test_a_bad_data_bitrate_flag_names_the_flag(
+    argv: list[str], line: str, tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The user typed --data-bitrate, not can.data_bitrate: the one line names the flag."""
+    assert main(["run", "paper", *argv, "--out", str(tmp_path / "o")]) != 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert line in err
+    assert not (tmp_path / "o").exists()
+
+
 # ------------------------------------------------------------------------ live runs
 
 

@@ -254,6 +254,37 @@ def test_out_dir_summary_and_plots(run: dict[str, Any], tmp_path: Path) -> None:
     assert sorted(p.name for p in (tmp_path / "np").iterdir()) == ["summary.json"]
 
 
+def test_a_rerun_into_the_same_folder_takes_away_the_earlier_plots(tmp_path: Path) -> None:
+    """A replay folder describes one log: --no-plots after a replay with plots removes the
+    plots it listed under ``files``, and leaves a user's own file alone."""
+    out = tmp_path / "out"
+    first = replay(DATA / "paper_0.5s.log", out_dir=out)
+    assert first["files"] == ["bits_per_second.png", "bus_load.png", "position_errors.png",
+                              "speeds.png", "summary.json"]
+    assert all((out / name).is_file() for name in first["files"])
+    (out / "notes.txt").write_text("mine\n")
+    second = replay(DATA / "paper_0.5s.log", out_dir=out, plots=False)
+    assert second["files"] == ["summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "summary.json"]
+    assert json.loads((out / "summary.json").read_text())["files"] == ["summary.json"]
+
+
+def test_a_run_folder_is_not_replayed_into(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                           ) -> None:
+    """Replaying a run's log into the run's own folder would overwrite its summary.json
+    (and take away its plots): one line, and the folder as it was."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "summary.json").write_text('{"mode": "virtual", "files": ["run.log"]}')
+    (out / "run.log").write_bytes((DATA / "paper_0.5s.log").read_bytes())
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main.main(["replay", str(out / "run.log"), "--out", str(out)]) != 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert "holds the output of a run" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_python_can_reads_our_asc_and_blf(run: dict[str, Any]) -> None:
     reference = frames_of(run["paths"]["mcap"])
     assert len(reference) == run["live"]["frames"]

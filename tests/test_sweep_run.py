@@ -27,6 +27,32 @@ def paper():
 # --------------------------------------------------------------------------- resume
 
 
+def _without_wall(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+
+
+def test_an_edited_point_file_is_run_again(paper, tmp_path: Path) -> None:
+    """A point file whose row lost its figures (edited by hand, or another tool's) is not
+    a result: the rerun runs that point again and the results hold its real row."""
+    out = tmp_path / "sweep"
+    first = run_sweep(paper, build_grid(paper, TINY), out, jobs=1, plots=False)
+    files = sorted((out / "points").glob("*.json"))
+    edits = [{}, {"point_id": files[1].stem, "bits_per_second": 1.0}]
+    for path, row in zip(files, edits, strict=True):
+        saved = json.loads(path.read_text("utf-8"))
+        path.write_text(json.dumps({**saved, "row": row}), "utf-8")
+    again = run_sweep(paper, build_grid(paper, TINY), out, jobs=1, plots=False)
+    assert (again.ran, again.skipped) == (2, 0)
+    assert _without_wall(again.rows) == _without_wall(first.rows)
+    # and a saved row whose cost is not a number
+    saved = json.loads(files[0].read_text("utf-8"))
+    saved["row"]["bits_per_second"] = "fast"
+    files[0].write_text(json.dumps(saved), "utf-8")
+    third = run_sweep(paper, build_grid(paper, TINY), out, jobs=1, plots=False)
+    assert (third.ran, third.skipped) == (1, 1)
+    assert _without_wall(third.rows) == _without_wall(first.rows)
+
+
 def test_a_changed_grid_reuses_no_point_of_the_old_one(paper, tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     first = run_sweep(paper, build_grid(paper, {**TINY, "duration_s": 0.5}), out, jobs=1,

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from canconsensus.consensus.design import ZoomDesign
-from canconsensus.errors import CanConsensusError
+from canconsensus.errors import CanConsensusError, ParameterError
 from canconsensus.files import first_missing, remove_empty_tree
 from canconsensus.report.plot_pool import PlotPool
 from canconsensus.report.run_folder import (
@@ -117,11 +117,18 @@ def _key_material(keys: Keys, scenario: Scenario) -> tuple[Mapping[str, bytes] |
     return load_run_keys(keys, scenario.graph.n_agents), Path(keys)
 
 
+#: Where a step timeout means something (the argument or flag that runs one process per node).
+STEP_TIMEOUT_ONLY = ("only with %s, whose nodes wait for each step's frames; in one "
+                      "process the nodes run in lockstep")
+
+
 def _simulate(
     scenario: Scenario, config: BusConfig, processes: bool, realtime: bool,
     step_timeout: float | None, work_dir: Path | None, log_paths: Sequence[Path],
     log_names: list[str] | None, keys: Keys = None,
 ) -> RunResult:
+    if step_timeout is not None and not processes:
+        raise ParameterError(f"step_timeout: {STEP_TIMEOUT_ONLY % 'processes=True'}")
     started = time.perf_counter()
     key_map, key_file = _key_material(keys, scenario)
     if processes:

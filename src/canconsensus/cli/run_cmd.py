@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from canconsensus.api import write_run
+from canconsensus.api import STEP_TIMEOUT_ONLY, write_run
 from canconsensus.cli.bus_args import add_bus_arguments, bus_config, open_buses
 from canconsensus.cli.common import (
     FAULT_FLAGS,
@@ -84,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
             )
         if args.realtime:
             raise CanConsensusError("--realtime paces the bus; the reference loop has none")
+    if args.step_timeout is not None and not args.processes and not args.reference:
+        raise CanConsensusError(f"--step-timeout: {STEP_TIMEOUT_ONLY % '--processes'}")
     scenario = scenario_from_args(args)
     out: Path = args.out or Path("canconsensus-out") / scenario.name
     created = first_missing(out)  # the top folder this run makes, if it makes one

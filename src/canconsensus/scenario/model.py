@@ -637,7 +637,9 @@ def load_scenario(spec: str | Path) -> Scenario:
         source = str(path)
         if path.is_dir():
             raise ScenarioError(f"{source}: is a folder, not a scenario file")
-        if not path.is_file():
+        # Not is_file(): a FIFO or a shell's process substitution, <(...), is read as cat
+        # reads it (the nodes of --processes get a copy written to their run folder).
+        if not path.exists():
             names = ", ".join(BUILTIN_SCENARIOS)
             raise ScenarioError(f"{source}: no such scenario file (built-in scenarios: {names})")
         try:

@@ -13,7 +13,7 @@ from typing import Any
 
 import can
 
-from canconsensus.errors import CanConsensusError
+from canconsensus.errors import CanConsensusError, ScenarioError
 from canconsensus.network import socketcan
 from canconsensus.network.traffic import Clock
 from canconsensus.scenario.model import Scenario
@@ -22,6 +22,25 @@ from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS
 __all__ = ["BusConfig"]
 
 _run_ids = itertools.count()
+
+
+#: The bus options (python-can's flags) that set a key of the scenario's ``[can]``.
+_BUS_OPTIONS = {"bitrate": "-b/--bitrate", "fd": "--fd", "data_bitrate": "--data-bitrate"}
+
+
+def _blame_bus_option(
+    source: str, overrides: dict[str, Any], exc: ScenarioError
+) -> ScenarioError:
+    """A bad value that a bus option put in the scenario names the option, with its value
+    (the user never wrote ``can.data_bitrate`` in the scenario)."""
+    text = str(exc)
+    for key, option in _BUS_OPTIONS.items():
+        prefix = f"{source}: can.{key}:"
+        if key in overrides and text.startswith(prefix):
+            value = "" if overrides[key] is True else f" {overrides[key]}"
+            return ScenarioError(f"{option}{value} (sets can.{key} of {source}):"
+                                 f"{text[len(prefix):]}")
+    return exc
 
 
 @dataclass
@@ -39,6 +58,10 @@ class BusConfig:
         scenario's ``can.bitrate`` follows it, so the meter measures against it), else
         the scenario's (the timed bus runs at it). Hardware and OS buses get a bitrate
         only where one is named: a site's wiring sets its own."""
+        if self.plant_channel is not None and scenario.plant_io != "separate":
+            raise CanConsensusError(
+                f"--plant-channel {self.plant_channel}: {scenario.source} puts every frame on "
+                "one bus (can.plant_io = 'shared'); set can.plant_io = 'separate' for a second")
         kwargs = dict(self.kwargs)
         can_overrides: dict[str, Any] = {}
         if self.bitrate is not None and self.bitrate != scenario.bitrate:
@@ -54,7 +77,10 @@ class BusConfig:
                     f"--data-bitrate {data_bitrate}: needs CAN FD (--fd or can.fd = true)")
             can_overrides["data_bitrate"] = data_bitrate
         if can_overrides:
-            scenario = scenario.with_overrides(extra={"can": can_overrides})
+            try:
+                scenario = scenario.with_overrides(extra={"can": can_overrides})
+            except ScenarioError as exc:
+                raise _blame_bus_option(scenario.source, can_overrides, exc) from None
         if scenario.fd:
             kwargs["fd"] = True
             kwargs["data_bitrate"] = scenario.data_bitrate

@@ -39,6 +39,7 @@ decodes and measures about 2.3 to 2.8 times faster (CPU time) than
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -67,6 +68,7 @@ from canconsensus.network.ids import SYNC_ID, MessageClass
 from canconsensus.network.traffic import PEAK_WINDOW_S, TrafficMeter, as_sent
 from canconsensus.network.wire import data_frame_bits, message_frame_bits
 from canconsensus.plugins.mcap_log import read_attachments
+from canconsensus.report.run_folder import previous_run_files, remove_stale_outputs
 from canconsensus.scenario.model import Scenario, load_scenario
 from canconsensus.studies.logs import LOG_SUFFIXES, Damage, LogStream, read_log
 from canconsensus.studies.logs.candump import candump_records
@@ -518,6 +520,18 @@ def _check_time_span(path: Path, meter: TrafficMeter) -> float:
     return span
 
 
+def _check_not_a_run_folder(out: Path) -> None:
+    """One line if ``out`` holds a run's summary.json (its ``mode`` not ``replay``)."""
+    try:
+        earlier = json.loads((out / "summary.json").read_text("utf-8"))
+    except (OSError, ValueError):
+        return  # none, or not ours: written over as before
+    if isinstance(earlier, dict) and earlier.get("mode", "replay") != "replay":
+        raise CanConsensusError(
+            f"{out}: holds the output of a run (its summary.json); replay into another "
+            "folder (--out)")
+
+
 def replay(
     path: str | Path,
     *,
@@ -543,10 +557,14 @@ def replay(
     figures of the frames before the damage and a ``damage`` entry; a log without a
     single frame raises :class:`LogFormatError`.
 
-    With ``out_dir``, writes ``summary.json`` and (``plots=True``) the PNGs.
+    With ``out_dir``, writes ``summary.json`` and (``plots=True``) the PNGs, and takes
+    away those of an earlier replay there that it does not write again. A folder holding
+    a run's output (its summary.json) is refused: the replay would overwrite it.
     """
     p = Path(path)
     stream = read_log(p)  # checks suffix and existence first
+    if out_dir is not None:
+        _check_not_a_run_folder(Path(out_dir))
     attachments: dict[str, bytes] = {}
     if stream.format == "mcap":
         try:
@@ -601,9 +619,14 @@ def replay(
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise CanConsensusError(f"{out}: cannot create output folder: {exc}") from None
+        previous = previous_run_files(out)
+        written = plot_replay(meter, out) if plots else []
         if plots:
-            summary["plots"] = [str(x) for x in plot_replay(meter, out)]
+            summary["plots"] = [str(x) for x in written]
+        summary["files"] = sorted({p.name for p in written} | {"summary.json"})
         write_json(out / "summary.json", summary)
+        # a rerun with --no-plots into the same folder: the earlier log's plots go
+        remove_stale_outputs(out, previous, [*written, out / "summary.json"])
     return summary
 
 

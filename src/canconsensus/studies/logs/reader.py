@@ -35,8 +35,10 @@ def read_log(path: str | Path) -> LogStream:
         )
     if p.is_dir():
         raise LogFormatError(f"{p}: is a folder, not a log file")
-    if not p.is_file():
+    if not p.exists():
         raise LogFormatError(f"{p}: no such log file")
+    if not p.is_file():  # the readers seek (MCAP, BLF) and replay reads a log twice
+        raise LogFormatError(f"{p}: not a regular file (a FIFO or a device); give a log file")
     stream = LogStream(p, suffix[1:])
     readers: dict[str, Callable[[Path, LogStream], Iterator[can.Message]]] = {
         ".log": read_candump,

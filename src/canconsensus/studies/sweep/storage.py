@@ -1,5 +1,6 @@
 """The point files ``points/<id>.json``: a finished point is saved at once, and a rerun
-resumes from them (a file of another format or another point is not a result)."""
+resumes from them (a file of another format or another point, or a row without its
+parameters and figures, is not a result)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,17 @@ from pathlib import Path
 from typing import Any
 
 from canconsensus.files import write_json
-from canconsensus.studies.sweep.point import POINT_FORMAT
+from canconsensus.studies.sweep.point import (
+    COST_KEY,
+    ERROR_KEY,
+    PARAM_COLUMNS,
+    POINT_FORMAT,
+    TRAFFIC_COLUMNS,
+)
+
+#: What a saved row must hold to be a result: its parameters and the meter's figures
+#: (an edited or truncated row is run again rather than put in the results as blanks).
+ROW_KEYS = frozenset(PARAM_COLUMNS) | frozenset(TRAFFIC_COLUMNS) | {ERROR_KEY}
 
 
 def point_path(points_dir: Path, pid: str) -> Path:
@@ -25,7 +36,13 @@ def load_point(path: Path, pid: str) -> dict[str, Any] | None:
     if (not isinstance(data, dict) or data.get("format") != POINT_FORMAT
             or data.get("point_id") != pid or not isinstance(data.get("row"), dict)):
         return None
-    return data["row"]
+    row: dict[str, Any] = data["row"]
+    if row.get("point_id") != pid or not row.keys() >= ROW_KEYS:
+        return None
+    cost = row[COST_KEY]
+    if isinstance(cost, bool) or not isinstance(cost, int | float):
+        return None
+    return row
 
 
 def save_point(points_dir: Path, pid: str, row: dict[str, Any]) -> None:
