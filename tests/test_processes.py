@@ -65,6 +65,20 @@ def test_cli_processes_writes_outputs(tmp_path: Path) -> None:
     assert summary["mode"] == "processes/remote"
     assert summary["frames"] > 0
     assert (out / "trajectory.csv").exists()
+    # nodes/ (each node's result and stderr) is the run's: listed, and taken away by a
+    # later run into the folder that does not write it; a user's own folder stays
+    assert "nodes" in summary["files"]
+    assert (out / "nodes" / "plant.json").is_file()
+    (out / "mine").mkdir()
+    again = subprocess.run(
+        [sys.executable, "-m", "canconsensus", "run", "single", "--duration", "1",
+         "--no-plots", "--out", str(out)],
+        capture_output=True, text=True, timeout=300, check=False,
+    )
+    assert again.returncode == 0, again.stderr
+    assert not (out / "nodes").exists()
+    assert (out / "mine").is_dir()
+    assert "nodes" not in json.loads((out / "summary.json").read_text())["files"]
 
 
 @pytest.mark.skipif(VCAN_MISSING is not None, reason=str(VCAN_MISSING))

@@ -38,7 +38,7 @@ from canconsensus.sim.assemble import jitter_summary
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.lockstep import run_cosim
 from canconsensus.sim.nodes.base import bus_for_class
-from canconsensus.sim.processes import run_processes
+from canconsensus.sim.processes import NODES_FOLDER, run_processes
 from canconsensus.sim.reference import run_reference
 
 __all__ = ["DEFAULT_LOG_FORMATS", "design", "load_scenario", "reference", "replay", "run",
@@ -266,8 +266,11 @@ def write_run(
             result._summary["wall_time_s"] = time.perf_counter() - started
             previous = previous_run_files(out)
             staged: list[Path] = []
+            also = [p.name for p in log_paths]
+            if processes and not reference_loop:
+                also.append(NODES_FOLDER)
             write_run_outputs(result, staging, plots=pool if pool is not None else False,
-                              written=staged, also=[p.name for p in log_paths])
+                              written=staged, also=also)
         written: list[Path] = []
         with _interrupt_held():  # the whole run's files, or none of them
             for path in staged:
@@ -275,7 +278,8 @@ def write_run(
             for final, partial in zip(log_paths, partials, strict=True):
                 if partial.exists():
                     written.append(partial.replace(final))
-        remove_stale_outputs(out, previous, written)
+        folders = [out / NODES_FOLDER] if NODES_FOLDER in also else []
+        remove_stale_outputs(out, previous, [*written, *folders])
         done = True
         return result
     finally:

@@ -7,6 +7,7 @@ takes away the earlier run's files that it does not write again, and nothing els
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -15,8 +16,13 @@ from canconsensus.errors import CanConsensusError
 from canconsensus.files import write_json
 from canconsensus.report.plot_pool import PlotPool
 from canconsensus.report.summary import RunResult
+from canconsensus.sim.processes import NODES_FOLDER
 
-__all__ = ["previous_run_files", "remove_stale_outputs", "write_run_outputs"]
+__all__ = ["RUN_FOLDERS", "previous_run_files", "remove_stale_outputs", "write_run_outputs"]
+
+#: The folders a run writes (listed under ``files`` with its files), taken away whole by a
+#: later run that does not write them again; no other folder is ever removed.
+RUN_FOLDERS = frozenset({NODES_FOLDER})
 
 
 def write_run_outputs(
@@ -86,7 +92,12 @@ def remove_stale_outputs(
     removed = []
     for name in previous:
         path = out_dir / name
-        if name not in keep and path.is_file():
+        if name in keep:
+            continue
+        if path.is_file():
             path.unlink()
+            removed.append(path)
+        elif name in RUN_FOLDERS and path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
             removed.append(path)
     return removed

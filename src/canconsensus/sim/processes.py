@@ -33,6 +33,9 @@ LOOPBACK = "127.0.0.1"
 #: In a paced run, how much lower than the plant's the other nodes' priority is (nice).
 NODE_NICENESS = 5
 
+#: The folder of the run folder that holds each node's result file and its stderr.
+NODES_FOLDER = "nodes"
+
 
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -133,7 +136,7 @@ def run_processes(
     missing frame, so runs with injected losses want a short one.
     """
     work_dir.mkdir(parents=True, exist_ok=True)
-    nodes_dir = work_dir / "nodes"
+    nodes_dir = work_dir / NODES_FOLDER
     nodes_dir.mkdir(exist_ok=True)
     # the scenario as the bus flags leave it (--bitrate, --fd, --data-bitrate): the nodes
     # read it from this file
