@@ -1,4 +1,5 @@
-"""Writing files so that no reader ever sees half of one: atomic replace, JSON.
+"""Writing files so that no reader ever sees half of one: atomic replace, JSON; and
+reading TOML with a one-line error.
 
 Each file is written under a temporary name and renamed into place, so a folder never
 holds a half-written file; a file already there is replaced only once its successor is
@@ -11,10 +12,13 @@ import contextlib
 import json
 import math
 import os
+import tomllib
 from pathlib import Path
 from typing import Any
 
-__all__ = ["first_missing", "remove_empty_tree", "replace_text", "write_json"]
+from canconsensus.errors import first_line
+
+__all__ = ["first_missing", "loads_toml", "remove_empty_tree", "replace_text", "write_json"]
 
 
 def _clean(value: Any) -> Any:
@@ -67,6 +71,17 @@ def _is_open_descriptor(path: Path) -> bool:
 
 def write_json(path: Path, data: Any) -> None:
     replace_text(path, json.dumps(_clean(data), indent=2, sort_keys=False) + "\n")
+
+
+def loads_toml(text: str, where: str, error: type[Exception]) -> dict[str, Any]:
+    """``text`` parsed as TOML; malformed, it raises ``error`` with one line naming
+    ``where`` (``WHERE: not valid TOML: ...``)."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{where}: not valid TOML: {first_line(exc)}") from None
+    except RecursionError:  # tomllib parses nested arrays and tables by recursion
+        raise error(f"{where}: not valid TOML: nested too deeply") from None
 
 
 def first_missing(path: Path) -> Path | None:

@@ -9,7 +9,7 @@ from typing import Any
 
 from canconsensus.consensus.quantizers import QUANTIZER_NAMES
 from canconsensus.errors import CanConsensusError, ScenarioError
-from canconsensus.scenario.model import STATE_CODINGS, Scenario, load_scenario
+from canconsensus.scenario.model import STATE_CODINGS, Scenario, error_key, load_scenario
 
 #: The log formats a run writes (``run --log-format``, ``node logger --log``): python-can's
 #: writers chosen by suffix, and our MCAP writer.
@@ -283,18 +283,16 @@ FAULT_FLAGS = tuple((attr, flag) for attr, flag, key in _FLAG_KEYS if key.starts
 
 def _blame_flag(args: argparse.Namespace, source: str, exc: ScenarioError) -> ScenarioError:
     """An error in a key that a flag set names the flag (the user never wrote the key)."""
-    text = str(exc)
-    prefix = f"{source}: "
-    if not text.startswith(prefix):
+    found = error_key(exc, source)
+    if found is None:
         return exc
-    key = text[len(prefix):].partition(":")[0]
+    key, why = found
     for attr, flag, sets in _FLAG_KEYS:
         given = getattr(args, attr, None)
         if given is None or given is False or given == []:  # not given (0 is: `-b 0`)
             continue
         if key == sets or key.startswith((f"{sets}.", f"{sets}[")):
-            return ScenarioError(f"{flag} (sets {key} of {source}): "
-                                 f"{text[len(prefix) + len(key) + 1:].strip()}")
+            return ScenarioError(f"{flag} (sets {key} of {source}): {why.strip()}")
     return exc
 
 

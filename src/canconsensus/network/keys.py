@@ -34,12 +34,12 @@ import os
 import re
 import secrets
 import stat
-import tomllib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 
 from canconsensus.consensus.roles import sending_nodes
-from canconsensus.errors import KeyFileError, ParameterError, first_line
+from canconsensus.errors import KeyFileError, ParameterError
+from canconsensus.files import loads_toml
 
 __all__ = [
     "KEY_BYTES",
@@ -251,12 +251,7 @@ def _toml_type(value: object) -> str:
 
 
 def _parse(text: str, source: str) -> dict[str, bytes]:
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise KeyFileError(f"{source}: not valid TOML: {first_line(exc)}") from None
-    except RecursionError:  # tomllib parses nested arrays and tables by recursion
-        raise KeyFileError(f"{source}: not valid TOML: nested too deeply") from None
+    raw = loads_toml(text, source, KeyFileError)
     for top in raw:
         if top not in _TOP_KEYS:
             raise KeyFileError(

@@ -553,20 +553,23 @@ class TrafficMeter:
         duration = self.duration_s()
         per_s = (lambda x: x / duration) if duration > 0 else (lambda x: math.nan)
         data_bits = self.wire_bits_data
-        if not data_bits:  # classic CAN (or FD without BRS): time on the wire is bits/bitrate
-            bus_load = per_s(self.wire_bits) / bitrate
-        else:
-            bus_load = per_s(self.bus_time_s(self.wire_bits, data_bits, bitrate))
+
+        def phases(bits: int, data: int) -> dict[str, Any]:
+            return {"wire_bits_nominal": bits - data, "wire_bits_data": data,
+                    "bus_time_s": self.bus_time_s(bits, data, bitrate)}
+
+        def load(bits: int, data: int) -> float:
+            """Time on the wire per second; classic CAN (or FD without BRS): bits/bitrate."""
+            return per_s(bits) / bitrate if not data else per_s(self.bus_time_s(bits, data,
+                                                                                 bitrate))
+
+        bus_load = load(self.wire_bits, data_bits)
         backbone = sum(self.by_class[k]["wire_bits"] for k in BACKBONE_CLASSES)
         by_channel = {
             k: {"frames": v["frames"], "wire_bits": v["wire_bits"],
-                "wire_bits_nominal": v["wire_bits"] - v["wire_bits_data"],
-                "wire_bits_data": v["wire_bits_data"],
-                "bus_time_s": self.bus_time_s(v["wire_bits"], v["wire_bits_data"], bitrate),
+                **phases(v["wire_bits"], v["wire_bits_data"]),
                 "bits_per_second": per_s(v["wire_bits"]),
-                "bus_load": (per_s(v["wire_bits"]) / bitrate if not v["wire_bits_data"]
-                             else per_s(self.bus_time_s(v["wire_bits"], v["wire_bits_data"],
-                                                        bitrate)))}
+                "bus_load": load(v["wire_bits"], v["wire_bits_data"])}
             for k, v in sorted(self.by_channel.items())
         }
         if len(by_channel) > 1:
@@ -577,10 +580,6 @@ class TrafficMeter:
             peak = max(self._peak_load(bitrate, k) for k in by_channel)
         else:
             peak = self._peak_load(bitrate)
-
-        def phases(bits: int, data: int) -> dict[str, Any]:
-            return {"wire_bits_nominal": bits - data, "wire_bits_data": data,
-                    "bus_time_s": self.bus_time_s(bits, data, bitrate)}
 
         out: dict[str, Any] = {
             "frames": self.frames,

@@ -9,7 +9,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -25,6 +24,7 @@ from canconsensus.consensus.roles import Role, node_name
 from canconsensus.consensus.statecodec import DifferentialCoding
 from canconsensus.consensus.zoom import ZoomSchedule
 from canconsensus.errors import CanConsensusError, ScenarioError, first_line
+from canconsensus.files import loads_toml
 from canconsensus.scenario.attacks import (
     SPOOFABLE,
     AttackPlan,
@@ -37,7 +37,7 @@ from canconsensus.scenario.attacks import (
 from canconsensus.scenario.faults import BusFault, FaultPlan, SilentInterval
 from canconsensus.scenario.sections import KEYS, defaults
 
-__all__ = ["BUILTIN_SCENARIOS", "STATE_CODINGS", "Scenario", "load_scenario"]
+__all__ = ["BUILTIN_SCENARIOS", "STATE_CODINGS", "Scenario", "error_key", "load_scenario"]
 
 BUILTIN_SCENARIOS = ("paper", "single")
 #: The fastest CAN FD data phase a scenario may ask for (ISO 11898-2 transceivers: 8 Mbit/s
@@ -144,6 +144,18 @@ class _Checker:
             if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
                 raise self.fail(where, f"must hold finite numbers, got {x!r}")
         return tuple(float(x) for x in value)
+
+
+def error_key(exc: ScenarioError, source: str) -> tuple[str, str] | None:
+    """(key, what is wrong) of an error about one key of scenario ``source``, as
+    :meth:`_Checker.fail` words it (``SOURCE: KEY: WHY``); None for any other error. For
+    callers that reword it: an override flag names itself rather than the key it set."""
+    prefix = f"{source}: "
+    text = str(exc)
+    if not text.startswith(prefix):
+        return None
+    key, _, why = text[len(prefix):].partition(":")
+    return key, why
 
 
 @dataclass(frozen=True)
@@ -646,13 +658,7 @@ def load_scenario(spec: str | Path) -> Scenario:
             text = path.read_text("utf-8")
         except (OSError, UnicodeDecodeError) as exc:
             raise ScenarioError(f"{source}: cannot read: {exc}") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    except RecursionError:  # tomllib parses nested arrays and tables by recursion
-        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
-    return Scenario.from_dict(raw, source)
+    return Scenario.from_dict(loads_toml(text, source, ScenarioError), source)
 
 
 def _toml_value(value: Any) -> str:

@@ -16,7 +16,7 @@ import can
 from canconsensus.errors import CanConsensusError, ScenarioError
 from canconsensus.network import socketcan
 from canconsensus.network.traffic import Clock
-from canconsensus.scenario.model import Scenario
+from canconsensus.scenario.model import Scenario, error_key
 from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS
 
 __all__ = ["BusConfig"]
@@ -33,14 +33,14 @@ def _blame_bus_option(
 ) -> ScenarioError:
     """A bad value that a bus option put in the scenario names the option, with its value
     (the user never wrote ``can.data_bitrate`` in the scenario)."""
-    text = str(exc)
-    for key, option in _BUS_OPTIONS.items():
-        prefix = f"{source}: can.{key}:"
-        if key in overrides and text.startswith(prefix):
-            value = "" if overrides[key] is True else f" {overrides[key]}"
-            return ScenarioError(f"{option}{value} (sets can.{key} of {source}):"
-                                 f"{text[len(prefix):]}")
-    return exc
+    found = error_key(exc, source)
+    if found is None:
+        return exc
+    section, _, key = found[0].partition(".")
+    if section != "can" or key not in overrides or key not in _BUS_OPTIONS:
+        return exc
+    value = "" if overrides[key] is True else f" {overrides[key]}"
+    return ScenarioError(f"{_BUS_OPTIONS[key]}{value} (sets can.{key} of {source}):{found[1]}")
 
 
 @dataclass

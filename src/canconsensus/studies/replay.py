@@ -43,7 +43,6 @@ import json
 import logging
 import math
 import time
-import tomllib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -61,7 +60,7 @@ from canconsensus.errors import (
     ParameterError,
     ScenarioError,
 )
-from canconsensus.files import write_json
+from canconsensus.files import loads_toml, write_json
 from canconsensus.network.codec import CatalogueEntry, Decoded, FrameCodec
 from canconsensus.network.dbc import build_database, check_database, read_dbc
 from canconsensus.network.ids import SYNC_ID, MessageClass
@@ -69,7 +68,7 @@ from canconsensus.network.traffic import PEAK_WINDOW_S, TrafficMeter, as_sent
 from canconsensus.network.wire import data_frame_bits, message_frame_bits
 from canconsensus.plugins.mcap_log import read_attachments
 from canconsensus.report.run_folder import previous_run_files, remove_stale_outputs
-from canconsensus.scenario.model import Scenario, load_scenario
+from canconsensus.scenario.model import Scenario, error_key, load_scenario
 from canconsensus.studies.logs import LOG_SUFFIXES, Damage, LogStream, read_log
 from canconsensus.studies.logs.candump import candump_records
 from canconsensus.studies.logs.stream import exc_line
@@ -104,11 +103,10 @@ def _scenario_for(
     if raw is not None:
         where = f"{path}:{SCENARIO_ATTACHMENT}"
         try:
-            data = tomllib.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
             raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
-        except RecursionError:  # tomllib parses nested arrays and tables by recursion
-            raise ScenarioError(f"{where}: not valid TOML: nested too deeply") from None
+        data = loads_toml(text, where, ScenarioError)
         if scenario is not None:
             LOG.info("%s: using the scenario attached to the log, not %s", path, scenario)
         return Scenario.from_dict(data, where), where
@@ -264,13 +262,11 @@ def _at_bitrate(scenario: Scenario, bitrate: int | None, data_bitrate: int | Non
     try:
         return scenario.with_overrides(extra={"can": given})
     except ScenarioError as exc:
-        text = str(exc)
-        for key in given:
-            marker = f"can.{key}: "
-            if marker in text:
-                raise ParameterError(
-                    f"{key.replace('_', ' ')}: {text.split(marker, 1)[1]}"
-                ) from None
+        found = error_key(exc, scenario.source)
+        if found is not None:
+            section, _, key = found[0].partition(".")
+            if section == "can" and key in given:
+                raise ParameterError(f"{key.replace('_', ' ')}: {found[1].strip()}") from None
         raise
 
 

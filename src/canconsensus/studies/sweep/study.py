@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from canconsensus.consensus.quantizers import MAX_INPUT_BITS
 from canconsensus.errors import ScenarioError
+from canconsensus.files import loads_toml
 from canconsensus.scenario.model import Scenario, load_scenario
 from canconsensus.studies.sweep.grid import CAN_MODES, DATA_BITRATE_RANGE, SWEEP_KINDS
 from canconsensus.studies.sweep.point import X_AXES
@@ -39,15 +39,12 @@ def load_study(path: Path) -> dict[str, Any]:
     """
     source = str(path)
     try:
-        raw = tomllib.loads(Path(path).read_text("utf-8-sig"))  # a BOM is not TOML's
+        text = Path(path).read_text("utf-8-sig")  # a BOM is not TOML's
     except FileNotFoundError:
         raise ScenarioError(f"{source}: no such study file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{source}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    except RecursionError:  # tomllib parses nested arrays and tables by recursion
-        raise ScenarioError(f"{source}: not valid TOML: nested too deeply") from None
+    raw = loads_toml(text, source, ScenarioError)
     table = raw.get("sweep")
     if not isinstance(table, dict):
         raise ScenarioError(f"{source}: sweep: missing [sweep] table")
