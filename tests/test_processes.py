@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
 import pytest
 
 from canconsensus.scenario.model import Scenario
@@ -109,3 +110,37 @@ def test_processes_log_injected_faults_in_mcap(tmp_path: Path, paper: Scenario) 
         lost = sum(1 for _, _, m in make_reader(fh).iter_messages(topics=["/can/faults"])
                    if json.loads(m.data)["kind"] == "lost")
     assert lost == result.counters["frames_dropped"]
+
+
+def test_remote_server_forwards_a_node_only_the_frames_it_listens_to(paper: Scenario) -> None:
+    """python-can-remote filters on its server only by the bus request's filters: a node's
+    remote bus opens with its acceptance filters, so what it ignores never crosses the
+    socket (as SocketCAN's kernel filters keep it out of the process)."""
+    from canconsensus.network.codec import FrameCodec
+    from canconsensus.network.dbc import build_database
+    from canconsensus.network.ids import CMD_BASE, SENSOR_BASE, SYNC_ID
+    from canconsensus.sim.lockstep import acceptance_filters
+    from canconsensus.sim.nodes.base import BACKBONE
+    from canconsensus.sim.processes import remote_server
+
+    codec = FrameCodec(build_database(paper), paper)
+    assert acceptance_filters("logger", None, paper, codec) is None  # it records everything
+    filters = acceptance_filters("follower", 1, paper, codec)
+    assert filters is not None
+    wanted = {f["can_id"] for f in filters}
+    assert {SYNC_ID, SENSOR_BASE + 1} <= wanted
+    assert not {CMD_BASE + 1, CMD_BASE + 2, SENSOR_BASE + 2} & wanted
+    with remote_server("test-remote-filters") as url:
+        config = BusConfig("remote", url)
+        follower = config.open_for(paper, filters)[BACKBONE]
+        plant = config.open(url)
+        try:
+            for aid in (CMD_BASE + 2, SENSOR_BASE + 2, SYNC_ID, SENSOR_BASE + 1):
+                plant.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+            got = []
+            while (msg := follower.recv(1.0)) is not None:
+                got.append(msg.arbitration_id)
+        finally:
+            follower.shutdown()
+            plant.shutdown()
+    assert got == [SYNC_ID, SENSOR_BASE + 1]

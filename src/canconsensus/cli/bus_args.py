@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import can
 import can.cli
@@ -10,6 +12,9 @@ import can.cli
 from canconsensus.errors import CanConsensusError, first_line
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.buses import BusConfig
+
+if TYPE_CHECKING:
+    from can.typechecking import CanFilter
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,10 +50,12 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     )
 
 
-def open_buses(config: BusConfig, scenario: Scenario) -> dict[str, can.BusABC]:
+def open_buses(
+    config: BusConfig, scenario: Scenario, filters: Sequence[CanFilter] | None = None
+) -> dict[str, can.BusABC]:
     """:meth:`BusConfig.open_for`, with a bus that will not open as one line naming -i/-c."""
     try:
-        return config.open_for(scenario)
+        return config.open_for(scenario, filters)
     except (OSError, can.CanError, ValueError, TypeError) as exc:
         raise _open_error(config, config.channel, exc) from None
 

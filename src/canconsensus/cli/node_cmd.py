@@ -18,7 +18,7 @@ from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database
 from canconsensus.network.keys import load_run_keys
 from canconsensus.scenario.model import Scenario, load_scenario
-from canconsensus.sim.lockstep import make_node, secoc_keys
+from canconsensus.sim.lockstep import acceptance_filters, make_node, secoc_keys
 from canconsensus.sim.node_runner import run_node, write_node_result
 from canconsensus.sim.nodes.logger import LoggerNode
 
@@ -166,7 +166,11 @@ def run(args: argparse.Namespace) -> int:
         keys = load_run_keys(args.keys, scenario.graph.n_agents)
     if args.role not in ("logger", "attacker"):
         keys = secoc_keys(scenario, codec, keys)
-    buses = open_buses(config, scenario)
+    # python-can-remote filters on its server only by the bus request's filters: without
+    # them every node took every frame off its socket, most of them only to drop them
+    filters = (acceptance_filters(args.role, agent, scenario, codec)
+               if config.interface == "remote" else None)
+    buses = open_buses(config, scenario, filters)
     try:
         node = make_node(
             args.role, agent, scenario, codec, buses, realtime=args.realtime,

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -18,6 +19,9 @@ from canconsensus.network import socketcan
 from canconsensus.network.traffic import Clock
 from canconsensus.scenario.model import Scenario, error_key
 from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS
+
+if TYPE_CHECKING:
+    from can.typechecking import CanFilter
 
 __all__ = ["BusConfig"]
 
@@ -100,13 +104,26 @@ class BusConfig:
             plant_channel = f"{channel}-plant"
         return BusConfig(self.interface, channel, plant_channel, self.bitrate, dict(self.kwargs))
 
-    def open(self, channel: str | None, *, virtual_time: bool = True) -> can.BusABC:
+    def open(
+        self, channel: str | None, *, virtual_time: bool = True,
+        filters: Sequence[CanFilter] | None = None,
+    ) -> can.BusABC:
         """A python-can bus on ``channel`` (None: the interface's default channel).
 
         ``virtual_time``: frames on the virtual bus keep the timestamps their senders
         gave them (a node's step time) instead of the time of sending.
+
+        ``filters``: the acceptance filters of the node that will own the bus
+        (:meth:`Node.acceptance_filters <canconsensus.sim.nodes.base.Node.acceptance_filters>`),
+        used where they can only be given at opening: a python-can-remote server filters
+        what it forwards to a client only by the filters of the client's bus request
+        (``set_filters`` later filters in the client, after every frame has crossed the
+        socket: a node then spends most of its time taking frames it drops). Every other
+        interface gets them from :meth:`Node.install_filters`.
         """
         kwargs: dict[str, Any] = dict(self.kwargs)
+        if filters is not None and self.interface == "remote":
+            kwargs["can_filters"] = list(filters)
         if self.interface == "timed":
             kwargs.setdefault("clock", "virtual")  # the lockstep driver owns the segment's time
         if virtual_time and self.interface in ("virtual", "remote"):
@@ -140,8 +157,12 @@ class BusConfig:
             return Clock.TIMESTAMPS
         return Clock.STEPS
 
-    def open_for(self, scenario: Scenario) -> dict[str, can.BusABC]:
-        buses = {BACKBONE: self.open(str(self.channel))}
+    def open_for(
+        self, scenario: Scenario, filters: Sequence[CanFilter] | None = None
+    ) -> dict[str, can.BusABC]:
+        """A node's buses: the backbone, and the plant I/O bus if the scenario has one
+        (``filters``: as :meth:`open`)."""
+        buses = {BACKBONE: self.open(str(self.channel), filters=filters)}
         if scenario.plant_io == "separate":
-            buses[PLANT_BUS] = self.open(str(self.plant_channel))
+            buses[PLANT_BUS] = self.open(str(self.plant_channel), filters=filters)
         return buses

@@ -14,7 +14,7 @@ import dataclasses
 import gc
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -26,7 +26,7 @@ from canconsensus.scenario.model import Scenario
 from canconsensus.sim.assemble import assemble
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.nodes.attacker import AttackerNode
-from canconsensus.sim.nodes.base import Node
+from canconsensus.sim.nodes.base import BACKBONE, Node
 from canconsensus.sim.nodes.controller import make_agent_node
 from canconsensus.sim.nodes.logger import LoggerNode
 from canconsensus.sim.nodes.plant import PlantNode
@@ -34,7 +34,10 @@ from canconsensus.sim.reference import SimResult
 from canconsensus.sim.timed_lockstep import BusFaults, drive_timed, segments_of, timing_summary
 from canconsensus.sim.wall_lockstep import drive_wall
 
-__all__ = ["make_node", "run_cosim", "secoc_keys"]
+if TYPE_CHECKING:
+    from can.typechecking import CanFilter
+
+__all__ = ["acceptance_filters", "make_node", "run_cosim", "secoc_keys"]
 
 
 def secoc_keys(
@@ -98,6 +101,22 @@ def make_node(
         node.verify_with(keys)
     node.install_filters()
     return node
+
+
+def acceptance_filters(
+    role: str, agent: int | None, scenario: Scenario, codec: FrameCodec
+) -> list[CanFilter] | None:
+    """The acceptance filters of ``role``'s node (:meth:`Node.acceptance_filters`) before
+    its buses are open (None: the logger, which records every frame), for a bus that takes
+    them only when it opens (:meth:`BusConfig.open`). Found by building the node on a bus
+    of its own in this process: which IDs a node listens to is its own business."""
+    if role == "logger":
+        return None
+    probe = can.Bus(interface="virtual", channel=f"canconsensus-probe-{id(codec)}")
+    try:
+        return make_node(role, agent, scenario, codec, {BACKBONE: probe}).acceptance_filters()
+    finally:
+        probe.shutdown()
 
 
 def _node_roles(scenario: Scenario) -> list[tuple[str, int | None]]:

@@ -68,7 +68,12 @@ def run_node(
                 node.receive(msg, bus)  # type: ignore[attr-defined]
             else:
                 node.handle(msg)
-        if origin is not None and time.perf_counter() >= close_at and not node.done:
+        # The period of the step open now, not of the one open when the wait began: a
+        # step completed by the frames just taken has opened the next one, at its time.
+        # (Checked against the old step, that new step was closed at once, as if its
+        # frames were missing: half the steps of a paced run, every frame of them late.)
+        if (origin is not None and not node.done
+                and time.perf_counter() >= origin + (node.step + 1) * node.period):
             node.on_deadline()  # the period is over: close the step, open the next
             waited = 0.0
             continue

@@ -31,7 +31,10 @@ from canconsensus.network.ids import (
 )
 from canconsensus.scenario.model import Scenario
 
-if TYPE_CHECKING:  # cryptography only where frames are verified
+if TYPE_CHECKING:
+    from can.typechecking import CanFilter
+
+    # cryptography only where frames are verified
     from canconsensus.network.secoc import SecocReceiver
 
 __all__ = ["BACKBONE", "PLANT_BUS", "SLOT_BITS", "Node", "Waker", "bus_for_class", "slot_of"]
@@ -223,19 +226,25 @@ class Node(Waker):
                 if self.accepts(Decoded(kind, agent, {}))}
         return slots
 
+    def acceptance_filters(self) -> list[CanFilter]:
+        """python-can acceptance filters that pass exactly the IDs this node listens to."""
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                for i in sorted(self.wanted_ids)]
+
     def install_filters(self) -> None:
         """Give the wanted IDs to every bus that filters in hardware or in the kernel.
 
         python-can buses that do (SocketCAN, our timed bus, ...) implement the
         ``_apply_filters`` hook; frames this node ignores then never reach it.
         Where python-can would filter in Python (virtual), the node's own ID
-        check is cheaper, so nothing is installed.
+        check is cheaper, so nothing is installed. (A python-can-remote bus gets
+        its filters when it is opened: see :meth:`BusConfig.open
+        <canconsensus.sim.buses.BusConfig.open>`.)
         """
-        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
-                   for i in sorted(self.wanted_ids)]
+        filters = self.acceptance_filters()
         for bus in self.unique_buses():
             if type(bus)._apply_filters is not can.BusABC._apply_filters:
-                bus.set_filters(filters)  # type: ignore[arg-type]
+                bus.set_filters(filters)
 
     @property
     def e2e_status(self) -> Counter[str]:
