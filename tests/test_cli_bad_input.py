@@ -712,21 +712,25 @@ def test_a_node_gives_up_after_its_start_timeout(main_line: MainLine) -> None:
     assert line.endswith("leader: no first frame for 1 s"), line
 
 
+@pytest.mark.parametrize("paced", [(), ("--realtime",)], ids=["unpaced", "paced"])
 def test_a_logger_that_never_hears_a_frame_leaves_its_log_files_alone(
-    main_line: MainLine, tmp_path: Path
+    main_line: MainLine, tmp_path: Path, paced: tuple[str, ...]
 ) -> None:
     """`node logger --log FILE` on a silent bus gives up after --start-timeout; the files it
-    was given, an earlier capture, are as they were (they used to be emptied at its start)."""
+    was given, an earlier capture, are as they were (they used to be emptied at its start).
+    Paced, its writer opens the files before the run, under staging names: gone too."""
     logs = {tmp_path / "keep.log": b"(0.000000) can0 080#0000 R\n",
             tmp_path / "keep.mcap": b"an earlier capture"}
     for path, data in logs.items():
         path.write_bytes(data)
     code, line = main_line("node", "logger", "paper", "-i", "virtual", "-c", "silent-logger",
-                           "--start-timeout", "1", *[a for p in logs for a in ("--log", str(p))])
+                           "--start-timeout", "1", *paced,
+                           *[a for p in logs for a in ("--log", str(p))])
     assert code == 1
     assert line.endswith("logger: no first frame for 1 s"), line
     for path, data in logs.items():
         assert path.read_bytes() == data, path
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.log", "keep.mcap"]
 
 
 def test_ctrl_c_while_the_run_folder_is_written_keeps_the_earlier_run_whole(

@@ -75,8 +75,10 @@ def open_writers(
     return writers
 
 
-def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str | None) -> None:
-    """The writer process: frames and fault events in, log files out."""
+def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str | None,
+           open_at_start: bool = False) -> None:
+    """The writer process: frames and fault events in, log files out (opened at the first
+    frames, or before it says it is ready with ``open_at_start``)."""
     # Ctrl-C reaches the whole process group. The parent decides what an interrupt
     # means and closes the pipe; the writer finishes writing what reached it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -90,12 +92,21 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
 
     writers: list[can.Listener] = []
     opened = False
+    # The files replace an earlier log of the same name only at the first frames: a logger
+    # that gives up before a frame came (`node logger` with no bus traffic) leaves the
+    # files it was given as they were. Opened at the start, they are written under a
+    # staging name (same folder and suffix) and renamed then; unused, they are removed.
+    staged: list[Path] = []
     error: str | None = None
     try:
         database = (
             cantools.database.load_string(dbc_text, database_format="dbc") if dbc_text else None
         )
-        conn.send(("ready", None))  # imports done
+        if open_at_start:
+            staged = [_staging_name(Path(p)) for p in paths]
+            writers = open_writers(staged, scenario_toml, dbc_text, database)
+            opened = True
+        conn.send(("ready", None))  # imports done (and the files open, if asked)
         while True:
             try:
                 item = conn.recv()
@@ -105,11 +116,12 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                 break
             kind, payload = item
             if not opened:
-                # The files are opened (and an earlier log of the same name replaced) by the
-                # first frames: a logger that gives up before a frame came (`node logger`
-                # with no bus traffic) leaves the files it was given as they were.
                 writers = open_writers(paths, scenario_toml, dbc_text, database)
                 opened = True
+            if staged:  # open files keep being written under their new names
+                for stage, path in zip(staged, paths, strict=True):
+                    os.replace(stage, path)
+                staged = []
             if kind == "frames":
                 for frame in map(Frame._make, payload):
                     msg = can.Message(
@@ -136,8 +148,18 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                 writer.stop()
             except Exception as exc:
                 error = error or f"{type(exc).__name__}: {exc}"
+        for stage in staged:  # opened at the start, and no frame came
+            with contextlib.suppress(OSError):
+                stage.unlink()
     with contextlib.suppress(BrokenPipeError, OSError):  # a parent that is gone
         conn.send(("done", error))
+
+
+def _staging_name(path: Path) -> Path:
+    """Where a log opened before its first frame is written until then: a hidden file
+    beside ``path`` (a rename within the folder), ending as ``path`` does (python-can
+    picks the writer by the suffixes)."""
+    return path.with_name(f".{os.getpid()}-opening-{path.name}")
 
 
 class LogWriterProcess:
@@ -150,12 +172,16 @@ class LogWriterProcess:
     """
 
     def __init__(
-        self, paths: Sequence[Path], scenario_toml: str, dbc_text: str | None
+        self, paths: Sequence[Path], scenario_toml: str, dbc_text: str | None,
+        *, open_at_start: bool = False,
     ) -> None:
+        """``open_at_start``: the writer opens the files before it is ready (see
+        :meth:`wait_ready`) rather than at the first frames."""
         ctx = mp.get_context("spawn")  # no fork of a process that may hold threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
-            target=_serve, args=(child, [str(p) for p in paths], scenario_toml, dbc_text),
+            target=_serve,
+            args=(child, [str(p) for p in paths], scenario_toml, dbc_text, open_at_start),
             name="canconsensus-log-writer",
         )
         # The child ignores SIGINT from its first instruction: it inherits the ignored
@@ -190,7 +216,7 @@ class LogWriterProcess:
 
     def wait_ready(self, timeout: float = 300.0) -> None:
         """Wait until the writer process has started: imports done (it opens the files at
-        the first frames).
+        the first frames, or by now with ``open_at_start``).
 
         A run paced by the wall clock waits for this before its first step: the writer's
         start-up takes most of a second of a core, which on a small machine it would

@@ -52,8 +52,12 @@ class LoggerNode(Node):
             self._channel_names[id(self.buses[PLANT_BUS])] = PLANT_BUS
         if log_paths and writer_process:
             # In one process with every other node: write on the other core.
-            self.writer_process = LogWriterProcess(log_paths, self.scenario.to_toml(), dbc_text)
-            if self.realtime:  # its start-up must not share the cores with the paced steps
+            # Paced, its start-up must not share the cores with the paced steps: not its
+            # imports, nor opening the files (some 70 ms of a core at the first frames,
+            # the first periods' frames late), so the files open before the run starts.
+            self.writer_process = LogWriterProcess(
+                log_paths, self.scenario.to_toml(), dbc_text, open_at_start=self.realtime)
+            if self.realtime:
                 self.writer_process.wait_ready()
         elif log_paths:
             self.writers = open_writers(log_paths, self.scenario.to_toml(), dbc_text,
