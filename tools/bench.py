@@ -495,12 +495,15 @@ REALTIME_DURATION_S = 5.0
 
 def _realtime_jitter(flags: Sequence[str], tmp: Path, index: int) -> dict[str, float]:
     """``canconsensus run paper --realtime --duration 5 --no-plots FLAGS``: summary.json's
-    SYNC period jitter, in ms."""
+    SYNC period jitter, in ms, and its ``frames_late`` (frames that came after their
+    period's end: what the pacing of the other nodes costs the plant and each other)."""
     out = tmp / f"realtime-{index}"
     _canconsensus("run", "paper", "--realtime", "--duration", f"{REALTIME_DURATION_S:g}",
                   "--no-plots", *flags, "--out", str(out))
-    jitter = json.loads((out / "summary.json").read_text("utf-8"))["period_jitter_s"]
-    return {key: 1e3 * float(jitter[key]) for key in ("p50", "p99", "max")}
+    summary = json.loads((out / "summary.json").read_text("utf-8"))
+    jitter = summary["period_jitter_s"]
+    return {**{key: 1e3 * float(jitter[key]) for key in ("p50", "p99", "max")},
+            "frames_late": float(summary["frames_late"])}
 
 
 #: The paced runs: key prefix and the flags of each.
@@ -581,6 +584,9 @@ def bench_realtime(repeats: int) -> dict[str, Any]:
     for prefix, figures in runs.items():
         for key in ("p50", "p99", "max"):
             out[f"{prefix}_{key}_ms"] = statistics.median(r[key] for r in figures)
+        if prefix in REALTIME_RUNS:  # realtime_frames_late, realtime_frames_late_processes, ...
+            out[prefix.replace("realtime_jitter", "realtime_frames_late")] = statistics.median(
+                r["frames_late"] for r in figures)
     out["realtime_loadavg"] = statistics.median(load)
     if ticks_before is not None and ticks_after is not None:
         out["realtime_steal_share"] = _steal_share(ticks_before, ticks_after)
