@@ -166,10 +166,8 @@ def run(args: argparse.Namespace) -> int:
         keys = load_run_keys(args.keys, scenario.graph.n_agents)
     if args.role not in ("logger", "attacker"):
         keys = secoc_keys(scenario, codec, keys)
-    # python-can-remote filters on its server only by the bus request's filters: without
-    # them every node took every frame off its socket, most of them only to drop them
     filters = (acceptance_filters(args.role, agent, scenario, codec)
-               if config.interface == "remote" else None)
+               if config.filters_at_open else None)
     buses = open_buses(config, scenario, filters)
     try:
         node = make_node(

@@ -104,6 +104,15 @@ class BusConfig:
             plant_channel = f"{channel}-plant"
         return BusConfig(self.interface, channel, plant_channel, self.bitrate, dict(self.kwargs))
 
+    @property
+    def filters_at_open(self) -> bool:
+        """Whether a node's acceptance filters must be given when its bus opens: a
+        python-can-remote server filters what it forwards to a client only by the filters
+        of the client's bus request (``set_filters`` later filters in the client, after
+        every frame has crossed the socket: a node then spends most of its time taking
+        frames it drops)."""
+        return self.interface == "remote"
+
     def open(
         self, channel: str | None, *, virtual_time: bool = True,
         filters: Sequence[CanFilter] | None = None,
@@ -115,14 +124,11 @@ class BusConfig:
 
         ``filters``: the acceptance filters of the node that will own the bus
         (:meth:`Node.acceptance_filters <canconsensus.sim.nodes.base.Node.acceptance_filters>`),
-        used where they can only be given at opening: a python-can-remote server filters
-        what it forwards to a client only by the filters of the client's bus request
-        (``set_filters`` later filters in the client, after every frame has crossed the
-        socket: a node then spends most of its time taking frames it drops). Every other
-        interface gets them from :meth:`Node.install_filters`.
+        for an interface that takes them only at opening (:attr:`filters_at_open`); every
+        other interface gets them from :meth:`Node.install_filters`, and ignores these.
         """
         kwargs: dict[str, Any] = dict(self.kwargs)
-        if filters is not None and self.interface == "remote":
+        if filters is not None and self.filters_at_open:
             kwargs["can_filters"] = list(filters)
         if self.interface == "timed":
             kwargs.setdefault("clock", "virtual")  # the lockstep driver owns the segment's time
