@@ -733,6 +733,25 @@ def test_a_logger_that_never_hears_a_frame_leaves_its_log_files_alone(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.log", "keep.mcap"]
 
 
+def test_a_paced_logger_that_cannot_open_a_log_names_the_path_it_was_given(
+    main_line: MainLine, tmp_path: Path
+) -> None:
+    """Paced, the writer opens its files before the run, under staging names. One it cannot
+    open is one line naming the `--log` path (it used to name the hidden staging file), exit
+    1; the other log given, an earlier capture, is as it was, and no staged file is left."""
+    keep = tmp_path / "keep.log"
+    keep.write_bytes(b"(0.000000) can0 080#0000 R\n")
+    missing = Path("/proc/self/run.mcap")  # the folder exists; no file can be made in it
+    code, line = main_line("node", "logger", "paper", "-i", "virtual", "-c", "unopenable-log",
+                           "--start-timeout", "1", "--realtime",
+                           "--log", str(keep), "--log", str(missing))
+    assert code == 1
+    assert line.endswith(f"No such file or directory: '{missing}'"), line
+    assert "opening" not in line, line
+    assert keep.read_bytes() == b"(0.000000) can0 080#0000 R\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.log"]
+
+
 def test_ctrl_c_while_the_run_folder_is_written_keeps_the_earlier_run_whole(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -64,14 +64,20 @@ def open_writers(
 ) -> list[can.Listener]:
     """``can.Logger`` writers chosen by suffix; MCAP gets the scenario and DBC attached."""
     writers: list[can.Listener] = []
-    for path in paths:
-        extra: dict[str, Any] = {}
-        if Path(path).suffix.lower() == ".mcap":
-            attachments = {"scenario.toml": scenario_toml}
-            if dbc_text is not None:
-                attachments["network.dbc"] = dbc_text
-            extra = {"database": database, "attachments": attachments}
-        writers.append(can.Logger(str(path), **extra))
+    try:
+        for path in paths:
+            extra: dict[str, Any] = {}
+            if Path(path).suffix.lower() == ".mcap":
+                attachments = {"scenario.toml": scenario_toml}
+                if dbc_text is not None:
+                    attachments["network.dbc"] = dbc_text
+                extra = {"database": database, "attachments": attachments}
+            writers.append(can.Logger(str(path), **extra))
+    except BaseException:  # the ones already open are closed, then the error goes on
+        for writer in writers:
+            with contextlib.suppress(Exception):
+                writer.stop()
+        raise
     return writers
 
 
@@ -104,7 +110,13 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
         )
         if open_at_start:
             staged = [_staging_name(Path(p)) for p in paths]
-            writers = open_writers(staged, scenario_toml, dbc_text, database)
+            try:
+                writers = open_writers(staged, scenario_toml, dbc_text, database)
+            except OSError as exc:  # named by the path the user gave, not the staging name
+                for stage, path in zip(staged, paths, strict=True):
+                    if exc.filename == str(stage):
+                        exc.filename = path
+                raise
             opened = True
         conn.send(("ready", None))  # imports done (and the files open, if asked)
         while True:
