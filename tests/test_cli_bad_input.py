@@ -752,6 +752,27 @@ def test_a_paced_logger_that_cannot_open_a_log_names_the_path_it_was_given(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.log"]
 
 
+def test_ctrl_c_while_the_command_still_imports_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The ``canconsensus`` command spends most of a second importing before main() can
+    catch a Ctrl-C; one that comes then is the same line and status as later (it used to
+    be a traceback from the middle of some import)."""
+    import importlib.abc
+
+    from canconsensus.cli import entry
+
+    class Interrupted(importlib.abc.MetaPathFinder):
+        def find_spec(self, name: str, *_: object) -> None:
+            if name == "canconsensus.cli.main":
+                raise KeyboardInterrupt
+
+    monkeypatch.delitem(sys.modules, "canconsensus.cli.main")
+    monkeypatch.setattr(sys, "meta_path", [Interrupted(), *sys.meta_path])
+    assert entry() == 130
+    assert capsys.readouterr().err == "canconsensus: interrupted\n"
+
+
 def test_ctrl_c_while_the_run_folder_is_written_keeps_the_earlier_run_whole(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -1,5 +1,5 @@
 """``python -m canconsensus``."""
 
-from canconsensus.cli.main import main
+from canconsensus.cli import entry
 
-raise SystemExit(main())
+raise SystemExit(entry())

@@ -108,9 +108,9 @@ class BusConfig:
     def filters_at_open(self) -> bool:
         """Whether a node's acceptance filters must be given when its bus opens: a
         python-can-remote server filters what it forwards to a client only by the filters
-        of the client's bus request (``set_filters`` later filters in the client, after
-        every frame has crossed the socket: a node then spends most of its time taking
-        frames it drops)."""
+        of the client's bus request (``set_filters`` later filters nothing: the remote
+        bus's own ``recv`` skips python-can's filtering, so every frame crosses the socket
+        and the node drops what it does not want, most of its time spent taking them)."""
         return self.interface == "remote"
 
     def open(

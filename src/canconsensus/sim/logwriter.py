@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import errno
 import multiprocessing as mp
 import os
 import queue
@@ -27,7 +28,7 @@ import can
 
 from canconsensus.errors import CanConsensusError
 
-__all__ = ["LogWriterProcess", "open_writers"]
+__all__ = ["LogWriterProcess", "check_distinct", "open_writers"]
 
 #: Frames per message over the pipe (about a second of the paper's traffic): each message
 #: wakes the pump thread, which then takes the GIL from the co-simulation to pickle it, and
@@ -100,24 +101,24 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
     opened = False
     # The files replace an earlier log of the same name only at the first frames: a logger
     # that gives up before a frame came (`node logger` with no bus traffic) leaves the
-    # files it was given as they were. Opened at the start, they are written under a
-    # staging name (same folder and suffix) and renamed then; unused, they are removed.
-    staged: list[Path] = []
+    # files it was given as they were. Opened at the start, the regular files are written
+    # under a staging name (same folder and suffix) and renamed then; unused, they are
+    # removed. Each (stage, target, the path given) of them; the others open then.
+    stages: list[_Stage] = []
+    at_first = list(paths)  # opened at the first frames
     error: str | None = None
     try:
         database = (
             cantools.database.load_string(dbc_text, database_format="dbc") if dbc_text else None
         )
         if open_at_start:
-            staged = [_staging_name(Path(p)) for p in paths]
+            stages, at_first = _plan_stages(paths, os.getpid())
             try:
-                writers = open_writers(staged, scenario_toml, dbc_text, database)
+                writers = open_writers([st.stage for st in stages], scenario_toml, dbc_text,
+                                       database)
             except OSError as exc:  # named by the path the user gave, not the staging name
-                for stage, path in zip(staged, paths, strict=True):
-                    if exc.filename == str(stage):
-                        exc.filename = path
-                raise
-            opened = True
+                raise _named_as_given(exc, stages) from None
+            opened = not at_first
         conn.send(("ready", None))  # imports done (and the files open, if asked)
         while True:
             try:
@@ -127,13 +128,12 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
             if item is None:
                 break
             kind, payload = item
+            if stages:  # open files keep being written under their new names
+                _replace_targets(stages)
+                stages = []
             if not opened:
-                writers = open_writers(paths, scenario_toml, dbc_text, database)
+                writers += open_writers(at_first, scenario_toml, dbc_text, database)
                 opened = True
-            if staged:  # open files keep being written under their new names
-                for stage, path in zip(staged, paths, strict=True):
-                    os.replace(stage, path)
-                staged = []
             if kind == "frames":
                 for frame in map(Frame._make, payload):
                     msg = can.Message(
@@ -160,18 +160,76 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                 writer.stop()
             except Exception as exc:
                 error = error or f"{type(exc).__name__}: {exc}"
-        for stage in staged:  # opened at the start, and no frame came
+        for st in stages:  # opened at the start, and no frame came
             with contextlib.suppress(OSError):
-                stage.unlink()
+                st.stage.unlink()
     with contextlib.suppress(BrokenPipeError, OSError):  # a parent that is gone
         conn.send(("done", error))
 
 
-def _staging_name(path: Path) -> Path:
-    """Where a log opened before its first frame is written until then: a hidden file
-    beside ``path`` (a rename within the folder), ending as ``path`` does (python-can
-    picks the writer by the suffixes)."""
-    return path.with_name(f".{os.getpid()}-opening-{path.name}")
+def check_distinct(paths: Sequence[str | Path]) -> None:
+    """Two of ``paths`` that name one file (links followed) would write it twice over."""
+    seen: dict[str, str | Path] = {}
+    for path in paths:
+        real = os.path.realpath(path)
+        if real in seen:
+            same = "" if str(seen[real]) == str(path) else f" (as {seen[real]})"
+            raise CanConsensusError(f"{path}: the same log file given twice{same}")
+        seen[real] = path
+
+
+def _staging_name(path: Path, pid: int) -> Path:
+    """Where writer process ``pid`` writes a log opened before its first frame until then:
+    a hidden file beside ``path`` (a rename within the folder), ending as ``path`` does
+    (python-can picks the writer by the suffixes)."""
+    return path.with_name(f".{pid}-opening-{path.name}")
+
+
+class _Stage(NamedTuple):
+    """A log written under a staging name until the first frame, then renamed."""
+
+    stage: Path  #: where it is written until then
+    target: Path  #: what it replaces then: the path given, its links followed
+    given: str  #: the path as given, for messages
+
+
+def _plan_stages(paths: Sequence[str], pid: int) -> tuple[list[_Stage], list[str]]:
+    """The logs to open under a staging name (a regular file, or none yet, at the path
+    given, links followed: a symlinked log is written where it points, as when opened
+    directly), and those to open at the first frame: anything else there (a FIFO, a
+    device such as /dev/null) is opened as it is, never replaced."""
+    stages: list[_Stage] = []
+    at_first: list[str] = []
+    for given in paths:
+        target = Path(os.path.realpath(given))
+        if target.exists() and not target.is_file():
+            at_first.append(given)
+        else:
+            stages.append(_Stage(_staging_name(target, pid), target, given))
+    return stages, at_first
+
+
+def _named_as_given(exc: OSError, stages: Sequence[_Stage]) -> OSError:
+    """An error about a staging name or a link's target (a rename's names both), named by
+    the path the user gave instead; any other error as it is."""
+    for st in stages:
+        if exc.filename in (str(st.stage), str(st.target)):
+            return type(exc)(exc.errno, exc.strerror, st.given)
+    return exc
+
+
+def _replace_targets(stages: Sequence[_Stage]) -> None:
+    """Rename every staged log into place. What would stop a rename (a folder made at a
+    target meanwhile) is checked for all of them first: an earlier log is replaced only if
+    every one will be."""
+    for st in stages:
+        if st.target.is_dir():
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), st.given)
+    for st in stages:
+        try:
+            os.replace(st.stage, st.target)
+        except OSError as exc:
+            raise _named_as_given(exc, stages) from None
 
 
 class LogWriterProcess:
@@ -189,11 +247,13 @@ class LogWriterProcess:
     ) -> None:
         """``open_at_start``: the writer opens the files before it is ready (see
         :meth:`wait_ready`) rather than at the first frames."""
+        check_distinct(paths)
+        self._paths = [str(p) for p in paths]
         ctx = mp.get_context("spawn")  # no fork of a process that may hold threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_serve,
-            args=(child, [str(p) for p in paths], scenario_toml, dbc_text, open_at_start),
+            args=(child, self._paths, scenario_toml, dbc_text, open_at_start),
             name="canconsensus-log-writer",
         )
         # The child ignores SIGINT from its first instruction: it inherits the ignored
@@ -232,8 +292,9 @@ class LogWriterProcess:
 
         A run paced by the wall clock waits for this before its first step: the writer's
         start-up takes most of a second of a core, which on a small machine it would
-        otherwise take from the paced nodes. A writer that failed is reported by
-        :meth:`close`.
+        otherwise take from the paced nodes. A writer that failed before it was ready
+        (a log that cannot be opened) is reported here, before the run, as by
+        :meth:`close`; a writer lost is reported by :meth:`close`.
         """
         if self._ready:
             return
@@ -246,6 +307,29 @@ class LogWriterProcess:
             return
         if kind == "done":  # it failed before it was ready
             self._done = (error,)
+            if error is not None and not self._closed:
+                self.close()  # raises: writing the logs failed
+
+    def abort(self) -> None:
+        """End the writer without waiting for it (a run that failed, or Ctrl-C, before or
+        while it starts): it takes what it was sent and removes its unused staged files;
+        one that does not end within a few seconds is killed, and its staged files are
+        removed here."""
+        if self._closed:
+            return
+        self._closed = True
+        self._outbox.put(None)  # ends the pump, which ends the writer
+        self._pump.join(2)
+        self._conn.close()
+        self._proc.join(5)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+            pid = self._proc.pid
+            if pid is not None:
+                for path in self._paths:
+                    with contextlib.suppress(OSError):
+                        _staging_name(Path(os.path.realpath(path)), pid).unlink()
 
     def _send_all(self) -> None:
         """The pump thread: everything queued, in order, to the pipe; None ends it."""

@@ -74,8 +74,17 @@ def run_node(
         # frames were missing: half the steps of a paced run, every frame of them late.)
         if (origin is not None and not node.done
                 and time.perf_counter() >= origin + (node.step + 1) * node.period):
-            node.on_deadline()  # the period is over: close the step, open the next
+            # Late (the process was descheduled, or a frame took the whole wait): what
+            # the buses hold came while this node was not looking, so it is taken first.
+            # (Closed after the one frame just read, each overdue step lost the rest of
+            # its frames, queued in time, as missing and then late.)
+            got = _take_queued(node, buses) or got
+            if not node.done and time.perf_counter() >= origin + (node.step + 1) * node.period:
+                node.on_deadline()  # the period is over: close the step, open the next
             waited = 0.0
+            if got:
+                last_frame = time.monotonic()
+                silence_limit, what = idle_timeout, "no frame"
             continue
         now = time.monotonic()
         if got:
@@ -97,6 +106,23 @@ def run_node(
             while (msg := bus.recv(LOGGER_GRACE_S)) is not None:
                 node.receive(msg, bus)  # type: ignore[attr-defined]
     return node.result()
+
+
+#: At most this many frames are taken off the buses at once before a late step closes: a
+#: flood cannot hold the step open for ever.
+QUEUED_LIMIT = 1000
+
+
+def _take_queued(node: Node, buses: Sequence[can.BusABC]) -> bool:
+    """Handle the frames already queued on ``buses`` (no wait); whether there were any."""
+    got = False
+    for bus in buses:
+        for _ in range(QUEUED_LIMIT):
+            if node.done or (msg := bus.recv(0)) is None:
+                break
+            got = True
+            node.handle(msg)
+    return got
 
 
 #: How long the logger listens on after the closing SYNC, until the bus is quiet (s).

@@ -20,7 +20,7 @@ from canconsensus.network.ids import SYNC_ID
 from canconsensus.network.socketcan import receive_drops
 from canconsensus.network.traffic import Clock, TrafficMeter
 from canconsensus.plugins.mcap_log import McapWriter
-from canconsensus.sim.logwriter import LogWriterProcess, open_writers
+from canconsensus.sim.logwriter import LogWriterProcess, check_distinct, open_writers
 from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS, Node
 
 __all__ = ["LoggerNode"]
@@ -58,8 +58,13 @@ class LoggerNode(Node):
             self.writer_process = LogWriterProcess(
                 log_paths, self.scenario.to_toml(), dbc_text, open_at_start=self.realtime)
             if self.realtime:
-                self.writer_process.wait_ready()
+                try:
+                    self.writer_process.wait_ready()
+                except BaseException:  # Ctrl-C, or it failed: nothing may wait for it at exit
+                    self.writer_process.abort()
+                    raise
         elif log_paths:
+            check_distinct(log_paths)
             self.writers = open_writers(log_paths, self.scenario.to_toml(), dbc_text,
                                         self.codec.db)
 
