@@ -6,6 +6,7 @@ import time
 from typing import Any
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from canconsensus.network.codec import FrameCodec
 from canconsensus.network.dbc import build_database
@@ -16,6 +17,20 @@ from canconsensus.sim.nodes.base import BACKBONE
 from canconsensus.sim.nodes.plant import PlantNode
 
 
+class _StallingBus(VirtualBus):
+    """python-can's virtual bus, whose reader is descheduled once (as on a busy host): the
+    first ``recv`` once the plant has reached a step sleeps first. (The plant's own methods
+    cannot be wrapped: compiled, its class is native.)"""
+
+    stall: tuple[PlantNode, int, float] | None = None
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.stall is not None and self.stall[0].step == self.stall[1]:
+            time.sleep(self.stall[2])
+            self.stall = None
+        return super().recv(timeout)
+
+
 def _paced_plant_with_every_frame_queued(
     paper: Scenario, channel: str, stall_at_step: int | None = None
 ) -> tuple[dict[str, Any], int]:
@@ -24,29 +39,20 @@ def _paced_plant_with_every_frame_queued(
     that step. (its result, the number of steps)"""
     scenario = paper.with_overrides(duration_s=0.4, extra={"control_period_s": 0.04})
     codec = FrameCodec(build_database(scenario), scenario)
-    plant_bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    plant_bus = _StallingBus(channel=channel, preserve_timestamps=True)
     controllers = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     try:
         plant = make_node("plant", None, scenario, codec, {BACKBONE: plant_bus},
                           realtime=True)
         assert isinstance(plant, PlantNode)
+        if stall_at_step is not None:
+            plant_bus.stall = (plant, stall_at_step, 2.5 * scenario.control_period_s)
         for step in range(scenario.n_steps + 1):
             t = step * scenario.control_period_s
             for agent in range(scenario.graph.n_agents):
                 controllers.send(codec.state(agent, step, 0, 0, 0, False, t))
             for agent in range(1, scenario.graph.n_agents):
                 controllers.send(codec.cmd(agent, step, 0, 0, False, t))
-        if stall_at_step is not None:
-            handle = plant.handle
-
-            def stalling(msg: can.Message) -> None:
-                nonlocal stall_at_step
-                if plant.step == stall_at_step:  # descheduled, as a busy host may
-                    stall_at_step = None
-                    time.sleep(2.5 * scenario.control_period_s)
-                handle(msg)
-
-            plant.handle = stalling  # type: ignore[method-assign]
         result = run_node(plant, step_timeout=0.5 * scenario.control_period_s,
                           start_timeout=5.0)
     finally:
