@@ -4,7 +4,7 @@ python-can loads every registered ``can.io.message_writer`` plugin on every
 ``can.Logger(...)`` call (and every ``can.io.message_reader`` plugin on every
 ``can.LogReader(...)``), whatever the suffix, and imports an interface plugin's
 module on ``can.Bus(interface=...)``. canconsensus registers ``.mcap`` and
-``timed``, so everyone with it installed pays for what those modules import.
+``timed`` and ``hub``, so everyone with it installed pays for what those modules import.
 Each check runs in a fresh interpreter, since this test process has long since
 imported numpy and the rest.
 """
@@ -78,8 +78,25 @@ bus_type = type(bus).__name__
 bus_module = type(bus).__module__
 bus.shutdown()
 """,
+    "bus_hub": """
+import subprocess, sys
+import can
+hub = subprocess.Popen([sys.executable, "-m", "canconsensus.plugins.hub_server"],
+                       stdout=subprocess.PIPE, text=True)
+address = hub.stdout.readline().split()[-1]
+bus = can.Bus(interface="hub", channel=address + "/a")
+bus_type = type(bus).__name__
+bus_module = type(bus).__module__
+bus.shutdown()
+hub.terminate()
+hub.wait()
+""",
+    "hub_server": """
+import canconsensus.plugins.hub_server
+""",
     "bare_imports": """
 import canconsensus
+import canconsensus.plugins.hub
 import canconsensus.plugins.mcap_log
 import canconsensus.plugins.timedbus
 import canconsensus.network.wire
@@ -154,6 +171,19 @@ def test_timed_bus_does_not_import_heavy_modules(tmp_path: Path) -> None:
     _assert_light(report, 'can.Bus(interface="timed")')
 
 
+def test_hub_bus_does_not_import_heavy_modules(tmp_path: Path) -> None:
+    _require_entry_point("can.interface", "hub")
+    report = _run_child("bus_hub", tmp_path)
+    assert report["bus_type"] == "HubBus"
+    assert report["bus_module"] == "canconsensus.plugins.hub"
+    _assert_light(report, 'can.Bus(interface="hub")')
+
+
+def test_hub_server_imports_light(tmp_path: Path) -> None:
+    # every node of a --processes run waits on the hub's start
+    _assert_light(_run_child("hub_server", tmp_path), "the hub server")
+
+
 def test_plugin_modules_import_light(tmp_path: Path) -> None:
     report = _run_child("bare_imports", tmp_path)
-    _assert_light(report, "import canconsensus{,.mcap_log,.timedbus,.wire}")
+    _assert_light(report, "import canconsensus{,.hub,.mcap_log,.timedbus,.wire}")

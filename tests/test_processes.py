@@ -43,7 +43,7 @@ VCAN_MISSING = _has_vcan0()
 def test_processes_over_loopback_equal_reference(tmp_path: Path, paper: Scenario) -> None:
     scenario = paper.with_overrides(duration_s=2.0)
     result, nodes = run_processes(scenario, tmp_path, log_paths=[tmp_path / "run.log"])
-    assert result.mode == "processes/remote"
+    assert result.mode == "processes/hub"
     assert result.trajectory.equal(run_reference(scenario).trajectory)
     assert set(nodes) == {"plant", "leader", "follower_1", "follower_2", "follower_3", "logger"}
     traffic = nodes["logger"]["traffic"]
@@ -63,7 +63,7 @@ def test_cli_processes_writes_outputs(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["mode"] == "processes/remote"
+    assert summary["mode"] == "processes/hub"
     assert summary["frames"] > 0
     assert (out / "trajectory.csv").exists()
     # nodes/ (each node's result and stderr) is the run's: listed, and taken away by a

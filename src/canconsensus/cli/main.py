@@ -16,6 +16,7 @@ from canconsensus import __version__
 from canconsensus.cli import (
     dbc_cmd,
     design_cmd,
+    hub_cmd,
     keys_cmd,
     node_cmd,
     replay_cmd,
@@ -26,7 +27,7 @@ from canconsensus.errors import CanConsensusError, first_line
 
 LOG = logging.getLogger("canconsensus")
 
-SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, keys_cmd, node_cmd, replay_cmd, sweep_cmd)
+SUBCOMMANDS = (run_cmd, design_cmd, dbc_cmd, keys_cmd, node_cmd, hub_cmd, replay_cmd, sweep_cmd)
 
 
 class _Version(argparse.Action):

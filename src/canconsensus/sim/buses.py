@@ -132,9 +132,9 @@ class BusConfig:
             kwargs["can_filters"] = list(filters)
         if self.interface == "timed":
             kwargs.setdefault("clock", "virtual")  # the lockstep driver owns the segment's time
-        if virtual_time and self.interface in ("virtual", "remote"):
-            # Virtual time: frames keep the step time their sender stamped
-            # (a remote server hands this on to its virtual bus).
+        if virtual_time and self.interface in ("virtual", "hub", "remote"):
+            # Virtual time: frames keep the step time their sender stamped (the hub
+            # carries it as given; a remote server hands this on to its virtual bus).
             kwargs.setdefault("preserve_timestamps", True)
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
@@ -153,13 +153,14 @@ class BusConfig:
     def clock(self, realtime: bool) -> Clock:
         """How the logger times frames on these buses.
 
-        The virtual bus (and a python-can-remote server hosting one) keeps the step time
-        each sender stamped, and the timed bus stamps its own virtual time; a bus that
-        stamps the wall clock (SocketCAN and every hardware interface) tells the run's
-        time only when SYNC is paced by the wall clock (``realtime``). Otherwise each
-        frame is timed by the step it follows, as the virtual bus would have stamped it.
+        The virtual bus (and the hub, and a python-can-remote server hosting a virtual
+        bus) keeps the step time each sender stamped, and the timed bus stamps its own
+        virtual time; a bus that stamps the wall clock (SocketCAN and every hardware
+        interface) tells the run's time only when SYNC is paced by the wall clock
+        (``realtime``). Otherwise each frame is timed by the step it follows, as the
+        virtual bus would have stamped it.
         """
-        if realtime or self.interface in ("virtual", "remote", "timed"):
+        if realtime or self.interface in ("virtual", "hub", "remote", "timed"):
             return Clock.TIMESTAMPS
         return Clock.STEPS
 

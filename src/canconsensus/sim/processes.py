@@ -2,9 +2,11 @@
 
 The nodes share nothing but the bus. On SocketCAN (``-i socketcan -c
 vcan0``) they meet on the kernel's bus; where the kernel has none, and by
-default, this module starts a python-can-remote server bound to 127.0.0.1
-that hosts a virtual bus (or, with ``--bus timed --realtime``, a timed segment on
-the wall clock), and every node connects to it over loopback.
+default, this module starts the loopback hub (:mod:`canconsensus.plugins.hub_server`,
+bound to 127.0.0.1), which carries frames between processes as the virtual bus does
+between buses in one, and every node connects to it with the ``hub`` interface. With
+``--bus timed --realtime`` they meet instead on a timed segment on the wall clock, hosted
+by a python-can-remote server on 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import selectors
 import socket
 import subprocess
 import sys
@@ -27,7 +30,7 @@ from canconsensus.sim.assemble import assemble
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.reference import SimResult
 
-__all__ = ["remote_server", "run_processes"]
+__all__ = ["hub_server", "remote_server", "run_processes"]
 
 LOOPBACK = "127.0.0.1"
 #: In a paced run, how much lower than the plant's the other nodes' priority is (nice).
@@ -78,6 +81,37 @@ def remote_server(
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@contextlib.contextmanager
+def hub_server(timeout: float = 20.0) -> Iterator[str]:
+    """The loopback hub on 127.0.0.1 (a free port); yields its ``HOST:PORT``."""
+    cmd = [sys.executable, "-m", "canconsensus.plugins.hub_server", "--host", LOOPBACK]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # it prints "hub listening on HOST:PORT" once it listens, or why it cannot
+        assert proc.stdout is not None
+        ready = selectors.DefaultSelector()
+        ready.register(proc.stdout, selectors.EVENT_READ)
+        line = proc.stdout.readline() if ready.select(timeout) else ""
+        ready.close()
+        if not line.startswith("hub listening on "):
+            proc.kill()
+            _, err = proc.communicate()
+            why = (err.strip().splitlines() or ["no answer within "
+                                                f"{timeout:g} s"])[-1]
+            raise CanConsensusError(f"the loopback hub did not start: {why}")
+        yield line.removeprefix("hub listening on ").strip()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for stream in (proc.stdout, proc.stderr):
+            if stream is not None:
+                stream.close()
 
 
 def _node_command(
@@ -143,36 +177,41 @@ def run_processes(
     config, scenario = (bus or BusConfig()).agreed(scenario)
     scenario_file = nodes_dir / "scenario.toml"
     scenario_file.write_text(scenario.to_toml(), encoding="utf-8")
-    # the mode's name: the bus the nodes meet on (remote: a server hosting a virtual bus)
-    label = "timed" if config.interface == "timed" else "remote"
+    # the mode's name: the bus the nodes meet on
+    label = config.interface
     with contextlib.ExitStack() as stack:
-        if config.interface in ("virtual", "timed"):
-            # The in-process buses live in one process; host one in a loopback server,
-            # whose every client gets its own bus on it. A timed segment there runs on
-            # the wall clock (nobody drives its time), so it needs a paced run.
-            bus_args: list[str] = []
-            if config.interface == "timed":
-                if not realtime:
-                    raise CanConsensusError(
-                        "--processes on the timed bus needs --realtime: a segment shared "
-                        "by processes runs on the wall clock (in one process, without "
-                        "--realtime, it runs in virtual time)")
-                bus_args = ["-b", str(config.bitrate or scenario.bitrate)]
-                if scenario.fd:
-                    bus_args += ["--fd", "--data-bitrate", str(scenario.data_bitrate)]
+        if config.interface == "virtual":
+            # The virtual bus lives in one process; the hub carries its frames between
+            # processes, each node's bus one of its clients.
+            address = stack.enter_context(hub_server())
+            label = "hub"
+            config = BusConfig(
+                "hub", f"{address}/canconsensus",
+                f"{address}/canconsensus-plant" if scenario.plant_io == "separate" else None,
+                config.bitrate, dict(config.kwargs))
+        elif config.interface == "timed":
+            # A timed segment shared by processes lives in a python-can-remote server,
+            # whose every client gets its own bus on it; it runs on the wall clock
+            # (nobody drives its time), so it needs a paced run.
+            if not realtime:
+                raise CanConsensusError(
+                    "--processes on the timed bus needs --realtime: a segment shared "
+                    "by processes runs on the wall clock (in one process, without "
+                    "--realtime, it runs in virtual time)")
+            bus_args = ["-b", str(config.bitrate or scenario.bitrate)]
+            if scenario.fd:
+                bus_args += ["--fd", "--data-bitrate", str(scenario.data_bitrate)]
 
             def host(channel: str) -> str:
                 return stack.enter_context(remote_server(
-                    channel, interface=config.interface, bus_args=bus_args))
+                    channel, interface="timed", bus_args=bus_args))
 
             url = host("canconsensus")
             plant_url = host("canconsensus-plant") if scenario.plant_io == "separate" else None
             config = BusConfig("remote", url, plant_url, config.bitrate, dict(config.kwargs))
-        else:
-            label = config.interface
-            if scenario.plant_io == "separate" and config.plant_channel is None:
-                raise CanConsensusError(
-                    "plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
+        elif scenario.plant_io == "separate" and config.plant_channel is None:
+            raise CanConsensusError(
+                "plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
         if scenario.secoc is not None and key_file is None:
             raise CanConsensusError("SecOC needs the nodes' keys: --keys FILE (made by "
                                     "canconsensus keys SCENARIO -o FILE)")

@@ -1,0 +1,38 @@
+"""``canconsensus hub``: the loopback hub, for node processes started by hand."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from canconsensus.errors import CanConsensusError
+from canconsensus.plugins.hub import LOOPBACK_HOSTS
+from canconsensus.plugins.hub_server import Hub
+
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "hub", help="run the loopback hub that node processes meet on without SocketCAN",
+        description="Run the loopback hub until Ctrl-C: every python-can bus opened with "
+        "-i hub -c HOST:PORT/NAME joins bus NAME on it (frames go to every other bus "
+        "of that name, as on python-can's virtual bus, but across processes).")
+    p.add_argument("--host", default=LOOPBACK_HOSTS[0], choices=LOOPBACK_HOSTS,
+                   help="loopback address to listen on (default %(default)s)")
+    p.add_argument("--port", type=int, default=0,
+                   help="port to listen on (default: a free one, printed)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 0 <= args.port < 65536:
+        raise CanConsensusError(f"--port {args.port}: not 0 to 65535")
+    try:
+        hub = Hub(args.host, args.port)
+    except OSError as exc:
+        raise CanConsensusError(
+            f"--port {args.port}: cannot listen on {args.host}: {exc.strerror or exc}") from None
+    where = hub.where
+    print(f"hub listening on {where}; nodes join with -i hub -c {where}/canconsensus",
+          file=sys.stderr, flush=True)
+    hub.serve()  # until Ctrl-C (KeyboardInterrupt: the command's one line, exit 130)
+    return 0

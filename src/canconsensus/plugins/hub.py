@@ -1,0 +1,246 @@
+"""A python-can interface that joins processes on one bus through a loopback hub.
+
+python-can's ``virtual`` bus lives in one process. To share it between processes,
+``canconsensus run --processes`` used to host it in a python-can-remote server, which
+on the paper's 1,000 frames a second took about a core of its own: two threads per
+client, a deep copy of every frame per receiver and websocket framing (measured in
+docs/benchmarks.md). On two cores that left the nodes too little to keep their periods.
+The hub (:mod:`canconsensus.plugins.hub_server`) does only what the virtual bus does,
+in one thread: each frame a client sends goes to every other client on its channel
+(and back to the sender if it asked for its own messages) whose acceptance filters
+pass it, written once per receiver per turn of the hub's loop. Nothing in python-can,
+python-can-remote or can-utils does this without SocketCAN, hence this module.
+
+Usage, as any python-can bus, once a hub runs (``python -m
+canconsensus.plugins.hub_server`` prints its port)::
+
+    bus = can.Bus(interface="hub", channel="127.0.0.1:40123/seg0")
+
+The channel is ``HOST:PORT/NAME``: the hub's loopback address (``127.0.0.1`` or
+``[::1]``), its port, and the name of a bus on it (buses of different names share
+nothing). As on the virtual bus, ``preserve_timestamps=True`` keeps the timestamp the
+sender gave a frame (else it is stamped with ``time.time()`` when sent), and
+``receive_own_messages=True`` hands the sender its own frames too (``is_rx`` False).
+Acceptance filters (``can_filters``, :meth:`~can.BusABC.set_filters`) are applied by
+the hub, so frames a client ignores never cross its socket. Other python-can keywords
+(``bitrate``, ``fd``, ``data_bitrate``) are accepted and ignored, as the virtual bus
+does: the hub has no wire timing.
+
+Wire format, both ways, after a one-line JSON hello from the client (answered by
+``ok`` or ``error: ...``): records of a 16-byte little-endian header, ``kind`` (u8),
+``timestamp`` (f64), ``arbitration_id`` (u32), ``flags`` (u8), ``dlc`` (u8) and
+``length`` (u8), then ``length`` data bytes. Kind 1 is a frame; kind 2 (client to hub)
+carries new filters as ``length``-prefixed JSON (the length as a u32 in place of the
+``arbitration_id``); kind 3 (hub to client) marks where in the stream those filters took
+effect.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import select
+import socket
+import struct
+import time
+from typing import TYPE_CHECKING, Any
+
+import can
+
+if TYPE_CHECKING:
+    from can.typechecking import CanFilters
+
+__all__ = ["HEADER", "LOOPBACK_HOSTS", "HubBus", "parse_channel"]
+
+#: kind, timestamp, arbitration_id (or a filter record's length), flags, dlc, length.
+HEADER = struct.Struct("<BdIBBB")
+FRAME, FILTERS, FILTERS_APPLIED = 1, 2, 3
+EXTENDED, REMOTE, ERROR, FD, BRS, ESI, ECHO = 1, 2, 4, 8, 16, 32, 64
+
+#: The hub only listens on loopback, and a client only connects there.
+LOOPBACK_HOSTS = ("127.0.0.1", "::1")
+
+_READ_SIZE = 1 << 16
+
+
+def parse_channel(channel: object) -> tuple[str, int, str]:
+    """``HOST:PORT/NAME`` as (host, port, name); ValueError naming what is wrong."""
+    text = str(channel)
+    address, slash, name = text.partition("/")
+    host, colon, port_text = address.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not (slash and colon and name):
+        raise ValueError(f"hub channel {text!r}: expected HOST:PORT/NAME, e.g. "
+                         "127.0.0.1:40123/canconsensus")
+    if host not in LOOPBACK_HOSTS:
+        raise ValueError(f"hub channel {text!r}: the hub is on loopback only "
+                         f"({' or '.join(LOOPBACK_HOSTS)}), not {host!r}")
+    if not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise ValueError(f"hub channel {text!r}: port {port_text!r} is not 1 to 65535")
+    return host, int(port_text), name
+
+
+def filter_table(filters: CanFilters | None) -> tuple[tuple[int, int, bool | None], ...] | None:
+    """python-can filters as (can_id & mask, mask, extended or None); None passes all."""
+    if not filters:
+        return None
+    table = []
+    for f in filters:
+        mask = int(f["can_mask"])
+        ext = f.get("extended")
+        table.append((int(f["can_id"]) & mask, mask, None if ext is None else bool(ext)))
+    return tuple(table)
+
+
+def passes(table: tuple[tuple[int, int, bool | None], ...] | None, aid: int,
+           extended: bool) -> bool:
+    """Whether a frame passes a :func:`filter_table` (python-can's own rule)."""
+    if table is None:
+        return True
+    for can_id, mask, ext in table:
+        if (ext is None or ext == extended) and aid & mask == can_id:
+            return True
+    return False
+
+
+def pack_frame(msg: can.Message, timestamp: float) -> bytes:
+    flags = ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
+             | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
+             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    data = bytes(msg.data) if msg.data else b""
+    return HEADER.pack(FRAME, timestamp, msg.arbitration_id, flags, msg.dlc,
+                       len(data)) + data
+
+
+class HubBus(can.BusABC):
+    """A client of the loopback hub: see the module's docstring."""
+
+    def __init__(
+        self,
+        channel: str | None = None,
+        can_filters: CanFilters | None = None,
+        *,
+        receive_own_messages: bool = False,
+        preserve_timestamps: bool = False,
+        fd: bool = False,
+        timeout: float = 10.0,
+        **kwargs: Any,
+    ) -> None:
+        try:
+            host, port, name = parse_channel(channel)
+        except ValueError as exc:
+            raise can.CanInitializationError(str(exc)) from None
+        self.channel_info = f"hub {host}:{port}/{name}"
+        self.channel_name = name
+        self.preserve_timestamps = preserve_timestamps
+        self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
+        self._queue: collections.deque[can.Message] = collections.deque()
+        self._buffer = bytearray()
+        # until the hub says new filters took effect, frames are filtered here too
+        self._pending_filters = 0
+        try:
+            sock = socket.create_connection((host, port), timeout=timeout)
+        except OSError as exc:
+            raise can.CanInitializationError(
+                f"hub {host}:{port}: cannot connect ({exc.strerror or exc})") from None
+        self._sock = sock
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            hello = {"channel": name, "receive_own_messages": bool(receive_own_messages),
+                     "filters": list(can_filters) if can_filters else None}
+            sock.sendall(json.dumps(hello).encode() + b"\n")
+            reply = self._read_line(timeout)
+            sock.settimeout(None)
+        except BaseException:
+            sock.close()
+            raise
+        if reply != "ok":
+            sock.close()
+            raise can.CanInitializationError(f"hub {host}:{port}: {reply}")
+        # the hub already has the filters given here; BusABC's set_filters must not
+        # send them again
+        self._opening = True
+        super().__init__(channel=str(channel), can_filters=can_filters, **kwargs)
+        self._opening = False
+
+    def _read_line(self, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while b"\n" not in self._buffer:
+            self._sock.settimeout(max(0.001, deadline - time.monotonic()))
+            try:
+                chunk = self._sock.recv(_READ_SIZE)
+            except TimeoutError:
+                return "no answer to the hello"
+            if not chunk:
+                return "closed the connection"
+            self._buffer += chunk
+        line, _, rest = bytes(self._buffer).partition(b"\n")
+        self._buffer = bytearray(rest)
+        return line.decode("utf-8", "replace").strip()
+
+    def _apply_filters(self, filters: CanFilters | None) -> None:
+        if getattr(self, "_opening", False):
+            return
+        body = json.dumps(list(filters) if filters else None).encode()
+        self._pending_filters += 1
+        self._sock.sendall(HEADER.pack(FILTERS, 0.0, len(body), 0, 0, 0) + body)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info}: the bus is shut down")
+        stamp = msg.timestamp if self.preserve_timestamps else time.time()
+        try:
+            self._sock.sendall(pack_frame(msg, stamp))
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: {exc}") from None
+
+    def _parse(self) -> None:
+        buf = self._buffer
+        size = HEADER.size
+        pos = 0
+        end = len(buf)
+        channel = self.channel_name
+        unpack = HEADER.unpack_from
+        while end - pos >= size:
+            kind, stamp, aid, flags, dlc, n = unpack(buf, pos)
+            if end - pos < size + n:
+                break
+            start = pos + size
+            pos = start + n
+            if kind == FILTERS_APPLIED:
+                self._pending_filters -= 1
+                continue
+            self._queue.append(can.Message(
+                timestamp=stamp, arbitration_id=aid, is_extended_id=bool(flags & EXTENDED),
+                is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR),
+                is_fd=bool(flags & FD), bitrate_switch=bool(flags & BRS),
+                error_state_indicator=bool(flags & ESI), dlc=dlc,
+                data=bytes(buf[start:pos]), channel=channel, is_rx=not flags & ECHO,
+                check=False))
+        if pos:
+            del buf[:pos]
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        queue = self._queue
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not queue:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not select.select([self._sock], [], [], wait)[0]:
+                return None, False
+            try:
+                chunk = self._sock.recv(_READ_SIZE)
+            except OSError as exc:
+                raise can.CanOperationError(f"{self.channel_info}: {exc}") from None
+            if not chunk:
+                raise can.CanOperationError(f"{self.channel_info}: the hub closed the bus")
+            self._buffer += chunk
+            self._parse()
+        # filtered by the hub, unless newer filters have not reached it yet (python-can
+        # then applies them here)
+        return queue.popleft(), not self._pending_filters
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._sock.close()

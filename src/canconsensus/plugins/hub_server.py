@@ -1,0 +1,269 @@
+"""The loopback hub that :class:`~canconsensus.plugins.hub.HubBus` clients meet on.
+
+One thread, one ``selectors`` loop: each turn reads what every ready client sent, hands
+each frame to the other clients of its bus whose filters pass it (and back to its
+sender if it asked), and then writes each receiver's frames in one ``send``. A frame is
+never decoded: the hub reads its header (ID and flags, for the filters) and copies its
+bytes. Order is kept per sender, and frames from one read are handed on in the order
+they came.
+
+Run it as ``python -m canconsensus.plugins.hub_server [--host 127.0.0.1] [--port 0]``:
+it prints ``hub listening on HOST:PORT`` once it listens (port 0: a free one), and runs
+until SIGTERM or SIGINT. It binds loopback only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import selectors
+import signal
+import socket
+import sys
+from dataclasses import dataclass, field
+from types import FrameType
+
+from canconsensus.plugins.hub import (
+    ECHO,
+    EXTENDED,
+    FILTERS,
+    FILTERS_APPLIED,
+    FRAME,
+    HEADER,
+    LOOPBACK_HOSTS,
+    filter_table,
+    passes,
+)
+
+__all__ = ["Hub", "main"]
+
+_READ_SIZE = 1 << 16
+#: The longest data field a frame can have (CAN FD).
+MAX_DATA = 64
+#: What a client may have waiting to be sent to it before the hub gives up on it: a
+#: client that stops reading must not fill the hub's memory.
+OUTBOX_LIMIT = 1 << 28
+_APPLIED = HEADER.pack(FILTERS_APPLIED, 0.0, 0, 0, 0, 0)
+#: A hello (or a filter record) longer than this is not one.
+_HELLO_LIMIT = 1 << 20
+#: Where a record's flags byte is (after kind, timestamp and arbitration_id).
+_FLAGS_AT = 13
+
+
+@dataclass(eq=False)
+class _Client:
+    sock: socket.socket
+    closed: bool = False
+    channel: str | None = None  # None until the hello
+    own: bool = False
+    table: tuple[tuple[int, int, bool | None], ...] | None = None
+    inbox: bytearray = field(default_factory=bytearray)
+    outbox: bytearray = field(default_factory=bytearray)
+    writing: bool = False  # registered for EVENT_WRITE (what it has left to send)
+
+
+class Hub:
+    """The hub's state and loop (``serve()``); ``close()`` ends it."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        if host not in LOOPBACK_HOSTS:
+            raise ValueError(f"the hub binds loopback only ({' or '.join(LOOPBACK_HOSTS)}), "
+                             f"not {host!r}")
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._listener = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            self._listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._listener.bind((host, port))
+            self._listener.listen(64)
+        except OSError:
+            self._listener.close()
+            raise
+        self._listener.setblocking(False)
+        self.address: tuple[str, int] = self._listener.getsockname()[:2]
+        self._selector = selectors.DefaultSelector()
+        self._selector.register(self._listener, selectors.EVENT_READ, None)
+        self._channels: dict[str, list[_Client]] = {}
+        self._running = True
+
+    @property
+    def where(self) -> str:
+        """``HOST:PORT`` as a hub channel spells it (``[::1]:PORT`` for IPv6)."""
+        host, port = self.address
+        return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+    def close(self) -> None:
+        """End :meth:`serve` (within its half-second select) and close every socket."""
+        self._running = False
+
+    def serve(self) -> None:
+        select = self._selector.select
+        dirty: set[_Client] = set()
+        while self._running:
+            for key, events in select(0.5):
+                client = key.data
+                if client is None:
+                    self._accept()
+                    continue
+                if events & selectors.EVENT_READ:
+                    self._read(client, dirty)
+                if events & selectors.EVENT_WRITE:
+                    dirty.add(client)
+            for client in dirty:
+                self._flush(client)
+                if len(client.outbox) > OUTBOX_LIMIT:
+                    print(f"hub: a client of bus {client.channel!r} fell "
+                          f"more than {OUTBOX_LIMIT:,} bytes behind; closed it",
+                          file=sys.stderr, flush=True)
+                    self._drop(client)
+            dirty.clear()
+        for key in list(self._selector.get_map().values()):
+            key.fileobj.close()  # type: ignore[union-attr]
+        self._selector.close()
+
+    def _accept(self) -> None:
+        try:
+            sock, _ = self._listener.accept()
+        except BlockingIOError:
+            return
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._selector.register(sock, selectors.EVENT_READ, _Client(sock))
+
+    def _drop(self, client: _Client) -> None:
+        if client.closed:
+            return
+        client.closed = True
+        self._selector.unregister(client.sock)
+        client.sock.close()
+        if client.channel is not None:
+            self._channels[client.channel].remove(client)
+
+    def _read(self, client: _Client, dirty: set[_Client]) -> None:
+        try:
+            chunk = client.sock.recv(_READ_SIZE)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            chunk = b""
+        if not chunk:
+            self._drop(client)
+            return
+        inbox = client.inbox
+        inbox += chunk
+        if client.channel is None and not self._hello(client, dirty):
+            return
+        size = HEADER.size
+        unpack = HEADER.unpack_from
+        pos, end = 0, len(inbox)
+        peers = self._channels[client.channel] if client.channel is not None else []
+        while end - pos >= size:
+            kind, _stamp, aid, flags, _dlc, n = unpack(inbox, pos)
+            body = aid if kind == FILTERS else n
+            if body > _HELLO_LIMIT:
+                self._drop(client)
+                return
+            stop = pos + size + body
+            if stop > end:
+                break
+            if kind == FRAME and n <= MAX_DATA:
+                record = inbox[pos:stop]
+                extended = bool(flags & EXTENDED)
+                for peer in peers:
+                    if peer is client:
+                        if not client.own:
+                            continue
+                        echo = bytearray(record)
+                        echo[_FLAGS_AT] |= ECHO
+                        if passes(peer.table, aid, extended):
+                            peer.outbox += echo
+                            dirty.add(peer)
+                    elif passes(peer.table, aid, extended):
+                        peer.outbox += record
+                        dirty.add(peer)
+            elif kind == FILTERS:
+                try:
+                    client.table = filter_table(json.loads(bytes(inbox[pos + size:stop])))
+                except (ValueError, TypeError, KeyError, AttributeError):
+                    self._drop(client)
+                    return
+                client.outbox += _APPLIED
+                dirty.add(client)
+            else:
+                self._drop(client)
+                return
+            pos = stop
+        del inbox[:pos]
+
+    def _hello(self, client: _Client, dirty: set[_Client]) -> bool:
+        inbox = client.inbox
+        line_end = inbox.find(b"\n")
+        if line_end < 0:
+            if len(inbox) > _HELLO_LIMIT:
+                self._drop(client)
+            return False
+        try:
+            hello = json.loads(bytes(inbox[:line_end]))
+            channel = hello["channel"]
+            table = filter_table(hello.get("filters"))
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:
+            channel, why = None, f"bad hello ({type(exc).__name__}: {exc})"
+        else:
+            why = "bad hello (no bus name)"
+        if not isinstance(channel, str) or not channel:
+            client.outbox += f"error: {why}\n".encode()
+            self._flush(client)
+            self._drop(client)
+            return False
+        del inbox[:line_end + 1]
+        client.channel = channel
+        client.own = bool(hello.get("receive_own_messages"))
+        client.table = table
+        self._channels.setdefault(channel, []).append(client)
+        client.outbox += b"ok\n"
+        dirty.add(client)
+        return True
+
+    def _flush(self, client: _Client) -> None:
+        if client.closed or not (client.outbox or client.writing):
+            return
+        try:
+            sent = client.sock.send(client.outbox)
+        except (BlockingIOError, InterruptedError):
+            sent = 0
+        except OSError:
+            self._drop(client)
+            return
+        del client.outbox[:sent]
+        writing = bool(client.outbox)
+        if writing != client.writing:
+            client.writing = writing
+            events = selectors.EVENT_READ | (selectors.EVENT_WRITE if writing else 0)
+            self._selector.modify(client.sock, events, client)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m canconsensus.plugins.hub_server",
+        description="A loopback hub for python-can's 'hub' interface (one bus per name).")
+    parser.add_argument("--host", default="127.0.0.1", choices=LOOPBACK_HOSTS)
+    parser.add_argument("--port", type=int, default=0, help="0 (default): a free port")
+    args = parser.parse_args(argv)
+    try:
+        hub = Hub(args.host, args.port)
+    except OSError as exc:
+        print(f"hub: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 1
+
+    def stop(_signum: int, _frame: FrameType | None) -> None:
+        raise SystemExit(0)  # the sockets close with the process
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    print(f"hub listening on {hub.where}", flush=True)
+    hub.serve()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,384 @@
+"""The loopback hub and its python-can interface (``hub``): real sockets on 127.0.0.1."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from canconsensus.plugins import hub_server
+from canconsensus.plugins.hub import HEADER, HubBus
+from canconsensus.plugins.hub_server import Hub
+from canconsensus.sim.processes import hub_server as hub_process
+
+
+@pytest.fixture
+def hub() -> Iterator[str]:
+    """A hub serving in a thread of this process; its ``HOST:PORT``."""
+    server = Hub("127.0.0.1", 0)
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    yield f"127.0.0.1:{server.address[1]}"
+    server.close()
+    thread.join(5)
+
+
+def _bus(address: str, name: str = "seg", **kwargs: object) -> HubBus:
+    return HubBus(f"{address}/{name}", **kwargs)  # type: ignore[arg-type]
+
+
+def _drain(bus: can.BusABC, timeout: float = 0.3) -> list[can.Message]:
+    out = []
+    while (msg := bus.recv(timeout)) is not None:
+        out.append(msg)
+    return out
+
+
+FRAMES = [
+    can.Message(timestamp=1.25, arbitration_id=0x10, data=b"\x01\x02", is_extended_id=False),
+    can.Message(timestamp=2.5, arbitration_id=0x1ABCDE0F, data=bytes(8), is_extended_id=True),
+    can.Message(timestamp=3.0, arbitration_id=0x7FF, is_remote_frame=True, dlc=6,
+                is_extended_id=False),
+    can.Message(timestamp=4.0, arbitration_id=0x123, data=bytes(range(64)), is_fd=True,
+                bitrate_switch=True, error_state_indicator=True, is_extended_id=False),
+    can.Message(timestamp=5.0, arbitration_id=0x55, data=b"", is_extended_id=False),
+    can.Message(timestamp=6.0, is_error_frame=True, arbitration_id=0x20000004, dlc=8,
+                data=bytes(8)),
+]
+
+
+def test_every_kind_of_frame_crosses_unchanged(hub: str) -> None:
+    a = _bus(hub, preserve_timestamps=True, fd=True)
+    b = _bus(hub, fd=True)
+    try:
+        for msg in FRAMES:
+            a.send(msg)
+        got = [b.recv(2.0) for _ in FRAMES]
+        for sent, came in zip(FRAMES, got, strict=True):
+            assert came is not None
+            assert came.equals(sent, timestamp_delta=0.0, check_channel=False,
+                               check_direction=False), (sent, came)
+            assert came.is_rx
+            assert came.channel == "seg"
+        assert b.recv(0.1) is None
+        assert a.recv(0.1) is None  # not its own, unless asked
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_timestamps_are_the_send_time_unless_preserved(hub: str) -> None:
+    a = _bus(hub)
+    b = _bus(hub)
+    try:
+        before = time.time()
+        a.send(can.Message(timestamp=7.0, arbitration_id=1, is_extended_id=False))
+        msg = b.recv(2.0)
+        assert msg is not None
+        assert before <= msg.timestamp <= time.time()
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_own_frames_come_back_only_when_asked(hub: str) -> None:
+    a = _bus(hub, receive_own_messages=True)
+    b = _bus(hub)
+    try:
+        a.send(can.Message(arbitration_id=0x42, data=b"x", is_extended_id=False))
+        echo, other = a.recv(2.0), b.recv(2.0)
+        assert echo is not None
+        assert other is not None
+        assert echo.arbitration_id == other.arbitration_id == 0x42
+        assert not echo.is_rx
+        assert other.is_rx
+        b.send(can.Message(arbitration_id=0x43, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(a)] == [0x43]
+        assert _drain(b) == []
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_buses_of_different_names_share_nothing(hub: str) -> None:
+    a, b, c = _bus(hub, "one"), _bus(hub, "one"), _bus(hub, "two")
+    try:
+        a.send(can.Message(arbitration_id=1, is_extended_id=False))
+        c.send(can.Message(arbitration_id=2, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [1]
+        assert [m.arbitration_id for m in _drain(a)] == []
+        assert [m.arbitration_id for m in _drain(c)] == []
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+
+
+def test_the_hub_applies_the_filters_given_at_open_and_later(hub: str) -> None:
+    a = _bus(hub)
+    b = _bus(hub, can_filters=[{"can_id": 0x10, "can_mask": 0x7FF, "extended": False}])
+    try:
+        for aid in (0x10, 0x11, 0x12):
+            a.send(can.Message(arbitration_id=aid, is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x10, is_extended_id=True))  # an extended 0x10
+        assert [(m.arbitration_id, m.is_extended_id) for m in _drain(b)] == [(0x10, False)]
+
+        b.set_filters([{"can_id": 0x12, "can_mask": 0x7FF}])  # either ID length
+        for aid in (0x10, 0x12):
+            a.send(can.Message(arbitration_id=aid, is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x12, is_extended_id=True))
+        assert [(m.arbitration_id, m.is_extended_id) for m in _drain(b)] == [
+            (0x12, False), (0x12, True)]
+        # once the hub has applied them, it alone filters: what crosses is only what passes
+        for _ in range(50):
+            a.send(can.Message(arbitration_id=0x10, is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x12, is_extended_id=False))
+        msg, filtered = b._recv_internal(2.0)
+        assert msg is not None
+        assert msg.arbitration_id == 0x12
+        assert filtered
+        assert _drain(b) == []
+
+        b.set_filters(None)
+        a.send(can.Message(arbitration_id=0x10, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [0x10]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_many_frames_keep_their_order(hub: str) -> None:
+    a = _bus(hub, preserve_timestamps=True)
+    b = _bus(hub)
+    try:
+        n = 5000
+        for i in range(n):
+            a.send(can.Message(timestamp=float(i), arbitration_id=i % 0x800,
+                               data=i.to_bytes(4, "little"), is_extended_id=False))
+        got = []
+        while len(got) < n:
+            msg = b.recv(5.0)
+            assert msg is not None, len(got)
+            got.append(msg)
+        assert [int.from_bytes(m.data, "little") for m in got] == list(range(n))
+        assert [m.timestamp for m in got] == [float(i) for i in range(n)]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize(("channel", "why"), [
+    (None, "expected HOST:PORT/NAME"),
+    ("127.0.0.1:4000", "expected HOST:PORT/NAME"),
+    ("127.0.0.1/x", "expected HOST:PORT/NAME"),
+    ("192.0.2.1:4000/x", "loopback only"),
+    ("localhost:4000/x", "loopback only"),
+    ("127.0.0.1:0/x", "is not 1 to 65535"),
+    ("127.0.0.1:port/x", "is not 1 to 65535"),
+])
+def test_a_bad_channel_is_refused_before_connecting(channel: str | None, why: str) -> None:
+    with pytest.raises(can.CanInitializationError, match=why):
+        HubBus(channel)
+
+
+def test_no_hub_at_the_address_is_one_clear_error() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # bound, not listening: nobody answers there
+        with pytest.raises(can.CanInitializationError, match="cannot connect"):
+            HubBus(f"127.0.0.1:{port}/x")
+
+
+def test_the_hub_refuses_to_listen_beyond_loopback() -> None:
+    with pytest.raises(ValueError, match="loopback only"):
+        Hub("0.0.0.0")
+    with pytest.raises(SystemExit):
+        hub_server.main(["--host", "0.0.0.0"])
+
+
+def test_a_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        assert hub_server.main(["--port", str(s.getsockname()[1])]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hub: cannot listen on 127.0.0.1:")
+    assert "\n" not in err
+
+
+def _raw(address: str) -> socket.socket:
+    host, port = address.rsplit(":", 1)
+    return socket.create_connection((host, int(port)), timeout=5)
+
+
+def test_a_bad_hello_is_answered_and_closed(hub: str) -> None:
+    for hello in (b"nonsense\n", b'{"channel": ""}\n', b'{"channel": "x", "filters": 3}\n'):
+        with _raw(hub) as s:
+            s.sendall(hello)
+            reply = s.makefile("rb").read()
+        assert reply.startswith(b"error: bad hello"), (hello, reply)
+
+
+def test_a_client_that_sends_garbage_is_dropped_and_the_rest_go_on(hub: str) -> None:
+    a, b = _bus(hub), _bus(hub)
+    try:
+        with _raw(hub) as s:
+            s.sendall(b'{"channel": "seg"}\n')
+            assert s.recv(3) == b"ok\n"
+            s.sendall(HEADER.pack(9, 0.0, 0, 0, 0, 0))  # no such record
+            assert s.recv(100) == b""  # closed by the hub
+            # a frame claiming more than 64 data bytes is garbage too
+        with _raw(hub) as s:
+            s.sendall(b'{"channel": "seg"}\n')
+            assert s.recv(3) == b"ok\n"
+            s.sendall(HEADER.pack(1, 0.0, 5, 0, 8, 200) + bytes(200))
+            assert s.recv(100) == b""
+        assert _drain(b) == []
+        a.send(can.Message(arbitration_id=5, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [5]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_client_that_reads_nothing_is_closed_not_kept_forever(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(hub_server, "OUTBOX_LIMIT", 4096)
+    server = Hub("127.0.0.1", 0)
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    address = f"127.0.0.1:{server.address[1]}"
+    a, b = _bus(address), _bus(address)
+    try:
+        # small socket buffers, so that what b leaves unread piles up in the hub
+        b._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        for client in server._channels["seg"]:
+            client.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        frame = can.Message(arbitration_id=1, data=bytes(64), is_fd=True, is_extended_id=False)
+        for _ in range(2000):  # 160 kB
+            a.send(frame)
+        time.sleep(0.5)
+        def drain_all() -> None:
+            for _ in range(2000):
+                b.recv(2.0)
+
+        with pytest.raises(can.CanOperationError, match="the hub closed the bus"):
+            drain_all()
+        err = capsys.readouterr().err
+        assert "a client of bus 'seg' fell more than 4,096 bytes behind; closed it" in err
+        a.send(frame)  # a stays on
+    finally:
+        a.shutdown()
+        b.shutdown()
+        server.close()
+        thread.join(5)
+
+
+def test_a_bus_whose_hub_ends_says_so() -> None:
+    with hub_process() as address:
+        a = _bus(address)
+    try:
+        with pytest.raises(can.CanOperationError, match="the hub closed the bus"):
+            a.recv(5.0)
+    finally:
+        a.shutdown()
+
+
+def test_the_hub_process_carries_frames_between_processes(tmp_path: object) -> None:
+    script = (
+        "import sys, can\n"
+        "bus = can.Bus(interface='hub', channel=sys.argv[1])\n"
+        "msg = bus.recv(10)\n"
+        "bus.send(can.Message(arbitration_id=msg.arbitration_id + 1, data=msg.data,"
+        " is_extended_id=False))\n"
+        "bus.shutdown()\n"
+    )
+    import subprocess
+    import sys
+
+    with hub_process() as address:
+        bus = can.Bus(interface="hub", channel=f"{address}/x")
+        try:
+            child = subprocess.Popen([sys.executable, "-c", script, f"{address}/x"])
+            # the child's bus is on the hub once a frame of ours reaches it: resend until
+            # its answer comes
+            answer = None
+            deadline = time.monotonic() + 60
+            while answer is None and time.monotonic() < deadline:
+                bus.send(can.Message(arbitration_id=0x100, data=b"hi", is_extended_id=False))
+                answer = bus.recv(0.5)
+            assert child.wait(30) == 0
+        finally:
+            bus.shutdown()
+    assert answer is not None
+    assert answer.arbitration_id == 0x101
+    assert bytes(answer.data) == b"hi"
+
+
+def test_the_hub_listens_on_ipv6_loopback_too() -> None:
+    if not socket.has_ipv6:
+        pytest.skip("this Python has no IPv6")
+    try:
+        server = Hub("::1", 0)
+    except OSError as exc:
+        pytest.skip(f"no IPv6 loopback here ({exc.strerror})")
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    assert server.where.startswith("[::1]:")
+    a, b = _bus(server.where), _bus(server.where)
+    try:
+        a.send(can.Message(arbitration_id=9, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [9]
+    finally:
+        a.shutdown()
+        b.shutdown()
+        server.close()
+        thread.join(5)
+
+
+def test_the_hub_command_serves_until_interrupted(tmp_path: object) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub"],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        line = proc.stderr.readline()
+        assert line.startswith("hub listening on 127.0.0.1:"), line
+        where = line.split()[3].rstrip(";")
+        assert f"-i hub -c {where}/canconsensus" in line
+        a, b = _bus(where), _bus(where)
+        a.send(can.Message(arbitration_id=3, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [3]
+        a.shutdown()
+        b.shutdown()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(10) == 130
+        assert proc.stderr.read().strip() == "canconsensus: interrupted"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+
+
+def test_the_hub_command_on_a_port_in_use_is_one_line() -> None:
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = subprocess.run([sys.executable, "-m", "canconsensus", "hub", "--port", str(port)],
+                              capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == (f"canconsensus hub: error: --port {port}: cannot listen "
+                                   "on 127.0.0.1: Address already in use")
