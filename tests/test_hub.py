@@ -12,7 +12,7 @@ import pytest
 
 from canconsensus.plugins import hub_server
 from canconsensus.plugins.hub import HEADER, HubBus
-from canconsensus.plugins.hub_server import Hub
+from canconsensus.plugins.hub_server import Hub, TimedSpec, parse_timed
 from canconsensus.sim.processes import hub_server as hub_process
 
 
@@ -382,3 +382,98 @@ def test_the_hub_command_on_a_port_in_use_is_one_line() -> None:
     assert proc.returncode == 1
     assert proc.stderr.strip() == (f"canconsensus hub: error: --port {port}: cannot listen "
                                    "on 127.0.0.1: Address already in use")
+
+
+@pytest.fixture
+def timed_hub() -> Iterator[str]:
+    """A hub whose buses "slow" (10 kbit/s), "classic" (500 kbit/s) and "fd" (500 kbit/s,
+    data phase 2 Mbit/s) are timed segments; its ``HOST:PORT``."""
+    server = Hub("127.0.0.1", 0, {"slow": TimedSpec(10_000), "classic": TimedSpec(500_000),
+                                  "fd": TimedSpec(500_000, 2_000_000)})
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    yield server.where
+    server.close()
+    thread.join(5)
+
+
+def test_a_timed_bus_on_the_hub_takes_the_wire_time_and_arbitrates(timed_hub: str) -> None:
+    from canconsensus.network.wire import frame_bits_for_message
+
+    a, b = _bus(timed_hub, "slow"), _bus(timed_hub, "slow")
+    try:
+        first = can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False)
+        wire = frame_bits_for_message(first) / 10_000  # about 13 ms
+        sent = time.time()
+        a.send(first)
+        time.sleep(wire / 4)  # on the wire now: the next two wait and arbitrate
+        for aid in (0x200, 0x100):
+            a.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+        got = [b.recv(2.0) for _ in range(3)]
+        assert all(m is not None for m in got)
+        assert [m.arbitration_id for m in got] == [0x300, 0x100, 0x200]  # type: ignore[union-attr]
+        ends = [m.timestamp for m in got]  # type: ignore[union-attr]
+        assert ends[0] >= sent + wire * 0.999
+        # back to back: each ends one frame time after the one before
+        assert ends[1] - ends[0] == pytest.approx(wire, abs=1e-6)  # float time.time()
+        assert ends[2] - ends[1] == pytest.approx(wire, abs=1e-6)  # float time.time()
+        assert time.time() >= ends[2]  # none came before its end
+        assert b.recv(0.05) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_timed_fd_segment_on_the_hub_carries_fd_frames(timed_hub: str) -> None:
+    a = _bus(timed_hub, "fd", fd=True, receive_own_messages=True)
+    b = _bus(timed_hub, "fd", fd=True, can_filters=[{"can_id": 0x123, "can_mask": 0x7FF}])
+    try:
+        fd = can.Message(arbitration_id=0x123, data=bytes(range(48)), is_fd=True,
+                         bitrate_switch=True, is_extended_id=False)
+        a.send(can.Message(arbitration_id=0x124, data=b"x", is_extended_id=False))  # filtered
+        a.send(fd)
+        got = _drain(b)
+        assert len(got) == 1
+        assert got[0].equals(fd, timestamp_delta=None, check_channel=False,
+                             check_direction=False)
+        echoes = _drain(a)
+        assert [m.arbitration_id for m in echoes] == [0x124, 0x123]
+        assert not any(m.is_rx for m in echoes)
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_an_fd_frame_on_a_classic_timed_segment_is_refused_and_said_once(
+    timed_hub: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a, b = _bus(timed_hub, "classic"), _bus(timed_hub, "classic")
+    try:
+        fd = can.Message(arbitration_id=0x10, data=bytes(12), is_fd=True, is_extended_id=False)
+        a.send(fd)
+        a.send(fd)
+        a.send(can.Message(arbitration_id=0x11, data=b"ok", is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [0x11]
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1
+        assert err[0].startswith("hub: bus 'classic' refused a frame: ")
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize(("text", "why"), [
+    ("seg", "expected NAME=BITRATE"),
+    ("=500000", "expected NAME=BITRATE"),
+    ("seg=fast", "expected NAME=BITRATE"),
+    ("seg=500000/", "expected NAME=BITRATE"),
+    ("seg=0", "must be positive"),
+])
+def test_a_bad_timed_bus_is_one_line(text: str, why: str,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError, match=why):
+        parse_timed(text)
+    with pytest.raises(SystemExit) as exit_info:
+        hub_server.main(["--timed", text])
+    assert exit_info.value.code == 2
+    assert why in capsys.readouterr().err

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import pytest
@@ -16,6 +20,9 @@ from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.lockstep import run_cosim
 from canconsensus.sim.processes import run_processes
 from canconsensus.sim.reference import run_reference
+
+if TYPE_CHECKING:
+    from can.typechecking import CanFilter
 
 pytestmark = pytest.mark.multiprocess
 
@@ -112,16 +119,37 @@ def test_processes_log_injected_faults_in_mcap(tmp_path: Path, paper: Scenario) 
     assert lost == result.counters["frames_dropped"]
 
 
-def test_remote_server_forwards_a_node_only_the_frames_it_listens_to(paper: Scenario) -> None:
-    """python-can-remote filters on its server only by the bus request's filters: a node's
-    remote bus opens with its acceptance filters, so what it ignores never crosses the
-    socket (as SocketCAN's kernel filters keep it out of the process)."""
+@contextlib.contextmanager
+def _remote_server(channel: str) -> Iterator[str]:
+    """A python-can-remote server on 127.0.0.1 hosting a virtual bus, as a user may run one
+    (``-i remote -c ws://...``); its URL."""
+    pytest.importorskip("can_remote")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "can_remote", "-H", "127.0.0.1", "-p",
+                             str(port), "-i", "virtual", "-c", channel],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert proc.poll() is None, "python-can-remote exited"
+            assert time.monotonic() < deadline, "python-can-remote did not start"
+            time.sleep(0.05)
+        yield f"ws://127.0.0.1:{port}/"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _follower_filters(paper: Scenario) -> list[CanFilter]:
     from canconsensus.network.codec import FrameCodec
     from canconsensus.network.dbc import build_database
     from canconsensus.network.ids import CMD_BASE, SENSOR_BASE, SYNC_ID
     from canconsensus.sim.lockstep import acceptance_filters
-    from canconsensus.sim.nodes.base import BACKBONE
-    from canconsensus.sim.processes import remote_server
 
     codec = FrameCodec(build_database(paper), paper)
     assert acceptance_filters("logger", None, paper, codec) is None  # it records everything
@@ -130,16 +158,63 @@ def test_remote_server_forwards_a_node_only_the_frames_it_listens_to(paper: Scen
     wanted = {f["can_id"] for f in filters}
     assert {SYNC_ID, SENSOR_BASE + 1} <= wanted
     assert not {CMD_BASE + 1, CMD_BASE + 2, SENSOR_BASE + 2} & wanted
-    with remote_server("test-remote-filters") as url:
+    return filters
+
+
+def _frames_a_follower_gets(plant: can.BusABC, follower: can.BusABC) -> list[int]:
+    from canconsensus.network.ids import CMD_BASE, SENSOR_BASE, SYNC_ID
+
+    for aid in (CMD_BASE + 2, SENSOR_BASE + 2, SYNC_ID, SENSOR_BASE + 1):
+        plant.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+    got = []
+    while (msg := follower.recv(1.0)) is not None:
+        got.append(msg.arbitration_id)
+    return got
+
+
+def test_remote_server_forwards_a_node_only_the_frames_it_listens_to(paper: Scenario) -> None:
+    """python-can-remote filters on its server only by the bus request's filters: a node's
+    remote bus opens with its acceptance filters, so what it ignores never crosses the
+    socket (as SocketCAN's kernel filters keep it out of the process)."""
+    from canconsensus.network.ids import SENSOR_BASE, SYNC_ID
+    from canconsensus.sim.nodes.base import BACKBONE
+
+    filters = _follower_filters(paper)
+    with _remote_server("test-remote-filters") as url:
         config = BusConfig("remote", url)
+        assert config.filters_at_open
         follower = config.open_for(paper, filters)[BACKBONE]
         plant = config.open(url)
         try:
-            for aid in (CMD_BASE + 2, SENSOR_BASE + 2, SYNC_ID, SENSOR_BASE + 1):
-                plant.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
-            got = []
-            while (msg := follower.recv(1.0)) is not None:
-                got.append(msg.arbitration_id)
+            got = _frames_a_follower_gets(plant, follower)
+        finally:
+            follower.shutdown()
+            plant.shutdown()
+    assert got == [SYNC_ID, SENSOR_BASE + 1]
+
+
+def test_the_hub_forwards_a_node_only_the_frames_it_listens_to(paper: Scenario) -> None:
+    """The hub takes a node's filters from Node.install_filters (set_filters), as SocketCAN
+    and the timed bus do, and applies them itself: what a node ignores never crosses its
+    socket."""
+    from canconsensus.network.ids import SENSOR_BASE, SYNC_ID
+    from canconsensus.plugins.hub import HubBus
+    from canconsensus.sim.nodes.base import BACKBONE
+    from canconsensus.sim.processes import hub_server
+
+    filters = _follower_filters(paper)
+    with hub_server() as address:
+        config = BusConfig("hub", f"{address}/test-hub-filters")
+        assert not config.filters_at_open
+        follower = config.open_for(paper)[BACKBONE]
+        plant = config.open(config.channel)
+        try:
+            assert isinstance(follower, HubBus)
+            assert type(follower)._apply_filters is not can.BusABC._apply_filters
+            follower.set_filters(filters)
+            got = _frames_a_follower_gets(plant, follower)
+            # the hub filtered them: the marker came, and python-can filters nothing more
+            assert follower._pending_filters == 0
         finally:
             follower.shutdown()
             plant.shutdown()

@@ -23,8 +23,11 @@ sender gave a frame (else it is stamped with ``time.time()`` when sent), and
 ``receive_own_messages=True`` hands the sender its own frames too (``is_rx`` False).
 Acceptance filters (``can_filters``, :meth:`~can.BusABC.set_filters`) are applied by
 the hub, so frames a client ignores never cross its socket. Other python-can keywords
-(``bitrate``, ``fd``, ``data_bitrate``) are accepted and ignored, as the virtual bus
-does: the hub has no wire timing.
+(``bitrate``, ``data_bitrate``) are accepted and ignored, as the virtual bus does: a bus
+on the hub has no wire timing, unless the hub was started with that bus as a timed
+segment (``--timed NAME=BITRATE``), whose bitrate is the hub's; its frames then arrive
+after their wire time, in arbitration order, stamped with the time their transmission
+ended. ``fd=True`` marks the bus as CAN FD (:attr:`~can.BusABC.protocol`).
 
 Wire format, both ways, after a one-line JSON hello from the client (answered by
 ``ok`` or ``error: ...``): records of a 16-byte little-endian header, ``kind`` (u8),
@@ -50,7 +53,7 @@ import can
 if TYPE_CHECKING:
     from can.typechecking import CanFilters
 
-__all__ = ["HEADER", "LOOPBACK_HOSTS", "HubBus", "parse_channel"]
+__all__ = ["HEADER", "LOOPBACK_HOSTS", "HubBus", "pack_frame", "parse_channel", "unpack_frame"]
 
 #: kind, timestamp, arbitration_id (or a filter record's length), flags, dlc, length.
 HEADER = struct.Struct("<BdIBBB")
@@ -103,13 +106,27 @@ def passes(table: tuple[tuple[int, int, bool | None], ...] | None, aid: int,
     return False
 
 
-def pack_frame(msg: can.Message, timestamp: float) -> bytes:
+def pack_frame(msg: can.Message, timestamp: float, *, echo: bool = False) -> bytes:
+    """One frame record: the header and the data (``echo``: the sender's own frame)."""
     flags = ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
              | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
-             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+             | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0)
+             | (ECHO if echo else 0))
     data = bytes(msg.data) if msg.data else b""
     return HEADER.pack(FRAME, timestamp, msg.arbitration_id, flags, msg.dlc,
                        len(data)) + data
+
+
+def unpack_frame(buf: bytes | bytearray, pos: int, channel: str | None = None) -> can.Message:
+    """The frame record at ``buf[pos:]`` (whole: the caller checked its length)."""
+    _, stamp, aid, flags, dlc, n = HEADER.unpack_from(buf, pos)
+    start = pos + HEADER.size
+    return can.Message(
+        timestamp=stamp, arbitration_id=aid, is_extended_id=bool(flags & EXTENDED),
+        is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR),
+        is_fd=bool(flags & FD), bitrate_switch=bool(flags & BRS),
+        error_state_indicator=bool(flags & ESI), dlc=dlc, data=bytes(buf[start:start + n]),
+        channel=channel, is_rx=not flags & ECHO, check=False)
 
 
 class HubBus(can.BusABC):
@@ -201,22 +218,16 @@ class HubBus(can.BusABC):
         end = len(buf)
         channel = self.channel_name
         unpack = HEADER.unpack_from
+        append = self._queue.append
         while end - pos >= size:
-            kind, stamp, aid, flags, dlc, n = unpack(buf, pos)
+            kind, _, _, _, _, n = unpack(buf, pos)
             if end - pos < size + n:
                 break
-            start = pos + size
-            pos = start + n
-            if kind == FILTERS_APPLIED:
+            if kind == FRAME:
+                append(unpack_frame(buf, pos, channel))
+            elif kind == FILTERS_APPLIED:
                 self._pending_filters -= 1
-                continue
-            self._queue.append(can.Message(
-                timestamp=stamp, arbitration_id=aid, is_extended_id=bool(flags & EXTENDED),
-                is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR),
-                is_fd=bool(flags & FD), bitrate_switch=bool(flags & BRS),
-                error_state_indicator=bool(flags & ESI), dlc=dlc,
-                data=bytes(buf[start:pos]), channel=channel, is_rx=not flags & ECHO,
-                check=False))
+            pos += size + n
         if pos:
             del buf[:pos]
 

@@ -7,9 +7,16 @@ never decoded: the hub reads its header (ID and flags, for the filters) and copi
 bytes. Order is kept per sender, and frames from one read are handed on in the order
 they came.
 
-Run it as ``python -m canconsensus.plugins.hub_server [--host 127.0.0.1] [--port 0]``:
-it prints ``hub listening on HOST:PORT`` once it listens (port 0: a free one), and runs
-until SIGTERM or SIGINT. It binds loopback only.
+A bus named with ``--timed NAME=BITRATE[/DATA_BITRATE]`` is instead a timed segment on
+the wall clock (:class:`~canconsensus.plugins.timedbus.TimedBus`, ``clock="wall"``; CAN FD
+with a data bitrate): each client gets its own timed bus on it in the hub, the frames it
+sends are queued there and arbitrate, and each receiver gets them when their wire time
+has passed, stamped with their end time. The hub's loop sleeps until the next
+transmission ends (``select``, microseconds, not epoll's milliseconds).
+
+Run it as ``python -m canconsensus.plugins.hub_server [--host 127.0.0.1] [--port 0]
+[--timed NAME=BITRATE[/DATA_BITRATE] ...]``: it prints ``hub listening on HOST:PORT`` once
+it listens (port 0: a free one), and runs until SIGTERM or SIGINT. It binds loopback only.
 """
 
 from __future__ import annotations
@@ -20,8 +27,12 @@ import selectors
 import signal
 import socket
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import FrameType
+from typing import TYPE_CHECKING, NamedTuple
+
+import can
 
 from canconsensus.plugins.hub import (
     ECHO,
@@ -32,10 +43,15 @@ from canconsensus.plugins.hub import (
     HEADER,
     LOOPBACK_HOSTS,
     filter_table,
+    pack_frame,
     passes,
+    unpack_frame,
 )
 
-__all__ = ["Hub", "main"]
+if TYPE_CHECKING:
+    from canconsensus.plugins.timedbus import TimedBus
+
+__all__ = ["Hub", "TimedSpec", "main", "parse_timed"]
 
 _READ_SIZE = 1 << 16
 #: The longest data field a frame can have (CAN FD).
@@ -48,6 +64,27 @@ _APPLIED = HEADER.pack(FILTERS_APPLIED, 0.0, 0, 0, 0, 0)
 _HELLO_LIMIT = 1 << 20
 #: Where a record's flags byte is (after kind, timestamp and arbitration_id).
 _FLAGS_AT = 13
+#: How long the loop waits when nothing is due: how soon it sees close().
+_IDLE_WAIT = 0.5
+
+
+class TimedSpec(NamedTuple):
+    """A bus the hub models as a timed segment: its bitrate, and CAN FD's data bitrate."""
+
+    bitrate: int
+    data_bitrate: int | None = None
+
+
+def parse_timed(text: str) -> tuple[str, TimedSpec]:
+    """``NAME=BITRATE[/DATA_BITRATE]`` as (name, spec); ValueError naming what is wrong."""
+    name, eq, rates = text.partition("=")
+    bitrate, slash, data = rates.partition("/")
+    if not (name and eq and bitrate.isdigit() and (not slash or data.isdigit())):
+        raise ValueError(f"--timed {text!r}: expected NAME=BITRATE[/DATA_BITRATE], e.g. "
+                         "canconsensus=500000 or canconsensus=500000/2000000")
+    if int(bitrate) <= 0 or (slash and int(data) <= 0):
+        raise ValueError(f"--timed {text!r}: a bitrate must be positive")
+    return name, TimedSpec(int(bitrate), int(data) if slash else None)
 
 
 @dataclass(eq=False)
@@ -60,12 +97,15 @@ class _Client:
     inbox: bytearray = field(default_factory=bytearray)
     outbox: bytearray = field(default_factory=bytearray)
     writing: bool = False  # registered for EVENT_WRITE (what it has left to send)
+    bus: TimedBus | None = None  # its bus on a timed segment
+    refused: int = 0  # frames its timed bus refused (bus-off, FD on a classic segment)
 
 
 class Hub:
     """The hub's state and loop (``serve()``); ``close()`` ends it."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, host: str = "127.0.0.1", port: int = 0,
+                 timed: Mapping[str, TimedSpec] | None = None) -> None:
         if host not in LOOPBACK_HOSTS:
             raise ValueError(f"the hub binds loopback only ({' or '.join(LOOPBACK_HOSTS)}), "
                              f"not {host!r}")
@@ -80,9 +120,13 @@ class Hub:
             raise
         self._listener.setblocking(False)
         self.address: tuple[str, int] = self._listener.getsockname()[:2]
-        self._selector = selectors.DefaultSelector()
+        # select(): a timeout in microseconds (epoll rounds up to milliseconds, which
+        # would hold every timed frame up to a millisecond); a hub has few clients
+        self._selector = selectors.SelectSelector()
         self._selector.register(self._listener, selectors.EVENT_READ, None)
         self._channels: dict[str, list[_Client]] = {}
+        self._timed = dict(timed or {})
+        self._timed_clients: list[_Client] = []
         self._running = True
 
     @property
@@ -99,7 +143,8 @@ class Hub:
         select = self._selector.select
         dirty: set[_Client] = set()
         while self._running:
-            for key, events in select(0.5):
+            wait = self._next_delivery() if self._timed_clients else _IDLE_WAIT
+            for key, events in select(wait):
                 client = key.data
                 if client is None:
                     self._accept()
@@ -108,6 +153,8 @@ class Hub:
                     self._read(client, dirty)
                 if events & selectors.EVENT_WRITE:
                     dirty.add(client)
+            for client in self._timed_clients:
+                self._take_delivered(client, dirty)
             for client in dirty:
                 self._flush(client)
                 if len(client.outbox) > OUTBOX_LIMIT:
@@ -116,9 +163,44 @@ class Hub:
                           file=sys.stderr, flush=True)
                     self._drop(client)
             dirty.clear()
+        for client in self._timed_clients:
+            if client.bus is not None:
+                client.bus.shutdown()
         for key in list(self._selector.get_map().values()):
             key.fileobj.close()  # type: ignore[union-attr]
         self._selector.close()
+
+    def _next_delivery(self) -> float:
+        """Seconds until the next transmission on a timed segment ends (at most idle); 0
+        if a frame waits in a client's bus already."""
+        wait = _IDLE_WAIT
+        seen: set[int] = set()
+        for client in self._timed_clients:
+            segment = client.bus.segment  # type: ignore[union-attr]
+            if id(segment) in seen:
+                continue
+            seen.add(id(segment))
+            # (reading the segment's time catches it up with the wall clock: what ended
+            # since the last look is delivered now, into the inboxes checked below)
+            end = segment.next_delivery_ticks()
+            if end is not None:
+                until = max(end - segment.now_ticks, 0) / segment.ticks_per_second
+                wait = min(wait, until)
+        if any(client.bus.inbox for client in self._timed_clients):  # type: ignore[union-attr]
+            return 0.0
+        return wait
+
+    def _take_delivered(self, client: _Client, dirty: set[_Client]) -> None:
+        """What a timed segment has delivered to ``client``'s bus, into its outbox."""
+        bus = client.bus
+        assert bus is not None
+        recv = bus.recv
+        outbox = client.outbox
+        start = len(outbox)
+        while (msg := recv(0)) is not None:
+            outbox += pack_frame(msg, msg.timestamp, echo=not msg.is_rx)
+        if len(outbox) != start:
+            dirty.add(client)
 
     def _accept(self) -> None:
         try:
@@ -137,6 +219,9 @@ class Hub:
         client.sock.close()
         if client.channel is not None:
             self._channels[client.channel].remove(client)
+        if client.bus is not None:
+            self._timed_clients.remove(client)
+            client.bus.shutdown()
 
     def _read(self, client: _Client, dirty: set[_Client]) -> None:
         try:
@@ -165,7 +250,9 @@ class Hub:
             stop = pos + size + body
             if stop > end:
                 break
-            if kind == FRAME and n <= MAX_DATA:
+            if kind == FRAME and n <= MAX_DATA and client.bus is not None:
+                self._send_timed(client, unpack_frame(inbox, pos))
+            elif kind == FRAME and n <= MAX_DATA:
                 record = inbox[pos:stop]
                 extended = bool(flags & EXTENDED)
                 for peer in peers:
@@ -182,7 +269,10 @@ class Hub:
                         dirty.add(peer)
             elif kind == FILTERS:
                 try:
-                    client.table = filter_table(json.loads(bytes(inbox[pos + size:stop])))
+                    filters = json.loads(bytes(inbox[pos + size:stop]))
+                    client.table = filter_table(filters)
+                    if client.bus is not None:
+                        client.bus.set_filters(filters)
                 except (ValueError, TypeError, KeyError, AttributeError):
                     self._drop(client)
                     return
@@ -215,13 +305,45 @@ class Hub:
             self._drop(client)
             return False
         del inbox[:line_end + 1]
-        client.channel = channel
         client.own = bool(hello.get("receive_own_messages"))
         client.table = table
+        spec = self._timed.get(channel)
+        if spec is not None:
+            try:
+                client.bus = self._timed_bus(channel, spec, client.own, hello.get("filters"))
+            except (ValueError, TypeError, KeyError, can.CanError) as exc:
+                client.outbox += f"error: bus {channel!r}: {exc}\n".encode()
+                self._flush(client)
+                self._drop(client)
+                return False
+            self._timed_clients.append(client)
+        client.channel = channel
         self._channels.setdefault(channel, []).append(client)
         client.outbox += b"ok\n"
         dirty.add(client)
         return True
+
+    def _timed_bus(self, channel: str, spec: TimedSpec, own: bool,
+                   filters: object) -> TimedBus:
+        # imported only by a hub that has a timed segment: the plain hub stays light
+        from canconsensus.plugins.timedbus import TimedBus
+
+        return TimedBus(
+            channel=f"hub-{id(self)}-{channel}", bitrate=spec.bitrate,
+            fd=spec.data_bitrate is not None, data_bitrate=spec.data_bitrate,
+            receive_own_messages=own, can_filters=filters or None, clock="wall")
+
+    def _send_timed(self, client: _Client, msg: can.Message) -> None:
+        assert client.bus is not None
+        try:
+            client.bus.send(msg)
+        except (can.CanError, ValueError) as exc:
+            # as a controller would: the frame is not sent (bus-off, an FD frame on a
+            # classic segment); said once per client, the count kept
+            client.refused += 1
+            if client.refused == 1:
+                print(f"hub: bus {client.channel!r} refused a frame: {exc}", file=sys.stderr,
+                      flush=True)
 
     def _flush(self, client: _Client) -> None:
         if client.closed or not (client.outbox or client.writing):
@@ -247,9 +369,15 @@ def main(argv: list[str] | None = None) -> int:
         description="A loopback hub for python-can's 'hub' interface (one bus per name).")
     parser.add_argument("--host", default="127.0.0.1", choices=LOOPBACK_HOSTS)
     parser.add_argument("--port", type=int, default=0, help="0 (default): a free port")
+    parser.add_argument("--timed", action="append", default=[], metavar="NAME=BITRATE[/DATA]",
+                        help="make bus NAME a timed segment at BITRATE (CAN FD: /DATA_BITRATE)")
     args = parser.parse_args(argv)
     try:
-        hub = Hub(args.host, args.port)
+        timed = dict(parse_timed(text) for text in args.timed)
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        hub = Hub(args.host, args.port, timed)
     except OSError as exc:
         print(f"hub: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}",
               file=sys.stderr)

@@ -4,9 +4,8 @@ The nodes share nothing but the bus. On SocketCAN (``-i socketcan -c
 vcan0``) they meet on the kernel's bus; where the kernel has none, and by
 default, this module starts the loopback hub (:mod:`canconsensus.plugins.hub_server`,
 bound to 127.0.0.1), which carries frames between processes as the virtual bus does
-between buses in one, and every node connects to it with the ``hub`` interface. With
-``--bus timed --realtime`` they meet instead on a timed segment on the wall clock, hosted
-by a python-can-remote server on 127.0.0.1.
+between buses in one (with ``--bus timed --realtime``: as a timed segment on the wall
+clock), and every node connects to it with the ``hub`` interface.
 """
 
 from __future__ import annotations
@@ -15,22 +14,22 @@ import contextlib
 import json
 import os
 import selectors
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from canconsensus.consensus.roles import node_name
 from canconsensus.errors import CanConsensusError, NodeTimeoutError
+from canconsensus.plugins.hub_server import TimedSpec
 from canconsensus.scenario.model import Scenario
 from canconsensus.sim.assemble import assemble
 from canconsensus.sim.buses import BusConfig
 from canconsensus.sim.reference import SimResult
 
-__all__ = ["hub_server", "remote_server", "run_processes"]
+__all__ = ["hub_server", "run_processes"]
 
 LOOPBACK = "127.0.0.1"
 #: In a paced run, how much lower than the plant's the other nodes' priority is (nice).
@@ -40,53 +39,17 @@ NODE_NICENESS = 5
 NODES_FOLDER = "nodes"
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((LOOPBACK, 0))
-        return int(s.getsockname()[1])
-
-
 @contextlib.contextmanager
-def remote_server(
-    channel: str, timeout: float = 20.0, *, interface: str = "virtual",
-    bus_args: Sequence[str] = (),
+def hub_server(
+    timeout: float = 20.0, timed: Mapping[str, TimedSpec] | None = None,
 ) -> Iterator[str]:
-    """A python-can-remote server on 127.0.0.1 hosting ``channel`` of ``interface`` (its
-    command-line ``bus_args``, e.g. ``-b 500000``); yields its URL."""
-    try:
-        import can_remote  # noqa: F401
-    except ImportError:
-        raise CanConsensusError(
-            "one process per node without SocketCAN needs python-can-remote: "
-            "pip install 'canconsensus[remote]'"
-        ) from None
-    port = _free_port()
-    cmd = [sys.executable, "-m", "can_remote", "-H", LOOPBACK, "-p", str(port),
-           "-i", interface, "-c", channel, *bus_args, "-v"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + timeout
-        while True:
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                if s.connect_ex((LOOPBACK, port)) == 0:
-                    break
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise CanConsensusError(f"python-can-remote server did not start on port {port}")
-            time.sleep(0.05)
-        yield f"ws://{LOOPBACK}:{port}/"
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-@contextlib.contextmanager
-def hub_server(timeout: float = 20.0) -> Iterator[str]:
-    """The loopback hub on 127.0.0.1 (a free port); yields its ``HOST:PORT``."""
+    """The loopback hub on 127.0.0.1 (a free port), with the buses named in ``timed`` as
+    timed segments on the wall clock; yields its ``HOST:PORT``."""
     cmd = [sys.executable, "-m", "canconsensus.plugins.hub_server", "--host", LOOPBACK]
+    for name, spec in (timed or {}).items():
+        rates = str(spec.bitrate) + ("" if spec.data_bitrate is None
+                                     else f"/{spec.data_bitrate}")
+        cmd += ["--timed", f"{name}={rates}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         # it prints "hub listening on HOST:PORT" once it listens, or why it cannot
@@ -180,35 +143,30 @@ def run_processes(
     # the mode's name: the bus the nodes meet on
     label = config.interface
     with contextlib.ExitStack() as stack:
-        if config.interface == "virtual":
-            # The virtual bus lives in one process; the hub carries its frames between
-            # processes, each node's bus one of its clients.
-            address = stack.enter_context(hub_server())
-            label = "hub"
-            config = BusConfig(
-                "hub", f"{address}/canconsensus",
-                f"{address}/canconsensus-plant" if scenario.plant_io == "separate" else None,
-                config.bitrate, dict(config.kwargs))
-        elif config.interface == "timed":
-            # A timed segment shared by processes lives in a python-can-remote server,
-            # whose every client gets its own bus on it; it runs on the wall clock
-            # (nobody drives its time), so it needs a paced run.
-            if not realtime:
-                raise CanConsensusError(
-                    "--processes on the timed bus needs --realtime: a segment shared "
-                    "by processes runs on the wall clock (in one process, without "
-                    "--realtime, it runs in virtual time)")
-            bus_args = ["-b", str(config.bitrate or scenario.bitrate)]
-            if scenario.fd:
-                bus_args += ["--fd", "--data-bitrate", str(scenario.data_bitrate)]
-
-            def host(channel: str) -> str:
-                return stack.enter_context(remote_server(
-                    channel, interface="timed", bus_args=bus_args))
-
-            url = host("canconsensus")
-            plant_url = host("canconsensus-plant") if scenario.plant_io == "separate" else None
-            config = BusConfig("remote", url, plant_url, config.bitrate, dict(config.kwargs))
+        if config.interface in ("virtual", "timed"):
+            # The in-process buses live in one process; the hub carries their frames
+            # between processes, each node's bus one of its clients. A timed segment in
+            # the hub runs on the wall clock (nobody drives its time), so it needs a
+            # paced run.
+            names = ["canconsensus"]
+            if scenario.plant_io == "separate":
+                names.append("canconsensus-plant")
+            timed: dict[str, TimedSpec] = {}
+            if config.interface == "timed":
+                if not realtime:
+                    raise CanConsensusError(
+                        "--processes on the timed bus needs --realtime: a segment shared "
+                        "by processes runs on the wall clock (in one process, without "
+                        "--realtime, it runs in virtual time)")
+                spec = TimedSpec(config.bitrate or scenario.bitrate,
+                                 scenario.data_bitrate if scenario.fd else None)
+                timed = dict.fromkeys(names, spec)
+            else:
+                label = "hub"
+            address = stack.enter_context(hub_server(timed=timed))
+            channels = [f"{address}/{name}" for name in names]
+            config = BusConfig("hub", channels[0], channels[1] if len(channels) > 1 else None,
+                               config.bitrate, dict(config.kwargs))
         elif scenario.plant_io == "separate" and config.plant_channel is None:
             raise CanConsensusError(
                 "plant_io = 'separate' needs --plant-channel (e.g. vcan1)")
