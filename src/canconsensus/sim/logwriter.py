@@ -98,14 +98,13 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
     from canconsensus.plugins.mcap_log import McapWriter
 
     writers: list[can.Listener] = []
-    opened = False
     # The files replace an earlier log of the same name only at the first frames: a logger
     # that gives up before a frame came (`node logger` with no bus traffic) leaves the
     # files it was given as they were. Opened at the start, the regular files are written
     # under a staging name (same folder and suffix) and renamed then; unused, they are
     # removed. Each (stage, target, the path given) of them; the others open then.
     stages: list[_Stage] = []
-    at_first = list(paths)  # opened at the first frames
+    at_first = list(paths)  # opened at the first frames (none left once they are)
     error: str | None = None
     try:
         database = (
@@ -118,7 +117,6 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
                                        database)
             except OSError as exc:  # named by the path the user gave, not the staging name
                 raise _named_as_given(exc, stages) from None
-            opened = not at_first
         conn.send(("ready", None))  # imports done (and the files open, if asked)
         while True:
             try:
@@ -131,9 +129,9 @@ def _serve(conn: Connection, paths: list[str], scenario_toml: str, dbc_text: str
             if stages:  # open files keep being written under their new names
                 _replace_targets(stages)
                 stages = []
-            if not opened:
+            if at_first:
                 writers += open_writers(at_first, scenario_toml, dbc_text, database)
-                opened = True
+                at_first = []
             if kind == "frames":
                 for frame in map(Frame._make, payload):
                     msg = can.Message(
@@ -327,9 +325,9 @@ class LogWriterProcess:
             self._proc.join()
             pid = self._proc.pid
             if pid is not None:
-                for path in self._paths:
+                for stage in _plan_stages(self._paths, pid)[0]:
                     with contextlib.suppress(OSError):
-                        _staging_name(Path(os.path.realpath(path)), pid).unlink()
+                        stage.stage.unlink()
 
     def _send_all(self) -> None:
         """The pump thread: everything queued, in order, to the pipe; None ends it."""

@@ -47,7 +47,14 @@ def run_node(
     # period's end with what came (a command that comes later is late, and the motor
     # takes it from then on), so a slow link shows as late frames, not as late steps.
     origin = node.paced_origin if isinstance(node, PlantNode) else None
-    close_at = math.inf
+
+    def due(origin: float) -> float:
+        """When the open step's period ends (it is the step open now, not the one open
+        when a wait began: a step completed by the frames just taken has opened the next
+        one, at its time; checked against the old step, that new step was closed at once,
+        as if its frames were missing: half the steps of a paced run, every frame late)."""
+        return origin + (node.step + 1) * node.period
+
     last_frame = time.monotonic()
     silence_limit, what = start_timeout, "no first frame"  # then idle_timeout, "no frame"
     # With two buses, alternate short waits; with one, block up to the deadline.
@@ -57,8 +64,7 @@ def run_node(
         got = False
         wait_s = slice_s
         if origin is not None:
-            close_at = origin + (node.step + 1) * node.period
-            wait_s = min(slice_s, max(close_at - time.perf_counter(), 0.0))
+            wait_s = min(slice_s, max(due(origin) - time.perf_counter(), 0.0))
         for bus in buses:
             msg = bus.recv(wait_s)
             if msg is None:
@@ -68,30 +74,23 @@ def run_node(
                 node.receive(msg, bus)  # type: ignore[attr-defined]
             else:
                 node.handle(msg)
-        # The period of the step open now, not of the one open when the wait began: a
-        # step completed by the frames just taken has opened the next one, at its time.
-        # (Checked against the old step, that new step was closed at once, as if its
-        # frames were missing: half the steps of a paced run, every frame of them late.)
-        if (origin is not None and not node.done
-                and time.perf_counter() >= origin + (node.step + 1) * node.period):
+        late = False
+        if origin is not None and not node.done and time.perf_counter() >= due(origin):
             # Late (the process was descheduled, or a frame took the whole wait): what
             # the buses hold came while this node was not looking, so it is taken first.
             # (Closed after the one frame just read, each overdue step lost the rest of
             # its frames, queued in time, as missing and then late.)
+            late = True
             got = _take_queued(node, buses) or got
-            if not node.done and time.perf_counter() >= origin + (node.step + 1) * node.period:
+            if not node.done and time.perf_counter() >= due(origin):
                 node.on_deadline()  # the period is over: close the step, open the next
+        if got or late:
             waited = 0.0
             if got:
                 last_frame = time.monotonic()
                 silence_limit, what = idle_timeout, "no frame"
             continue
         now = time.monotonic()
-        if got:
-            last_frame = now
-            waited = 0.0
-            silence_limit, what = idle_timeout, "no frame"
-            continue
         waited += slice_s * len(buses)
         if now - last_frame > silence_limit:
             raise NodeTimeoutError(f"{node.name}: {what} for {silence_limit:g} s")
