@@ -477,3 +477,33 @@ def test_a_bad_timed_bus_is_one_line(text: str, why: str,
         hub_server.main(["--timed", text])
     assert exit_info.value.code == 2
     assert why in capsys.readouterr().err
+
+
+def test_the_hub_command_makes_a_timed_bus_and_refuses_a_bad_one() -> None:
+    import subprocess
+    import sys
+
+    bad = subprocess.run([sys.executable, "-m", "canconsensus", "hub", "--timed", "seg=fast"],
+                         capture_output=True, text=True, timeout=60, check=False)
+    assert bad.returncode == 1
+    assert bad.stderr.strip() == ("canconsensus hub: error: --timed 'seg=fast': expected "
+                                  "NAME=BITRATE[/DATA_BITRATE], e.g. canconsensus=500000 or "
+                                  "canconsensus=500000/2000000")
+    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub", "--timed",
+                             "seg=10000"], stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        where = proc.stderr.readline().split()[3].rstrip(";")
+        a, b = _bus(where), _bus(where)
+        sent = time.time()
+        a.send(can.Message(arbitration_id=3, data=bytes(8), is_extended_id=False))
+        msg = b.recv(2.0)
+        assert msg is not None
+        assert msg.timestamp - sent >= 0.010  # 111 bits or more at 10 kbit/s: 11 ms
+        a.shutdown()
+        b.shutdown()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        if proc.stderr is not None:
+            proc.stderr.close()

@@ -7,7 +7,7 @@ import sys
 
 from canconsensus.errors import CanConsensusError
 from canconsensus.plugins.hub import LOOPBACK_HOSTS
-from canconsensus.plugins.hub_server import Hub
+from canconsensus.plugins.hub_server import Hub, parse_timed
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -20,6 +20,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="loopback address to listen on (default %(default)s)")
     p.add_argument("--port", type=int, default=0,
                    help="port to listen on (default: a free one, printed)")
+    p.add_argument("--timed", action="append", default=[], metavar="NAME=BITRATE[/DATA]",
+                   help="make bus NAME a timed segment on the wall clock at BITRATE "
+                   "(arbitration, wire time; CAN FD with /DATA_BITRATE); repeatable")
     p.set_defaults(func=run)
 
 
@@ -27,7 +30,11 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.port < 65536:
         raise CanConsensusError(f"--port {args.port}: not 0 to 65535")
     try:
-        hub = Hub(args.host, args.port)
+        timed = dict(parse_timed(text) for text in args.timed)
+    except ValueError as exc:
+        raise CanConsensusError(str(exc)) from None
+    try:
+        hub = Hub(args.host, args.port, timed)
     except OSError as exc:
         raise CanConsensusError(
             f"--port {args.port}: cannot listen on {args.host}: {exc.strerror or exc}") from None
