@@ -6,6 +6,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import can
 import pytest
@@ -507,3 +508,236 @@ def test_the_hub_command_makes_a_timed_bus_and_refuses_a_bad_one() -> None:
         proc.wait(10)
         if proc.stderr is not None:
             proc.stderr.close()
+
+
+# --- what a review of the hub found (each failed before its fix) ---------------------
+
+
+def test_a_bus_shut_down_right_after_a_burst_loses_none_of_it() -> None:
+    """Closed with frames from the hub unread, a socket resets its connection, and what
+    it sent that the hub had not read yet was lost (up to half a burst)."""
+    with hub_process() as address:
+        for _ in range(5):
+            b, a = _bus(address), _bus(address)
+            b.send(can.Message(arbitration_id=1, is_extended_id=False))  # unread by a
+            time.sleep(0.02)
+            for i in range(200):
+                a.send(can.Message(arbitration_id=0x10, data=i.to_bytes(8, "little"),
+                                   is_extended_id=False))
+            a.shutdown()
+            got = [int.from_bytes(m.data, "little") for m in _drain(b)]
+            b.shutdown()
+            assert got == list(range(200))
+
+
+def test_a_frame_that_comes_with_the_hubs_answer_is_not_held_back() -> None:
+    """A hub may write a peer's frame right behind its "ok": the bus has it at once."""
+    from canconsensus.plugins.hub import pack_frame
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        frame = can.Message(arbitration_id=0x321, data=b"first", is_extended_id=False)
+
+        def answer() -> None:
+            conn, _ = server.accept()
+            with conn:
+                conn.makefile("rb").readline()
+                conn.sendall(b"ok\n" + pack_frame(frame, 1.0))
+                conn.recv(100)  # until the bus closes
+
+        thread = threading.Thread(target=answer, daemon=True)
+        thread.start()
+        bus = HubBus(f"127.0.0.1:{server.getsockname()[1]}/x")
+        try:
+            msg = bus.recv(1.0)
+        finally:
+            bus.shutdown()
+        thread.join(5)
+    assert msg is not None
+    assert bytes(msg.data) == b"first"
+
+
+@pytest.mark.parametrize("hello", [
+    b'{"channel": "seg", "filters": ' + b"[" * 100_000 + b"]" * 100_000 + b"}\n",
+    b'{"channel": "seg", "filters": [{"can_id": 1, "can_mask": Infinity}]}\n',
+    b'{"channel": "seg", "filters": [{"can_id": 1.5, "can_mask": 2047}]}\n',
+    b'{"channel": "slow", "filters": [{"can_id": "1", "can_mask": 2047}]}\n',
+    b'{"channel": "slow", "filters": [{"can_id": 1, "can_mask": 2047, "extended": 1}]}\n',
+    b'{"channel": "seg", "fd": "yes"}\n',
+    b'["seg"]\n',
+], ids=["nested", "infinity", "float-id", "string-id-timed", "int-extended", "fd-string",
+        "not-an-object"])
+def test_a_hostile_hello_is_refused_and_the_hub_goes_on(timed_hub: str, hello: bytes) -> None:
+    a, b = _bus(timed_hub, "slow"), _bus(timed_hub)
+    try:
+        with _raw(timed_hub) as s:
+            s.sendall(hello)
+            reply = s.makefile("rb").read()
+        assert reply.startswith(b"error: bad hello ("), reply
+        c, d = _bus(timed_hub), _bus(timed_hub, "slow")
+        c.send(can.Message(arbitration_id=7, is_extended_id=False))
+        d.send(can.Message(arbitration_id=8, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [7]
+        assert [m.arbitration_id for m in _drain(a)] == [8]
+        c.shutdown()
+        d.shutdown()
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize("body", [
+    b"[" * 100_000 + b"]" * 100_000,
+    b'[{"can_id": 1, "can_mask": -Infinity}]',
+    b'[{"can_id": 1.0, "can_mask": 2047}]',
+    b'{"can_id": 1}',
+])
+def test_hostile_filters_close_only_their_client(
+    timed_hub: str, body: bytes, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a, b = _bus(timed_hub, "slow"), _bus(timed_hub, "slow")
+    try:
+        with _raw(timed_hub) as s:
+            s.sendall(b'{"channel": "slow"}\n')
+            assert s.recv(3) == b"ok\n"
+            s.sendall(HEADER.pack(2, 0.0, len(body), 0, 0, 0) + body)
+            assert s.makefile("rb").read() == b""  # closed by the hub
+        assert "bad filters" in capsys.readouterr().err
+        a.send(can.Message(arbitration_id=9, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [9]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_bad_filters_are_refused_by_the_bus_itself(hub: str) -> None:
+    with pytest.raises(can.CanInitializationError, match="can_id must be an integer"):
+        _bus(hub, can_filters=[{"can_id": "16", "can_mask": 0x7FF}])
+    bus = _bus(hub)
+    try:
+        with pytest.raises(TypeError, match="a filter must be a dict"):
+            bus.set_filters([0x10])  # type: ignore[list-item]
+    finally:
+        bus.shutdown()
+
+
+def test_frames_sent_before_new_filters_took_effect_meet_the_new_filters(hub: str) -> None:
+    """As on python-can's virtual bus: recv never returns a frame the filters in force
+    reject, also one the hub sent under the old filters."""
+    a, b = _bus(hub), _bus(hub)
+    try:
+        a.send(can.Message(arbitration_id=0x100, data=b"old", is_extended_id=False))
+        time.sleep(0.2)  # in b's socket, unread
+        b.set_filters([{"can_id": 0x200, "can_mask": 0x7FF}])
+        time.sleep(0.2)  # the hub's marker right behind it: one read takes both
+        a.send(can.Message(arbitration_id=0x100, data=b"new", is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x200, data=b"want", is_extended_id=False))
+        assert [bytes(m.data) for m in _drain(b)] == [b"want"]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_the_hubs_stderr_goes_to_a_file_not_a_pipe(tmp_path: Path) -> None:
+    """A pipe nobody read stopped the hub once it was full (about 400 lines)."""
+    log = tmp_path / "hub.txt"
+    with hub_process(timed={"c": TimedSpec(500_000)}, log=log) as address:
+        for _ in range(3):
+            a = _bus(address, "c")
+            a.send(can.Message(arbitration_id=1, data=bytes(12), is_fd=True,
+                               is_extended_id=False))
+            a.shutdown()
+    lines = log.read_text().splitlines()
+    assert len(lines) == 3
+    assert all(line.startswith("hub: bus 'c' refused a frame: its bus was opened without "
+                               "fd=True") for line in lines)
+
+
+def test_the_hub_takes_so_many_clients_and_drops_a_silent_connection(
+    monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(hub_server, "MAX_CLIENTS", 3)
+    monkeypatch.setattr(hub_server, "HELLO_WAIT", 0.3)
+    server = Hub("127.0.0.1", 0)
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    silent = _raw(server.where)
+    buses = [_bus(server.where), _bus(server.where)]
+    try:
+        with pytest.raises(can.CanInitializationError, match="the hub has 3 clients"):
+            _bus(server.where)
+        silent.settimeout(5)
+        assert silent.recv(100) == b""  # no hello in time: closed
+        buses.append(_bus(server.where))  # its place is free again
+        buses[0].send(can.Message(arbitration_id=4, is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(buses[2])] == [4]
+    finally:
+        silent.close()
+        for bus in buses:
+            bus.shutdown()
+        server.close()
+        thread.join(5)
+
+
+@pytest.mark.parametrize(("name", "kwargs", "why"), [
+    ("classic", {"fd": True}, "bus 'classic' is classic CAN: cannot join it with fd=True"),
+    ("classic", {"bitrate": 250_000},
+     "bus 'classic' runs at 500000 bit/s; cannot join it at 250000 bit/s"),
+    ("fd", {"fd": True, "data_bitrate": 1_000_000},
+     "bus 'fd' has its data phase at 2000000 bit/s; cannot join it at 1000000 bit/s"),
+])
+def test_a_timed_bus_on_the_hub_refuses_a_join_it_does_not_match(
+    timed_hub: str, name: str, kwargs: dict[str, object], why: str
+) -> None:
+    with pytest.raises(can.CanInitializationError, match=why):
+        _bus(timed_hub, name, **kwargs)
+
+
+def test_a_classic_client_on_a_timed_fd_bus_cannot_send_fd_frames(
+    timed_hub: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a = _bus(timed_hub, "fd", bitrate=500_000)  # classic frames only
+    b = _bus(timed_hub, "fd", fd=True)
+    try:
+        a.send(can.Message(arbitration_id=1, data=bytes(12), is_fd=True, is_extended_id=False))
+        a.send(can.Message(arbitration_id=2, data=bytes(8), is_extended_id=False))
+        assert [m.arbitration_id for m in _drain(b)] == [2]
+        assert "was opened without fd=True" in capsys.readouterr().err
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_hub_closed_without_serving_closes_its_socket() -> None:
+    server = Hub("127.0.0.1", 0)
+    server.close()
+    assert server._listener.fileno() == -1
+
+
+def test_recv_after_shutdown_is_a_can_error(hub: str) -> None:
+    bus = _bus(hub)
+    bus.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        bus.recv(0)
+
+
+def test_a_port_out_of_range_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        hub_server.main(["--port", "70000"])
+    assert exit_info.value.code == 2
+    assert "--port 70000: not 0 to 65535" in capsys.readouterr().err
+
+
+def test_a_sender_cannot_pass_its_frame_off_as_the_receivers_own(hub: str) -> None:
+    b = _bus(hub)
+    try:
+        with _raw(hub) as s:
+            s.sendall(b'{"channel": "seg"}\n')
+            assert s.recv(3) == b"ok\n"
+            s.sendall(HEADER.pack(1, 0.0, 5, 0x40 | 0x80, 0, 0))  # ECHO and an unknown bit
+            got = _drain(b)
+        assert len(got) == 1
+        assert got[0].is_rx
+    finally:
+        b.shutdown()

@@ -46,24 +46,30 @@ import select
 import socket
 import struct
 import time
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import can
 
 if TYPE_CHECKING:
-    from can.typechecking import CanFilters
+    from can.typechecking import CanFilter, CanFilters
 
-__all__ = ["HEADER", "LOOPBACK_HOSTS", "HubBus", "pack_frame", "parse_channel", "unpack_frame"]
+__all__ = ["HEADER", "LOOPBACK_HOSTS", "HubBus", "checked_filters", "pack_frame",
+           "parse_channel", "unpack_frame"]
 
 #: kind, timestamp, arbitration_id (or a filter record's length), flags, dlc, length.
 HEADER = struct.Struct("<BdIBBB")
 FRAME, FILTERS, FILTERS_APPLIED = 1, 2, 3
 EXTENDED, REMOTE, ERROR, FD, BRS, ESI, ECHO = 1, 2, 4, 8, 16, 32, 64
+#: The flags a sender may set (ECHO is the hub's).
+FRAME_FLAGS = EXTENDED | REMOTE | ERROR | FD | BRS | ESI
 
 #: The hub only listens on loopback, and a client only connects there.
 LOOPBACK_HOSTS = ("127.0.0.1", "::1")
 
 _READ_SIZE = 1 << 16
+#: How long shutdown() waits for the hub to take what the bus sent (s).
+_CLOSE_WAIT = 2.0
 
 
 def parse_channel(channel: object) -> tuple[str, int, str]:
@@ -83,16 +89,41 @@ def parse_channel(channel: object) -> tuple[str, int, str]:
     return host, int(port_text), name
 
 
-def filter_table(filters: CanFilters | None) -> tuple[tuple[int, int, bool | None], ...] | None:
-    """python-can filters as (can_id & mask, mask, extended or None); None passes all."""
+def checked_filters(filters: object) -> list[CanFilter] | None:
+    """python-can acceptance filters as plain dicts, checked: a list of ``{"can_id": int,
+    "can_mask": int[, "extended": bool]}`` (None or empty: pass everything); TypeError or
+    ValueError naming what is wrong (the hub takes them from JSON: anything may come)."""
+    if filters is None:
+        return None
+    if not isinstance(filters, list | tuple):
+        raise TypeError(f"filters must be a list, not {type(filters).__name__}")
+    out: list[CanFilter] = []
+    for f in filters:
+        if not isinstance(f, dict):
+            raise TypeError(f"a filter must be a dict, not {type(f).__name__}")
+        for key in ("can_id", "can_mask"):
+            value = f.get(key)
+            if type(value) is not int or not 0 <= value < 1 << 29:
+                raise ValueError(f"filter {key} must be an integer 0 to 0x1FFFFFFF, "
+                                 f"not {value!r}")
+        checked: CanFilter = {"can_id": f["can_id"], "can_mask": f["can_mask"]}
+        if f.get("extended") is not None:
+            if not isinstance(f["extended"], bool):
+                raise ValueError(f"filter extended must be true or false, not "
+                                 f"{f['extended']!r}")
+            checked["extended"] = f["extended"]
+        out.append(checked)
+    return out or None
+
+
+def filter_table(
+    filters: Sequence[CanFilter] | None,
+) -> tuple[tuple[int, int, bool | None], ...] | None:
+    """:func:`checked_filters` as (can_id & mask, mask, extended or None); None passes all."""
     if not filters:
         return None
-    table = []
-    for f in filters:
-        mask = int(f["can_mask"])
-        ext = f.get("extended")
-        table.append((int(f["can_id"]) & mask, mask, None if ext is None else bool(ext)))
-    return tuple(table)
+    return tuple((f["can_id"] & f["can_mask"], f["can_mask"], f.get("extended"))
+                 for f in filters)
 
 
 def passes(table: tuple[tuple[int, int, bool | None], ...] | None, aid: int,
@@ -151,10 +182,15 @@ class HubBus(can.BusABC):
         self.channel_name = name
         self.preserve_timestamps = preserve_timestamps
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
-        self._queue: collections.deque[can.Message] = collections.deque()
+        # each frame with whether the hub filtered it by the filters python-can has now
+        # (frames sent before new filters took effect there are filtered here too)
+        self._queue: collections.deque[tuple[can.Message, bool]] = collections.deque()
         self._buffer = bytearray()
-        # until the hub says new filters took effect, frames are filtered here too
-        self._pending_filters = 0
+        self._pending_filters = 0  # filter changes the hub has not confirmed yet
+        try:
+            filters = checked_filters(can_filters)
+        except (TypeError, ValueError) as exc:
+            raise can.CanInitializationError(f"hub channel {channel}: {exc}") from None
         try:
             sock = socket.create_connection((host, port), timeout=timeout)
         except OSError as exc:
@@ -163,8 +199,10 @@ class HubBus(can.BusABC):
         self._sock = sock
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            # fd and the bitrates, for a timed bus on the hub to check against its own
             hello = {"channel": name, "receive_own_messages": bool(receive_own_messages),
-                     "filters": list(can_filters) if can_filters else None}
+                     "filters": filters, "fd": bool(fd), "bitrate": kwargs.get("bitrate"),
+                     "data_bitrate": kwargs.get("data_bitrate")}
             sock.sendall(json.dumps(hello).encode() + b"\n")
             reply = self._read_line(timeout)
             sock.settimeout(None)
@@ -174,6 +212,7 @@ class HubBus(can.BusABC):
         if reply != "ok":
             sock.close()
             raise can.CanInitializationError(f"hub {host}:{port}: {reply}")
+        self._parse()  # frames that came with the answer
         # the hub already has the filters given here; BusABC's set_filters must not
         # send them again
         self._opening = True
@@ -198,8 +237,10 @@ class HubBus(can.BusABC):
     def _apply_filters(self, filters: CanFilters | None) -> None:
         if getattr(self, "_opening", False):
             return
-        body = json.dumps(list(filters) if filters else None).encode()
+        body = json.dumps(checked_filters(filters)).encode()
         self._pending_filters += 1
+        # what is queued was filtered by the old filters: python-can applies the new ones
+        self._queue = collections.deque((msg, False) for msg, _ in self._queue)
         self._sock.sendall(HEADER.pack(FILTERS, 0.0, len(body), 0, 0, 0) + body)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -224,7 +265,7 @@ class HubBus(can.BusABC):
             if end - pos < size + n:
                 break
             if kind == FRAME:
-                append(unpack_frame(buf, pos, channel))
+                append((unpack_frame(buf, pos, channel), not self._pending_filters))
             elif kind == FILTERS_APPLIED:
                 self._pending_filters -= 1
             pos += size + n
@@ -232,6 +273,8 @@ class HubBus(can.BusABC):
             del buf[:pos]
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info}: the bus is shut down")
         queue = self._queue
         deadline = None if timeout is None else time.monotonic() + timeout
         while not queue:
@@ -246,12 +289,25 @@ class HubBus(can.BusABC):
                 raise can.CanOperationError(f"{self.channel_info}: the hub closed the bus")
             self._buffer += chunk
             self._parse()
-        # filtered by the hub, unless newer filters have not reached it yet (python-can
-        # then applies them here)
-        return queue.popleft(), not self._pending_filters
+            queue = self._queue
+        # filtered by the hub, unless it was sent before the filters python-can has now
+        # took effect there (python-can then applies them here)
+        return queue.popleft()
 
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
         super().shutdown()
-        self._sock.close()
+        # A close with frames from the hub still unread resets the connection, and the
+        # frames this bus sent that the hub had not read yet are lost (up to half of a
+        # burst). So: the end of what it sent, then wait for the hub to close its side.
+        sock = self._sock
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            sock.settimeout(_CLOSE_WAIT)
+            while sock.recv(_READ_SIZE):
+                pass
+        except OSError:  # gone already, or the hub did not answer in time
+            pass
+        finally:
+            sock.close()

@@ -22,12 +22,15 @@ it listens (port 0: a free one), and runs until SIGTERM or SIGINT. It binds loop
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import json
 import selectors
 import signal
 import socket
 import sys
-from collections.abc import Mapping
+import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import FrameType
 from typing import TYPE_CHECKING, NamedTuple
@@ -40,8 +43,10 @@ from canconsensus.plugins.hub import (
     FILTERS,
     FILTERS_APPLIED,
     FRAME,
+    FRAME_FLAGS,
     HEADER,
     LOOPBACK_HOSTS,
+    checked_filters,
     filter_table,
     pack_frame,
     passes,
@@ -49,9 +54,11 @@ from canconsensus.plugins.hub import (
 )
 
 if TYPE_CHECKING:
+    from can.typechecking import CanFilter
+
     from canconsensus.plugins.timedbus import TimedBus
 
-__all__ = ["Hub", "TimedSpec", "main", "parse_timed"]
+__all__ = ["Hub", "JoinRefusedError", "TimedSpec", "main", "parse_timed"]
 
 _READ_SIZE = 1 << 16
 #: The longest data field a frame can have (CAN FD).
@@ -66,6 +73,11 @@ _HELLO_LIMIT = 1 << 20
 _FLAGS_AT = 13
 #: How long the loop waits when nothing is due: how soon it sees close().
 _IDLE_WAIT = 0.5
+#: Clients the hub takes at most, and the file descriptors its select() can watch.
+MAX_CLIENTS = 256
+MAX_FD = 1000
+#: How long a connection may take to send its hello (s).
+HELLO_WAIT = 10.0
 
 
 class TimedSpec(NamedTuple):
@@ -87,12 +99,27 @@ def parse_timed(text: str) -> tuple[str, TimedSpec]:
     return name, TimedSpec(int(bitrate), int(data) if slash else None)
 
 
+def _load_json(data: bytes) -> object:
+    """JSON from a client: ValueError for anything that is not plain JSON (Infinity and
+    NaN, or nesting deep enough to exhaust the stack)."""
+
+    def refuse(constant: str) -> object:
+        raise ValueError(f"{constant} is not a JSON number")
+
+    try:
+        return json.loads(data, parse_constant=refuse)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+
+
 @dataclass(eq=False)
 class _Client:
     sock: socket.socket
+    opened_at: float  # time.monotonic() of the connection: a hello is due within HELLO_WAIT
     closed: bool = False
     channel: str | None = None  # None until the hello
     own: bool = False
+    fd: bool = False
     table: tuple[tuple[int, int, bool | None], ...] | None = None
     inbox: bytearray = field(default_factory=bytearray)
     outbox: bytearray = field(default_factory=bytearray)
@@ -118,16 +145,24 @@ class Hub:
         except OSError:
             self._listener.close()
             raise
+        if self._listener.fileno() >= MAX_FD:
+            self._listener.close()
+            raise OSError(errno.EMFILE, f"this process has {MAX_FD} files open already "
+                          "(the hub's select() takes descriptors below that)")
         self._listener.setblocking(False)
         self.address: tuple[str, int] = self._listener.getsockname()[:2]
         # select(): a timeout in microseconds (epoll rounds up to milliseconds, which
         # would hold every timed frame up to a millisecond); a hub has few clients
         self._selector = selectors.SelectSelector()
         self._selector.register(self._listener, selectors.EVENT_READ, None)
+        self._clients: list[_Client] = []
         self._channels: dict[str, list[_Client]] = {}
         self._timed = dict(timed or {})
         self._timed_clients: list[_Client] = []
+        self._accepting = True
         self._running = True
+        self._serving = False
+        self._closed = False
 
     @property
     def where(self) -> str:
@@ -136,12 +171,34 @@ class Hub:
         return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
     def close(self) -> None:
-        """End :meth:`serve` (within its half-second select) and close every socket."""
+        """End :meth:`serve` (within its half-second select), which closes every socket;
+        a hub that is not serving closes them at once."""
         self._running = False
+        if not self._serving:
+            self._close_all()
+
+    def _close_all(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for client in list(self._clients):
+            self._drop(client)
+        self._selector.close()
+        self._listener.close()
 
     def serve(self) -> None:
+        """Carry frames until :meth:`close` (or an exception: the sockets close either way)."""
+        self._serving = True
+        try:
+            self._loop()
+        finally:
+            self._serving = False
+            self._close_all()
+
+    def _loop(self) -> None:
         select = self._selector.select
         dirty: set[_Client] = set()
+        next_sweep = time.monotonic() + HELLO_WAIT
         while self._running:
             wait = self._next_delivery() if self._timed_clients else _IDLE_WAIT
             for key, events in select(wait):
@@ -149,26 +206,34 @@ class Hub:
                 if client is None:
                     self._accept()
                     continue
-                if events & selectors.EVENT_READ:
-                    self._read(client, dirty)
-                if events & selectors.EVENT_WRITE:
-                    dirty.add(client)
+                try:
+                    if events & selectors.EVENT_READ:
+                        self._read(client, dirty)
+                    if events & selectors.EVENT_WRITE:
+                        dirty.add(client)
+                except Exception as exc:  # a bug of ours must not end the bus for all
+                    self._say(f"closed a client of bus {client.channel!r} on an internal "
+                              f"error: {type(exc).__name__}: {exc}")
+                    self._drop(client)
             for client in self._timed_clients:
                 self._take_delivered(client, dirty)
             for client in dirty:
                 self._flush(client)
                 if len(client.outbox) > OUTBOX_LIMIT:
-                    print(f"hub: a client of bus {client.channel!r} fell "
-                          f"more than {OUTBOX_LIMIT:,} bytes behind; closed it",
-                          file=sys.stderr, flush=True)
+                    self._say(f"a client of bus {client.channel!r} fell more than "
+                              f"{OUTBOX_LIMIT:,} bytes behind; closed it")
                     self._drop(client)
             dirty.clear()
-        for client in self._timed_clients:
-            if client.bus is not None:
-                client.bus.shutdown()
-        for key in list(self._selector.get_map().values()):
-            key.fileobj.close()  # type: ignore[union-attr]
-        self._selector.close()
+            now = time.monotonic()
+            if now >= next_sweep:
+                next_sweep = now + HELLO_WAIT
+                for client in [c for c in self._clients
+                               if c.channel is None and now - c.opened_at > HELLO_WAIT]:
+                    self._drop(client)  # connected, and no hello: not a bus
+
+    @staticmethod
+    def _say(line: str) -> None:
+        print(f"hub: {line}", file=sys.stderr, flush=True)
 
     def _next_delivery(self) -> float:
         """Seconds until the next transmission on a timed segment ends (at most idle); 0
@@ -205,11 +270,28 @@ class Hub:
     def _accept(self) -> None:
         try:
             sock, _ = self._listener.accept()
-        except BlockingIOError:
+        except (BlockingIOError, InterruptedError, ConnectionAbortedError):
+            return
+        except OSError as exc:  # out of file descriptors: wait for a client to leave
+            self._say(f"cannot accept a client: {exc.strerror or exc}")
+            self._pause_accepting()
+            return
+        if len(self._clients) >= MAX_CLIENTS or sock.fileno() >= MAX_FD:
+            with contextlib.suppress(OSError):
+                sock.send(f"error: the hub has {len(self._clients)} clients, as many as it "
+                          "takes\n".encode())
+            sock.close()
             return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._selector.register(sock, selectors.EVENT_READ, _Client(sock))
+        client = _Client(sock, time.monotonic())
+        self._clients.append(client)
+        self._selector.register(sock, selectors.EVENT_READ, client)
+
+    def _pause_accepting(self) -> None:
+        if self._accepting:
+            self._accepting = False
+            self._selector.unregister(self._listener)
 
     def _drop(self, client: _Client) -> None:
         if client.closed:
@@ -217,11 +299,15 @@ class Hub:
         client.closed = True
         self._selector.unregister(client.sock)
         client.sock.close()
+        self._clients.remove(client)
         if client.channel is not None:
             self._channels[client.channel].remove(client)
         if client.bus is not None:
             self._timed_clients.remove(client)
             client.bus.shutdown()
+        if not self._accepting and not self._closed:  # a file descriptor is free again
+            self._accepting = True
+            self._selector.register(self._listener, selectors.EVENT_READ, None)
 
     def _read(self, client: _Client, dirty: set[_Client]) -> None:
         try:
@@ -244,43 +330,43 @@ class Hub:
         while end - pos >= size:
             kind, _stamp, aid, flags, _dlc, n = unpack(inbox, pos)
             body = aid if kind == FILTERS else n
-            if body > _HELLO_LIMIT:
-                self._drop(client)
+            if body > _HELLO_LIMIT or (kind == FRAME and n > MAX_DATA) or kind not in (
+                    FRAME, FILTERS):
+                self._drop(client)  # not a record of ours: what else it sent is noise
                 return
             stop = pos + size + body
             if stop > end:
                 break
-            if kind == FRAME and n <= MAX_DATA and client.bus is not None:
+            if kind == FRAME and client.bus is not None:
                 self._send_timed(client, unpack_frame(inbox, pos))
-            elif kind == FRAME and n <= MAX_DATA:
+            elif kind == FRAME:
                 record = inbox[pos:stop]
+                record[_FLAGS_AT] = flags & FRAME_FLAGS  # ECHO is the hub's to set
                 extended = bool(flags & EXTENDED)
                 for peer in peers:
-                    if peer is client:
-                        if not client.own:
-                            continue
-                        echo = bytearray(record)
-                        echo[_FLAGS_AT] |= ECHO
-                        if passes(peer.table, aid, extended):
-                            peer.outbox += echo
-                            dirty.add(peer)
-                    elif passes(peer.table, aid, extended):
+                    if not passes(peer.table, aid, extended):
+                        continue
+                    if peer is not client:
                         peer.outbox += record
-                        dirty.add(peer)
-            elif kind == FILTERS:
+                    elif client.own:
+                        peer.outbox += record
+                        peer.outbox[len(peer.outbox) - len(record) + _FLAGS_AT] |= ECHO
+                    else:
+                        continue
+                    dirty.add(peer)
+            else:  # FILTERS
                 try:
-                    filters = json.loads(bytes(inbox[pos + size:stop]))
-                    client.table = filter_table(filters)
-                    if client.bus is not None:
-                        client.bus.set_filters(filters)
-                except (ValueError, TypeError, KeyError, AttributeError):
+                    filters = checked_filters(_load_json(bytes(inbox[pos + size:stop])))
+                except (TypeError, ValueError) as exc:
+                    self._say(f"closed a client of bus {client.channel!r}: bad filters "
+                              f"({exc})")
                     self._drop(client)
                     return
+                client.table = filter_table(filters)
+                if client.bus is not None:
+                    client.bus.set_filters(filters)
                 client.outbox += _APPLIED
                 dirty.add(client)
-            else:
-                self._drop(client)
-                return
             pos = stop
         del inbox[:pos]
 
@@ -292,58 +378,53 @@ class Hub:
                 self._drop(client)
             return False
         try:
-            hello = json.loads(bytes(inbox[:line_end]))
-            channel = hello["channel"]
-            table = filter_table(hello.get("filters"))
-        except (ValueError, TypeError, KeyError, AttributeError) as exc:
-            channel, why = None, f"bad hello ({type(exc).__name__}: {exc})"
-        else:
-            why = "bad hello (no bus name)"
-        if not isinstance(channel, str) or not channel:
+            hello = _parse_hello(bytes(inbox[:line_end]), self._timed)
+        except (TypeError, ValueError, JoinRefusedError) as exc:
+            why = exc if isinstance(exc, JoinRefusedError) else f"bad hello ({exc})"
             client.outbox += f"error: {why}\n".encode()
             self._flush(client)
             self._drop(client)
             return False
         del inbox[:line_end + 1]
-        client.own = bool(hello.get("receive_own_messages"))
-        client.table = table
-        spec = self._timed.get(channel)
-        if spec is not None:
-            try:
-                client.bus = self._timed_bus(channel, spec, client.own, hello.get("filters"))
-            except (ValueError, TypeError, KeyError, can.CanError) as exc:
-                client.outbox += f"error: bus {channel!r}: {exc}\n".encode()
-                self._flush(client)
-                self._drop(client)
-                return False
+        client.own, client.fd = hello.own, hello.fd
+        client.table = filter_table(hello.filters)
+        if hello.spec is not None:
+            client.bus = self._timed_bus(hello.channel, hello.spec, hello.own, hello.filters)
             self._timed_clients.append(client)
-        client.channel = channel
-        self._channels.setdefault(channel, []).append(client)
+        client.channel = hello.channel
+        self._channels.setdefault(hello.channel, []).append(client)
         client.outbox += b"ok\n"
         dirty.add(client)
         return True
 
     def _timed_bus(self, channel: str, spec: TimedSpec, own: bool,
-                   filters: object) -> TimedBus:
+                   filters: Sequence[CanFilter] | None) -> TimedBus:
         # imported only by a hub that has a timed segment: the plain hub stays light
         from canconsensus.plugins.timedbus import TimedBus
 
+        # made as the segment is (CAN FD or not), whatever the client: the hub itself
+        # refuses an FD frame from a client that did not open with fd=True
         return TimedBus(
             channel=f"hub-{id(self)}-{channel}", bitrate=spec.bitrate,
             fd=spec.data_bitrate is not None, data_bitrate=spec.data_bitrate,
-            receive_own_messages=own, can_filters=filters or None, clock="wall")
+            receive_own_messages=own, can_filters=filters, clock="wall")
 
     def _send_timed(self, client: _Client, msg: can.Message) -> None:
         assert client.bus is not None
-        try:
-            client.bus.send(msg)
-        except (can.CanError, ValueError) as exc:
-            # as a controller would: the frame is not sent (bus-off, an FD frame on a
-            # classic segment); said once per client, the count kept
-            client.refused += 1
-            if client.refused == 1:
-                print(f"hub: bus {client.channel!r} refused a frame: {exc}", file=sys.stderr,
-                      flush=True)
+        if msg.is_fd and not client.fd:
+            why = "its bus was opened without fd=True: it cannot send a CAN FD frame"
+        else:
+            try:
+                client.bus.send(msg)
+            except (can.CanError, ValueError) as exc:
+                why = str(exc)
+            else:
+                return
+        # as a controller would: the frame is not sent (bus-off, an FD frame on a
+        # classic segment); said once per client, the count kept
+        client.refused += 1
+        if client.refused == 1:
+            self._say(f"bus {client.channel!r} refused a frame: {why}")
 
     def _flush(self, client: _Client) -> None:
         if client.closed or not (client.outbox or client.writing):
@@ -363,6 +444,47 @@ class Hub:
             self._selector.modify(client.sock, events, client)
 
 
+class JoinRefusedError(Exception):
+    """A hello the hub understood and turns down (a timed bus it does not match)."""
+
+
+class _Hello(NamedTuple):
+    channel: str
+    own: bool
+    fd: bool
+    filters: list[CanFilter] | None
+    spec: TimedSpec | None  # the bus's, if it is a timed segment
+
+
+def _parse_hello(line: bytes, timed: Mapping[str, TimedSpec]) -> _Hello:
+    """A client's hello, checked (TypeError or ValueError: not a hello; JoinRefusedError:
+    a timed bus it does not match, as TimedBus refuses a join)."""
+    hello = _load_json(line)
+    if not isinstance(hello, dict):
+        raise TypeError(f"a JSON object, not {type(hello).__name__}")
+    channel = hello.get("channel")
+    if not isinstance(channel, str) or not channel:
+        raise ValueError("no bus name")
+    filters = checked_filters(hello.get("filters"))
+    fd = hello.get("fd", False)
+    if not isinstance(fd, bool):
+        raise TypeError(f"fd must be true or false, not {fd!r}")
+    spec = timed.get(channel)
+    if spec is not None:
+        bitrate, data_bitrate = hello.get("bitrate"), hello.get("data_bitrate")
+        if fd and spec.data_bitrate is None:
+            raise JoinRefusedError(f"bus {channel!r} is classic CAN: cannot join it with "
+                                   "fd=True")
+        if bitrate is not None and bitrate != spec.bitrate:
+            raise JoinRefusedError(f"bus {channel!r} runs at {spec.bitrate} bit/s; cannot "
+                                   f"join it at {bitrate} bit/s")
+        if fd and data_bitrate is not None and data_bitrate != spec.data_bitrate:
+            raise JoinRefusedError(f"bus {channel!r} has its data phase at "
+                                   f"{spec.data_bitrate} bit/s; cannot join it at "
+                                   f"{data_bitrate} bit/s")
+    return _Hello(channel, bool(hello.get("receive_own_messages")), fd, filters, spec)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m canconsensus.plugins.hub_server",
@@ -372,6 +494,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timed", action="append", default=[], metavar="NAME=BITRATE[/DATA]",
                         help="make bus NAME a timed segment at BITRATE (CAN FD: /DATA_BITRATE)")
     args = parser.parse_args(argv)
+    if not 0 <= args.port < 65536:
+        parser.error(f"--port {args.port}: not 0 to 65535")
     try:
         timed = dict(parse_timed(text) for text in args.timed)
     except ValueError as exc:

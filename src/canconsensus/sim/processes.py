@@ -16,6 +16,7 @@ import os
 import selectors
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -42,39 +43,47 @@ NODES_FOLDER = "nodes"
 @contextlib.contextmanager
 def hub_server(
     timeout: float = 20.0, timed: Mapping[str, TimedSpec] | None = None,
+    log: Path | None = None,
 ) -> Iterator[str]:
     """The loopback hub on 127.0.0.1 (a free port), with the buses named in ``timed`` as
-    timed segments on the wall clock; yields its ``HOST:PORT``."""
+    timed segments on the wall clock; yields its ``HOST:PORT``. What the hub says on its
+    stderr goes to ``log`` (or nowhere once it has started)."""
     cmd = [sys.executable, "-m", "canconsensus.plugins.hub_server", "--host", LOOPBACK]
     for name, spec in (timed or {}).items():
         rates = str(spec.bitrate) + ("" if spec.data_bitrate is None
                                      else f"/{spec.data_bitrate}")
         cmd += ["--timed", f"{name}={rates}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        # it prints "hub listening on HOST:PORT" once it listens, or why it cannot
-        assert proc.stdout is not None
-        ready = selectors.DefaultSelector()
-        ready.register(proc.stdout, selectors.EVENT_READ)
-        line = proc.stdout.readline() if ready.select(timeout) else ""
-        ready.close()
-        if not line.startswith("hub listening on "):
-            proc.kill()
-            _, err = proc.communicate()
-            why = (err.strip().splitlines() or ["no answer within "
-                                                f"{timeout:g} s"])[-1]
-            raise CanConsensusError(f"the loopback hub did not start: {why}")
-        yield line.removeprefix("hub listening on ").strip()
-    finally:
-        proc.terminate()
+    with contextlib.ExitStack() as stack:
+        # a file, never a pipe: a pipe nobody reads stops the hub once it is full
+        if log is not None:
+            err = stack.enter_context(log.open("w+", encoding="utf-8"))
+        else:
+            err = stack.enter_context(tempfile.TemporaryFile("w+", encoding="utf-8"))
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
         try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        for stream in (proc.stdout, proc.stderr):
-            if stream is not None:
-                stream.close()
+            # it prints "hub listening on HOST:PORT" once it listens, or why it cannot
+            assert proc.stdout is not None
+            ready = selectors.DefaultSelector()
+            ready.register(proc.stdout, selectors.EVENT_READ)
+            line = proc.stdout.readline() if ready.select(timeout) else ""
+            ready.close()
+            if not line.startswith("hub listening on "):
+                proc.kill()
+                proc.wait()
+                err.seek(0)
+                said = [ln for ln in err.read().splitlines() if ln.strip()]
+                why = said[-1] if said else f"no answer within {timeout:g} s"
+                raise CanConsensusError(f"the loopback hub did not start: {why}")
+            yield line.removeprefix("hub listening on ").strip()
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
 
 
 def _node_command(
@@ -163,7 +172,9 @@ def run_processes(
                 timed = dict.fromkeys(names, spec)
             else:
                 label = "hub"
-            address = stack.enter_context(hub_server(timed=timed))
+            (nodes_dir / "stderr").mkdir(exist_ok=True)
+            address = stack.enter_context(
+                hub_server(timed=timed, log=nodes_dir / "stderr" / "hub.txt"))
             channels = [f"{address}/{name}" for name in names]
             config = BusConfig("hub", channels[0], channels[1] if len(channels) > 1 else None,
                                config.bitrate, dict(config.kwargs))
@@ -216,7 +227,7 @@ def run_processes(
                 for name, (proc, _) in procs.items():
                     if proc.poll() is not None and not readies[name].exists():
                         raise CanConsensusError(
-                            f"node {name} exited early: {_tail(logs / f'{name}.txt')}"
+                            f"node {name} exited early: {_said(logs, name)}"
                         )
                 if time.monotonic() > deadline:
                     late = ", ".join(n for n, r in readies.items() if not r.exists())
@@ -235,7 +246,7 @@ def run_processes(
                         f"node {name} still running after {timeout:g} s"
                     ) from None
                 if code != 0:
-                    raise CanConsensusError(f"node {name} failed: {_tail(logs / f'{name}.txt')}")
+                    raise CanConsensusError(f"node {name} failed: {_said(logs, name)}")
         finally:
             for proc, _ in procs.values():
                 if proc.poll() is None:
@@ -243,6 +254,16 @@ def run_processes(
                     proc.wait()
         results = {name: json.loads(path.read_text("utf-8")) for name, (_, path) in procs.items()}
     return assemble(scenario, results, f"processes/{label}"), results
+
+
+def _said(logs: Path, name: str) -> str:
+    """The last line node ``name`` wrote to its stderr, and the hub's, if it said anything
+    (a node whose hub went away only knows that it did)."""
+    hub = logs / "hub.txt"
+    said = _tail(logs / f"{name}.txt")
+    if hub.is_file() and hub.stat().st_size:
+        said += f" (the hub: {_tail(hub)})"
+    return said
 
 
 def _tail(path: Path) -> str:
