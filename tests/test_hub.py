@@ -741,3 +741,19 @@ def test_a_sender_cannot_pass_its_frame_off_as_the_receivers_own(hub: str) -> No
         assert got[0].is_rx
     finally:
         b.shutdown()
+
+
+def test_a_timed_bus_that_leaves_still_sends_what_it_had_queued(timed_hub: str) -> None:
+    """A node's last frame, queued on a timed segment just before it shut its bus down,
+    goes out as a controller's would (the hub shut the client's bus down at once, which
+    dropped it: a plant's closing SYNC was lost so, and every other node waited)."""
+    a, b = _bus(timed_hub, "slow"), _bus(timed_hub, "slow")
+    try:
+        for aid in (0x10, 0x11, 0x12):  # about 13 ms each at 10 kbit/s
+            a.send(can.Message(arbitration_id=aid, data=bytes(8), is_extended_id=False))
+        a.shutdown()
+        assert [m.arbitration_id for m in [b.recv(2.0) for _ in range(3)] if m] == [
+            0x10, 0x11, 0x12]
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -78,6 +78,10 @@ MAX_CLIENTS = 256
 MAX_FD = 1000
 #: How long a connection may take to send its hello (s).
 HELLO_WAIT = 10.0
+#: How long the timed bus of a client that left may take to send what it had queued (s),
+#: and how often the hub looks meanwhile.
+LEAVING_LIMIT = 1.0
+_LEAVING_WAIT = 0.002
 
 
 class TimedSpec(NamedTuple):
@@ -159,6 +163,10 @@ class Hub:
         self._channels: dict[str, list[_Client]] = {}
         self._timed = dict(timed or {})
         self._timed_clients: list[_Client] = []
+        # the timed buses of clients that have left, until the frames they queued have
+        # been on the wire (a node's last frames, sent just before it closed): each with
+        # when to give up on that
+        self._leaving: list[tuple[TimedBus, float]] = []
         self._accepting = True
         self._running = True
         self._serving = False
@@ -183,6 +191,9 @@ class Hub:
         self._closed = True
         for client in list(self._clients):
             self._drop(client)
+        for bus, _ in self._leaving:
+            bus.shutdown()
+        self._leaving.clear()
         self._selector.close()
         self._listener.close()
 
@@ -201,6 +212,8 @@ class Hub:
         next_sweep = time.monotonic() + HELLO_WAIT
         while self._running:
             wait = self._next_delivery() if self._timed_clients else _IDLE_WAIT
+            if self._leaving:
+                wait = min(wait, _LEAVING_WAIT)
             for key, events in select(wait):
                 client = key.data
                 if client is None:
@@ -224,12 +237,27 @@ class Hub:
                               f"{OUTBOX_LIMIT:,} bytes behind; closed it")
                     self._drop(client)
             dirty.clear()
+            if self._leaving:
+                self._see_off()
             now = time.monotonic()
             if now >= next_sweep:
                 next_sweep = now + HELLO_WAIT
                 for client in [c for c in self._clients
                                if c.channel is None and now - c.opened_at > HELLO_WAIT]:
                     self._drop(client)  # connected, and no hello: not a bus
+
+    def _see_off(self) -> None:
+        """Shut down the buses of clients that left once their segment has sent what was
+        queued (or their time is up); what they receive meanwhile is nobody's."""
+        now = time.monotonic()
+        staying = []
+        for bus, give_up in self._leaving:
+            bus.inbox.clear()
+            if bus.segment.pending() and now < give_up:
+                staying.append((bus, give_up))
+            else:
+                bus.shutdown()
+        self._leaving = staying
 
     @staticmethod
     def _say(line: str) -> None:
@@ -304,7 +332,10 @@ class Hub:
             self._channels[client.channel].remove(client)
         if client.bus is not None:
             self._timed_clients.remove(client)
-            client.bus.shutdown()
+            # its frames still queued go out first, as a controller's would (shut down now,
+            # its bus would drop them: a plant's closing SYNC was lost so)
+            self._leaving.append((client.bus, time.monotonic() + LEAVING_LIMIT))
+            client.bus = None
         if not self._accepting and not self._closed:  # a file descriptor is free again
             self._accepting = True
             self._selector.register(self._listener, selectors.EVENT_READ, None)
