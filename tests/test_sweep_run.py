@@ -110,3 +110,37 @@ def test_points_run_longest_first_and_rows_keep_grid_order(paper, tmp_path, monk
     assert grid_order != ran
     assert [(row["control_period_s"], row["event_triggered"]) for row in outcome.rows] == (
         grid_order)
+
+
+# ------------------------------------------------------ a Ctrl-C while a point is filed
+
+
+@pytest.mark.parametrize("jobs", [1, 2], ids=["serial", "pool"])
+def test_a_ctrl_c_while_a_point_is_filed_keeps_it_whole(
+    paper: Scenario, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, jobs: int
+) -> None:
+    """The Ctrl-C comes while the first finished point is written to points/: the sweep
+    ends as interrupted, and that point is kept, in points/ and in results.json alike.
+    (Before: serially, the Ctrl-C escaped and results.json was never written; with a
+    pool, results.json listed a row whose point file was never written.)"""
+    from canconsensus.studies.sweep import run as sweep_run
+
+    real_save = sweep_run.save_point
+    calls: list[str] = []
+
+    def save_then_interrupted(points_dir: Path, pid: str, row: dict) -> None:
+        calls.append(pid)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        real_save(points_dir, pid, row)
+
+    monkeypatch.setattr(sweep_run, "save_point", save_then_interrupted)
+    out = tmp_path / "sweep"
+    outcome = run_sweep(paper, build_grid(paper, TINY), out, jobs=jobs, plots=False)
+    assert outcome.interrupted
+    kept = sorted(p.stem for p in (out / "points").glob("*.json"))
+    results = json.loads((out / "results.json").read_text("utf-8"))
+    assert results["interrupted"] is True
+    assert sorted(row["point_id"] for row in results["rows"]) == kept
+    assert calls[0] in kept  # the point whose filing was cut short is kept
+    assert not list((out / "points").glob("*.tmp"))

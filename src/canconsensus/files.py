@@ -55,7 +55,7 @@ def replace_text(path: Path, text: str) -> None:
     try:
         tmp.write_text(text, encoding="utf-8")
         tmp.replace(path)
-    except OSError:
+    except BaseException:  # a Ctrl-C too: no half-written file left beside it
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
         raise

@@ -64,14 +64,20 @@ OnResult = Callable[[str, dict[str, Any] | None, BaseException | None], None]
 
 def run_serial(jobs: Sequence[Job], on_result: OnResult) -> bool:
     for pid, data, source, bus in jobs:
+        row: dict[str, Any] | None = None
+        error: BaseException | None = None
         try:
             row = run_point(data, source, bus)
         except KeyboardInterrupt:
             return True
         except Exception as exc:
-            on_result(pid, None, exc)
-        else:
-            on_result(pid, row, None)
+            error = exc
+        try:
+            on_result(pid, row, error)
+        except KeyboardInterrupt:
+            # a point that finished is filed whole (on_result may be called again) and kept
+            on_result(pid, row, error)
+            return True
     return False
 
 
@@ -83,9 +89,11 @@ def run_pool(jobs: Sequence[Job], n_workers: int, on_result: OnResult) -> bool:
     handled: set[cf.Future[dict[str, Any]]] = set()
 
     def handle(fut: cf.Future[dict[str, Any]]) -> None:
-        handled.add(fut)
         exc = fut.exception()
         on_result(futures[fut], None if exc else fut.result(), exc)
+        # only now: a Ctrl-C while it was filed leaves it to be filed again (on_result
+        # may be called twice for a point), so a finished point is never half kept
+        handled.add(fut)
 
     try:
         for pid, data, source, bus in jobs:

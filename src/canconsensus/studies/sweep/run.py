@@ -101,14 +101,19 @@ def run_sweep(
         bar.show()
 
     def on_result(pid: str, row: dict[str, Any] | None, exc: BaseException | None) -> None:
+        # Called again for a point whose filing a Ctrl-C cut short: it must come out the
+        # same. A row counts once its point file is written (results.json lists no row
+        # that points/ has not kept).
+        if pid in rows or any(f["point_id"] == pid for f in failed):
+            return
         if row is None:
             message = str(exc).splitlines()[0] if exc is not None and str(exc) else repr(exc)
             failed.append({"point_id": pid, "error": f"{type(exc).__name__}: {message}"})
             bar.update(failed=True)
             return
         row["point_id"] = pid  # the id this machine gave it (a worker's may differ)
-        rows[pid] = row
         save_point(points_dir, pid, row)
+        rows[pid] = row
         bar.update()
 
     interrupted = False
