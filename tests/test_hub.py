@@ -151,6 +151,27 @@ def test_the_hub_applies_the_filters_given_at_open_and_later(hub: str) -> None:
         b.shutdown()
 
 
+def test_new_filters_have_taken_effect_when_set_filters_returns(hub: str) -> None:
+    # as setsockopt on SocketCAN: a frame sent by another client after set_filters
+    # returns meets the new filters in the hub (CI once lost both frames of the test
+    # above, when they reached the hub before b's new filters)
+    a = _bus(hub)
+    b = _bus(hub, can_filters=[{"can_id": 0x10, "can_mask": 0x7FF}])
+    try:
+        for i in range(30):
+            aid = 0x11 + i % 2
+            b.set_filters([{"can_id": aid, "can_mask": 0x7FF}])
+            assert b._pending_filters == 0
+            a.send(can.Message(arbitration_id=aid, data=bytes([i]), is_extended_id=False))
+            msg = b.recv(2.0)
+            assert msg is not None, i
+            assert (msg.arbitration_id, msg.data) == (aid, bytearray([i]))
+        assert _drain(b, 0.1) == []
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_many_frames_keep_their_order(hub: str) -> None:
     a = _bus(hub, preserve_timestamps=True)
     b = _bus(hub)
@@ -757,3 +778,27 @@ def test_a_timed_bus_that_leaves_still_sends_what_it_had_queued(timed_hub: str) 
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_hub_that_never_confirms_new_filters_is_one_error() -> None:
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+
+        def answer() -> None:
+            conn, _ = server.accept()
+            with conn:
+                conn.makefile("rb").readline()
+                conn.sendall(b"ok\n")
+                while conn.recv(100):  # reads the filters, never confirms them
+                    pass
+
+        thread = threading.Thread(target=answer, daemon=True)
+        thread.start()
+        bus = HubBus(f"127.0.0.1:{server.getsockname()[1]}/x", timeout=0.2)
+        try:
+            with pytest.raises(can.CanOperationError, match="did not confirm the new filters"):
+                bus.set_filters([{"can_id": 1, "can_mask": 0x7FF}])
+        finally:
+            bus.shutdown()
+        thread.join(5)

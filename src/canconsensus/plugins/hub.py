@@ -22,7 +22,9 @@ nothing). As on the virtual bus, ``preserve_timestamps=True`` keeps the timestam
 sender gave a frame (else it is stamped with ``time.time()`` when sent), and
 ``receive_own_messages=True`` hands the sender its own frames too (``is_rx`` False).
 Acceptance filters (``can_filters``, :meth:`~can.BusABC.set_filters`) are applied by
-the hub, so frames a client ignores never cross its socket. Other python-can keywords
+the hub, so frames a client ignores never cross its socket; as on SocketCAN,
+``set_filters`` returns once the change has taken effect (the hub confirms it within
+``timeout`` seconds, 10 by default, which also bounds the connect). Other python-can keywords
 (``bitrate``, ``data_bitrate``) are accepted and ignored, as the virtual bus does: a bus
 on the hub has no wire timing, unless the hub was started with that bus as a timed
 segment (``--timed NAME=BITRATE``), whose bitrate is the hub's; its frames then arrive
@@ -187,6 +189,7 @@ class HubBus(can.BusABC):
         self._queue: collections.deque[tuple[can.Message, bool]] = collections.deque()
         self._buffer = bytearray()
         self._pending_filters = 0  # filter changes the hub has not confirmed yet
+        self._timeout = timeout
         try:
             filters = checked_filters(can_filters)
         except (TypeError, ValueError) as exc:
@@ -241,7 +244,22 @@ class HubBus(can.BusABC):
         self._pending_filters += 1
         # what is queued was filtered by the old filters: python-can applies the new ones
         self._queue = collections.deque((msg, False) for msg, _ in self._queue)
-        self._sock.sendall(HEADER.pack(FILTERS, 0.0, len(body), 0, 0, 0) + body)
+        try:
+            self._sock.sendall(HEADER.pack(FILTERS, 0.0, len(body), 0, 0, 0) + body)
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: {exc}") from None
+        # As setsockopt(CAN_RAW_FILTER) on SocketCAN, the change has taken effect when
+        # this returns: a frame another client sends from now on meets the new filters
+        # in the hub. (Returning at once, a frame sent just after could reach the hub
+        # first and be filtered by the old ones: CI lost two frames so.) Frames that
+        # come meanwhile are queued, to be filtered here.
+        deadline = time.monotonic() + self._timeout
+        while self._pending_filters:
+            wait = deadline - time.monotonic()
+            if wait <= 0 or not self._read(wait):
+                raise can.CanOperationError(
+                    f"{self.channel_info}: the hub did not confirm the new filters "
+                    f"within {self._timeout:g} s")
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._is_shutdown:
@@ -272,6 +290,20 @@ class HubBus(can.BusABC):
         if pos:
             del buf[:pos]
 
+    def _read(self, wait: float | None) -> bool:
+        """Read and parse what the hub sent within ``wait`` seconds; False if nothing."""
+        if not select.select([self._sock], [], [], wait)[0]:
+            return False
+        try:
+            chunk = self._sock.recv(_READ_SIZE)
+        except OSError as exc:
+            raise can.CanOperationError(f"{self.channel_info}: {exc}") from None
+        if not chunk:
+            raise can.CanOperationError(f"{self.channel_info}: the hub closed the bus")
+        self._buffer += chunk
+        self._parse()
+        return True
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:
             raise can.CanOperationError(f"{self.channel_info}: the bus is shut down")
@@ -279,16 +311,8 @@ class HubBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         while not queue:
             wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-            if not select.select([self._sock], [], [], wait)[0]:
+            if not self._read(wait):
                 return None, False
-            try:
-                chunk = self._sock.recv(_READ_SIZE)
-            except OSError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: {exc}") from None
-            if not chunk:
-                raise can.CanOperationError(f"{self.channel_info}: the hub closed the bus")
-            self._buffer += chunk
-            self._parse()
             queue = self._queue
         # filtered by the hub, unless it was sent before the filters python-can has now
         # took effect there (python-can then applies them here)
