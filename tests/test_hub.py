@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -227,7 +230,8 @@ def test_a_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
         s.listen()
         assert hub_server.main(["--port", str(s.getsockname()[1])]) == 1
     err = capsys.readouterr().err.strip()
-    assert err.startswith("hub: cannot listen on 127.0.0.1:")
+    assert err.startswith("hub: --port ")
+    assert ": cannot listen on 127.0.0.1: " in err
     assert "\n" not in err
 
 
@@ -383,6 +387,27 @@ def test_the_hub_command_serves_until_interrupted(tmp_path: object) -> None:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(10) == 130
         assert proc.stderr.read().strip() == "canconsensus: interrupted"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+
+
+def test_the_hub_command_ends_cleanly_on_sigterm() -> None:
+    import signal
+
+    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub", "--timed", "c=500000"],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        where = proc.stderr.readline().split()[3].rstrip(";")
+        bus = _bus(where, "c")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+        assert proc.stderr.read() == ""
+        bus.shutdown()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -801,4 +826,94 @@ def test_a_hub_that_never_confirms_new_filters_is_one_error() -> None:
                 bus.set_filters([{"can_id": 1, "can_mask": 0x7FF}])
         finally:
             bus.shutdown()
+        thread.join(5)
+
+
+_SIGTERM_WHILE_DROPPING = """
+import linecache, os, signal, sys
+from canconsensus.plugins import hub_server
+
+code = hub_server.Hub._drop.__code__
+sent = []
+
+def lines(frame, event, arg):
+    line = linecache.getline(code.co_filename, frame.f_lineno)
+    if event == "line" and "_timed_clients.remove" in line and not sent:
+        sent.append(1)
+        os.kill(os.getpid(), signal.SIGTERM)  # lands in the middle of the drop
+    return lines
+
+def calls(frame, event, arg):
+    return lines if frame.f_code is code else None
+
+sys.settrace(calls)
+sys.exit(hub_server.main(["--timed", "c=500000"]))
+"""
+
+
+def test_a_sigterm_while_a_client_is_dropped_ends_the_hub_cleanly(tmp_path: Path) -> None:
+    """SIGTERM used to raise SystemExit wherever the hub was: in the middle of dropping a
+    timed client, that client's bus was never shut down (CI's hub.txt had python-can's
+    "TimedBus was not properly shut down")."""
+    err = tmp_path / "stderr.txt"
+    with err.open("w") as err_file:
+        proc = subprocess.Popen([sys.executable, "-c", _SIGTERM_WHILE_DROPPING],
+                                stdout=subprocess.PIPE, stderr=err_file, text=True)
+    try:
+        assert proc.stdout is not None
+        address = proc.stdout.readline().removeprefix("hub listening on ").strip()
+        bus = _bus(address, "c")
+        bus.send(can.Message(arbitration_id=1, is_extended_id=False))
+        bus.shutdown()  # the hub drops it, and the signal comes
+        assert proc.wait(10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        assert proc.stdout is not None
+        proc.stdout.close()
+    assert err.read_text() == ""
+
+
+def test_a_bus_in_a_process_with_many_files_open_still_receives() -> None:
+    """select() takes descriptors below 1024 only: a node with more files open waits
+    with poll instead (the hub, in a process of its own, keeps its select())."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and hard < 1200:
+        pytest.skip(f"this process may open {hard} files only")
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, 1200), hard))
+    with contextlib.ExitStack() as stack:
+        hub = stack.enter_context(hub_process())
+        stack.callback(resource.setrlimit, resource.RLIMIT_NOFILE, (soft, hard))
+        resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, 1200), hard))
+        spares = [stack.enter_context(socket.socket()) for _ in range(1100)]
+        assert spares[-1].fileno() >= 1024
+        a = _bus(hub)
+        b = _bus(hub)
+        try:
+            assert b._sock.fileno() >= 1024
+            a.send(can.Message(arbitration_id=5, data=b"far", is_extended_id=False))
+            msg = b.recv(2.0)
+            assert msg is not None
+            assert bytes(msg.data) == b"far"
+            assert b.recv(0.05) is None
+            b.set_filters([{"can_id": 6, "can_mask": 0x7FF}])
+        finally:
+            a.shutdown()
+            b.shutdown()
+
+
+def test_a_hub_out_of_descriptors_for_select_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    server = Hub("127.0.0.1", 0)
+    monkeypatch.setattr(hub_server, "MAX_FD", 0)  # every new descriptor is too high
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(can.CanInitializationError,
+                           match="the hub's process has 0 files open, as many as its select"):
+            _bus(server.where)
+    finally:
+        server.close()
         thread.join(5)

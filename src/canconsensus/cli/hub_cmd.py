@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from canconsensus.errors import CanConsensusError
 from canconsensus.plugins.hub import LOOPBACK_HOSTS
-from canconsensus.plugins.hub_server import Hub, parse_timed
+from canconsensus.plugins.hub_server import CannotListenError, open_hub, serve_until_signalled
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -27,19 +28,13 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 0 <= args.port < 65536:
-        raise CanConsensusError(f"--port {args.port}: not 0 to 65535")
     try:
-        timed = dict(parse_timed(text) for text in args.timed)
-    except ValueError as exc:
+        hub = open_hub(args.host, args.port, args.timed)
+    except (CannotListenError, ValueError) as exc:
         raise CanConsensusError(str(exc)) from None
-    try:
-        hub = Hub(args.host, args.port, timed)
-    except OSError as exc:
-        raise CanConsensusError(
-            f"--port {args.port}: cannot listen on {args.host}: {exc.strerror or exc}") from None
     where = hub.where
     print(f"hub listening on {where}; nodes join with -i hub -c {where}/canconsensus",
           file=sys.stderr, flush=True)
-    hub.serve()  # until Ctrl-C (KeyboardInterrupt: the command's one line, exit 130)
-    return 0
+    if serve_until_signalled(hub) == signal.SIGINT:
+        raise KeyboardInterrupt  # Ctrl-C: the command's one line, exit 130
+    return 0  # SIGTERM: asked to stop, stopped cleanly

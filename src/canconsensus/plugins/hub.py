@@ -72,6 +72,7 @@ LOOPBACK_HOSTS = ("127.0.0.1", "::1")
 _READ_SIZE = 1 << 16
 #: How long shutdown() waits for the hub to take what the bus sent (s).
 _CLOSE_WAIT = 2.0
+_SELECT_LIMIT = 1024  # FD_SETSIZE: select() refuses a descriptor from here on
 
 
 def parse_channel(channel: object) -> tuple[str, int, str]:
@@ -200,6 +201,13 @@ class HubBus(can.BusABC):
             raise can.CanInitializationError(
                 f"hub {host}:{port}: cannot connect ({exc.strerror or exc})") from None
         self._sock = sock
+        # select(): a timeout in microseconds (poll's is in milliseconds, rounded up,
+        # which a paced node's short waits would feel), but it takes descriptors below
+        # FD_SETSIZE only; in a process with more files open, poll
+        self._poll: select.poll | None = None
+        if sock.fileno() >= _SELECT_LIMIT:
+            self._poll = select.poll()
+            self._poll.register(sock, select.POLLIN)
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             # fd and the bitrates, for a timed bus on the hub to check against its own
@@ -292,7 +300,10 @@ class HubBus(can.BusABC):
 
     def _read(self, wait: float | None) -> bool:
         """Read and parse what the hub sent within ``wait`` seconds; False if nothing."""
-        if not select.select([self._sock], [], [], wait)[0]:
+        if self._poll is not None:
+            if not self._poll.poll(None if wait is None else wait * 1000.0):
+                return False
+        elif not select.select([self._sock], [], [], wait)[0]:
             return False
         try:
             chunk = self._sock.recv(_READ_SIZE)

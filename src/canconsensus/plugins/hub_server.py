@@ -58,7 +58,8 @@ if TYPE_CHECKING:
 
     from canconsensus.plugins.timedbus import TimedBus
 
-__all__ = ["Hub", "JoinRefusedError", "TimedSpec", "main", "parse_timed"]
+__all__ = ["CannotListenError", "Hub", "JoinRefusedError", "TimedSpec", "main", "open_hub",
+           "parse_timed", "serve_until_signalled"]
 
 _READ_SIZE = 1 << 16
 #: The longest data field a frame can have (CAN FD).
@@ -149,8 +150,18 @@ class Hub:
         except OSError:
             self._listener.close()
             raise
-        if self._listener.fileno() >= MAX_FD:
+        # close() writes here, so that serve() ends at once, from a signal handler or
+        # another thread, not at the end of its select's wait
+        try:
+            self._wake, self._waker = socket.socketpair()
+        except OSError:
             self._listener.close()
+            raise
+        for end in (self._wake, self._waker):
+            end.setblocking(False)
+        if max(self._listener.fileno(), self._wake.fileno(), self._waker.fileno()) >= MAX_FD:
+            for sock in (self._listener, self._wake, self._waker):
+                sock.close()
             raise OSError(errno.EMFILE, f"this process has {MAX_FD} files open already "
                           "(the hub's select() takes descriptors below that)")
         self._listener.setblocking(False)
@@ -159,6 +170,7 @@ class Hub:
         # would hold every timed frame up to a millisecond); a hub has few clients
         self._selector = selectors.SelectSelector()
         self._selector.register(self._listener, selectors.EVENT_READ, None)
+        self._selector.register(self._wake, selectors.EVENT_READ, None)
         self._clients: list[_Client] = []
         self._channels: dict[str, list[_Client]] = {}
         self._timed = dict(timed or {})
@@ -179,11 +191,15 @@ class Hub:
         return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
     def close(self) -> None:
-        """End :meth:`serve` (within its half-second select), which closes every socket;
-        a hub that is not serving closes them at once."""
+        """End :meth:`serve`, which closes every socket (a hub that is not serving closes
+        them at once). Safe from a signal handler: it sets a flag and wakes the loop,
+        which ends between two records, with every client's state whole."""
         self._running = False
         if not self._serving:
             self._close_all()
+            return
+        with contextlib.suppress(OSError):  # full already, or closed: woken either way
+            self._waker.send(b"x")
 
     def _close_all(self) -> None:
         if self._closed:
@@ -196,6 +212,8 @@ class Hub:
         self._leaving.clear()
         self._selector.close()
         self._listener.close()
+        self._wake.close()
+        self._waker.close()
 
     def serve(self) -> None:
         """Carry frames until :meth:`close` (or an exception: the sockets close either way)."""
@@ -217,8 +235,9 @@ class Hub:
             for key, events in select(wait):
                 client = key.data
                 if client is None:
-                    self._accept()
-                    continue
+                    if key.fileobj is self._listener:
+                        self._accept()
+                    continue  # else woken by close(): self._running is False
                 try:
                     if events & selectors.EVENT_READ:
                         self._read(client, dirty)
@@ -232,7 +251,7 @@ class Hub:
                 self._take_delivered(client, dirty)
             for client in dirty:
                 self._flush(client)
-                if len(client.outbox) > OUTBOX_LIMIT:
+                if not client.closed and len(client.outbox) > OUTBOX_LIMIT:
                     self._say(f"a client of bus {client.channel!r} fell more than "
                               f"{OUTBOX_LIMIT:,} bytes behind; closed it")
                     self._drop(client)
@@ -305,9 +324,12 @@ class Hub:
             self._pause_accepting()
             return
         if len(self._clients) >= MAX_CLIENTS or sock.fileno() >= MAX_FD:
+            why = (f"the hub has {len(self._clients)} clients, as many as it takes"
+                   if len(self._clients) >= MAX_CLIENTS else
+                   f"the hub's process has {MAX_FD} files open, as many as its select() "
+                   "takes")
             with contextlib.suppress(OSError):
-                sock.send(f"error: the hub has {len(self._clients)} clients, as many as it "
-                          "takes\n".encode())
+                sock.send(f"error: {why}\n".encode())
             sock.close()
             return
         sock.setblocking(False)
@@ -325,6 +347,7 @@ class Hub:
         if client.closed:
             return
         client.closed = True
+        client.outbox.clear()  # nobody's now (and perhaps many MiB)
         self._selector.unregister(client.sock)
         client.sock.close()
         self._clients.remove(client)
@@ -516,6 +539,44 @@ def _parse_hello(line: bytes, timed: Mapping[str, TimedSpec]) -> _Hello:
     return _Hello(channel, bool(hello.get("receive_own_messages")), fd, filters, spec)
 
 
+class CannotListenError(OSError):
+    """The hub cannot listen where it was asked to (a port in use, a missing address)."""
+
+
+def open_hub(host: str, port: int, timed: Sequence[str] = ()) -> Hub:
+    """The hub that ``--host``, ``--port`` and the ``--timed`` texts ask for, as both
+    front ends (this module's and ``canconsensus hub``) take them: ValueError for a bad
+    value, :class:`CannotListenError` if it cannot listen, each one line naming the flag."""
+    if not 0 <= port < 65536:
+        raise ValueError(f"--port {port}: not 0 to 65535")
+    specs = dict(parse_timed(text) for text in timed)
+    try:
+        return Hub(host, port, specs)
+    except OSError as exc:
+        raise CannotListenError(
+            f"--port {port}: cannot listen on {host}: {exc.strerror or exc}") from None
+
+
+def serve_until_signalled(hub: Hub) -> int | None:
+    """Serve until SIGTERM or SIGINT (then the signal's number) or the hub's own end
+    (None). The handler only closes the hub, which ends between two records (raising
+    there instead left a client's timed bus half dropped, never shut down)."""
+    got: list[int] = []
+
+    def stop(signum: int, _frame: FrameType | None) -> None:
+        got.append(signum)
+        hub.close()
+
+    previous = {signum: signal.signal(signum, stop) for signum in (signal.SIGTERM,
+                                                                   signal.SIGINT)}
+    try:
+        hub.serve()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    return got[0] if got else None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m canconsensus.plugins.hub_server",
@@ -525,26 +586,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timed", action="append", default=[], metavar="NAME=BITRATE[/DATA]",
                         help="make bus NAME a timed segment at BITRATE (CAN FD: /DATA_BITRATE)")
     args = parser.parse_args(argv)
-    if not 0 <= args.port < 65536:
-        parser.error(f"--port {args.port}: not 0 to 65535")
     try:
-        timed = dict(parse_timed(text) for text in args.timed)
+        hub = open_hub(args.host, args.port, args.timed)
+    except CannotListenError as exc:
+        print(f"hub: {exc}", file=sys.stderr)
+        return 1
     except ValueError as exc:
         parser.error(str(exc))
-    try:
-        hub = Hub(args.host, args.port, timed)
-    except OSError as exc:
-        print(f"hub: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}",
-              file=sys.stderr)
-        return 1
-
-    def stop(_signum: int, _frame: FrameType | None) -> None:
-        raise SystemExit(0)  # the sockets close with the process
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
     print(f"hub listening on {hub.where}", flush=True)
-    hub.serve()
+    serve_until_signalled(hub)  # asked to stop: a clean end, status 0
     return 0
 
 

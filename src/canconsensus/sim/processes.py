@@ -144,6 +144,8 @@ def run_processes(
     work_dir.mkdir(parents=True, exist_ok=True)
     nodes_dir = work_dir / NODES_FOLDER
     nodes_dir.mkdir(exist_ok=True)
+    logs = nodes_dir / "stderr"  # each node's stderr, and the hub's
+    logs.mkdir(exist_ok=True)
     # the scenario as the bus flags leave it (--bitrate, --fd, --data-bitrate): the nodes
     # read it from this file
     config, scenario = (bus or BusConfig()).agreed(scenario)
@@ -172,9 +174,7 @@ def run_processes(
                 timed = dict.fromkeys(names, spec)
             else:
                 label = "hub"
-            (nodes_dir / "stderr").mkdir(exist_ok=True)
-            address = stack.enter_context(
-                hub_server(timed=timed, log=nodes_dir / "stderr" / "hub.txt"))
+            address = stack.enter_context(hub_server(timed=timed, log=logs / "hub.txt"))
             channels = [f"{address}/{name}" for name in names]
             config = BusConfig("hub", channels[0], channels[1] if len(channels) > 1 else None,
                                config.bitrate, dict(config.kwargs))
@@ -191,8 +191,6 @@ def run_processes(
         ]
         procs: dict[str, tuple[subprocess.Popen[bytes], Path]] = {}
         readies: dict[str, Path] = {}
-        logs = nodes_dir / "stderr"
-        logs.mkdir(exist_ok=True)
         # Every node starts at once and says when its bus is open; the plant, the SYNC
         # master, opens the run only when all have (a node's start-up may take seconds on
         # a slow machine, and must not race the run).
