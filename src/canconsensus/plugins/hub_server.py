@@ -306,6 +306,12 @@ class Hub:
         """What a timed segment has delivered to ``client``'s bus, into its outbox."""
         bus = client.bus
         assert bus is not None
+        if not bus.inbox:
+            # _next_delivery caught every segment up at the top of this turn; what ends
+            # later comes next turn. (A recv(0) on every timed client, each taking its
+            # segment's lock to catch it up again, cost 7% of the hub's CPU on the paper
+            # paced: 150 against 140 ticks a run, the mean of six each.)
+            return
         recv = bus.recv
         outbox = client.outbox
         start = len(outbox)
