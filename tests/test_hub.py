@@ -42,6 +42,21 @@ def _drain(bus: can.BusABC, timeout: float = 0.3) -> list[can.Message]:
     return out
 
 
+@contextlib.contextmanager
+def _hub_command(*args: str) -> Iterator[subprocess.Popen[str]]:
+    """``canconsensus hub ARGS`` running, its stderr a pipe; killed if still running."""
+    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub", *args],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if proc.stderr is not None:
+            proc.stderr.close()
+
+
 FRAMES = [
     can.Message(timestamp=1.25, arbitration_id=0x10, data=b"\x01\x02", is_extended_id=False),
     can.Message(timestamp=2.5, arbitration_id=0x1ABCDE0F, data=bytes(8), is_extended_id=True),
@@ -368,12 +383,8 @@ def test_the_hub_listens_on_ipv6_loopback_too() -> None:
 
 def test_the_hub_command_serves_until_interrupted(tmp_path: object) -> None:
     import signal
-    import subprocess
-    import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub"],
-                            stderr=subprocess.PIPE, text=True)
-    try:
+    with _hub_command() as proc:
         assert proc.stderr is not None
         line = proc.stderr.readline()
         assert line.startswith("hub listening on 127.0.0.1:"), line
@@ -387,20 +398,12 @@ def test_the_hub_command_serves_until_interrupted(tmp_path: object) -> None:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(10) == 130
         assert proc.stderr.read().strip() == "canconsensus: interrupted"
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if proc.stderr is not None:
-            proc.stderr.close()
 
 
 def test_the_hub_command_ends_cleanly_on_sigterm() -> None:
     import signal
 
-    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub", "--timed", "c=500000"],
-                            stderr=subprocess.PIPE, text=True)
-    try:
+    with _hub_command("--timed", "c=500000") as proc:
         assert proc.stderr is not None
         where = proc.stderr.readline().split()[3].rstrip(";")
         bus = _bus(where, "c")
@@ -408,12 +411,6 @@ def test_the_hub_command_ends_cleanly_on_sigterm() -> None:
         assert proc.wait(10) == 0
         assert proc.stderr.read() == ""
         bus.shutdown()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        if proc.stderr is not None:
-            proc.stderr.close()
 
 
 def test_the_hub_command_on_a_port_in_use_is_one_line() -> None:
@@ -527,18 +524,13 @@ def test_a_bad_timed_bus_is_one_line(text: str, why: str,
 
 
 def test_the_hub_command_makes_a_timed_bus_and_refuses_a_bad_one() -> None:
-    import subprocess
-    import sys
-
     bad = subprocess.run([sys.executable, "-m", "canconsensus", "hub", "--timed", "seg=fast"],
                          capture_output=True, text=True, timeout=60, check=False)
     assert bad.returncode == 1
     assert bad.stderr.strip() == ("canconsensus hub: error: --timed 'seg=fast': expected "
                                   "NAME=BITRATE[/DATA_BITRATE], e.g. canconsensus=500000 or "
                                   "canconsensus=500000/2000000")
-    proc = subprocess.Popen([sys.executable, "-m", "canconsensus", "hub", "--timed",
-                             "seg=10000"], stderr=subprocess.PIPE, text=True)
-    try:
+    with _hub_command("--timed", "seg=10000") as proc:
         assert proc.stderr is not None
         where = proc.stderr.readline().split()[3].rstrip(";")
         a, b = _bus(where), _bus(where)
@@ -549,11 +541,6 @@ def test_the_hub_command_makes_a_timed_bus_and_refuses_a_bad_one() -> None:
         assert msg.timestamp - sent >= 0.010  # 111 bits or more at 10 kbit/s: 11 ms
         a.shutdown()
         b.shutdown()
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        if proc.stderr is not None:
-            proc.stderr.close()
 
 
 # --- what a review of the hub found (each failed before its fix) ---------------------
