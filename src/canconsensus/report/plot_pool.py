@@ -32,10 +32,13 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from canconsensus.consensus.trajectory import Trajectory
 from canconsensus.report.figure_files import TRAFFIC_FIGURE_FILES, TRAJECTORY_FIGURE_FILES
+
+if TYPE_CHECKING:  # matplotlib: only in the processes that draw
+    from canconsensus.report.plots import Sheet
 
 __all__ = ["PlotPool"]
 
@@ -72,35 +75,47 @@ def _ready() -> int:
 
 
 def _trajectory_figures(
-    traj: Trajectory, out_dir: Path, title: str, names: Sequence[str] | None = None
+    traj: Trajectory, out_dir: Path, title: str, names: Sequence[str] | None = None,
+    *, sheet: Sheet | None = None,
 ) -> list[Path]:
     """The trajectory figures ``names`` (all of :data:`~canconsensus.report.plots.
     TRAJECTORY_FIGURES` by default)."""
     from canconsensus.report.plots import plot_trajectory
 
-    return plot_trajectory(traj, out_dir, title, only=names)
+    return plot_trajectory(traj, out_dir, title, only=names, sheet=sheet)
 
 
 def _traffic_figures(
     window_s: float, bits_by_class: Mapping[str, Sequence[float]], bitrate: float,
     out_dir: Path, bits_by_bus: Mapping[str, Sequence[float]] | None = None,
+    *, sheet: Sheet | None = None,
 ) -> list[Path]:
     from canconsensus.report.plots import plot_bus_traffic
 
-    return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir, bits_by_bus)
+    return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir, bits_by_bus,
+                            sheet=sheet)
 
 
 class FigureTask(NamedTuple):
-    """One job for a drawing process: ``draw(*args)`` (a module-level function, so that
-    the task pickles), which draws ``figures`` figures."""
+    """One job for a drawing process: ``draw(*args, sheet=...)`` (a module-level
+    function, so that the task pickles), which draws ``figures`` figures on the
+    process's :class:`~canconsensus.report.plots.Sheet` (or on one of its own)."""
 
     draw: Callable[..., list[Path]]
     args: tuple[Any, ...]
     figures: int = 1
 
 
-def _draw(task: FigureTask) -> list[Path]:
-    return task.draw(*task.args)
+def _draw(task: FigureTask, sheet: Sheet | None = None) -> list[Path]:
+    return task.draw(*task.args, sheet=sheet)
+
+
+def _draw_share(tasks: Sequence[FigureTask], share: Sequence[int]) -> list[list[Path]]:
+    """Draw the tasks of ``share`` on one sheet: each task's paths."""
+    from canconsensus.report.plots import Sheet
+
+    with Sheet() as sheet:
+        return [_draw(tasks[i], sheet) for i in share]
 
 
 def _shares(tasks: Sequence[FigureTask], parts: int) -> list[list[int]]:
@@ -136,7 +151,9 @@ def _draw_forked(tasks: Sequence[FigureTask], parts: int) -> list[Path]:
             os.close(read_end)
             status = 0
             try:
-                lines = [f"{i}\t{path}" for i in share for path in _draw(tasks[i])]
+                lines = [f"{i}\t{path}" for i, paths in zip(share, _draw_share(tasks, share),
+                                                              strict=True)
+                         for path in paths]
             except BaseException as exc:  # reported to the worker, which raises it
                 lines, status = [f"error\t{type(exc).__name__}: {exc}"], 1
             with os.fdopen(write_end, "w", encoding="utf-8") as out:
@@ -147,8 +164,7 @@ def _draw_forked(tasks: Sequence[FigureTask], parts: int) -> list[Path]:
     drawn: dict[int, list[Path]] = {i: [] for i in range(len(tasks))}
     errors: list[str] = []
     try:
-        for i in shares[0]:
-            drawn[i] = _draw(tasks[i])
+        drawn.update(zip(shares[0], _draw_share(tasks, shares[0]), strict=True))
     finally:
         for pid, read_end in children:
             with os.fdopen(read_end, encoding="utf-8") as answer:
