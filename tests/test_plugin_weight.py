@@ -187,3 +187,15 @@ def test_hub_server_imports_light(tmp_path: Path) -> None:
 def test_plugin_modules_import_light(tmp_path: Path) -> None:
     report = _run_child("bare_imports", tmp_path)
     _assert_light(report, "import canconsensus{,.hub,.mcap_log,.timedbus,.wire}")
+
+
+def test_the_command_line_imports_neither_mcap_nor_matplotlib(tmp_path: Path) -> None:
+    """Every command (and every node process of a ``--processes`` run) imports the whole
+    command line; mcap (about 27 ms) is for the processes that write or read MCAP, and
+    matplotlib for those that draw."""
+    code = ("import sys, canconsensus.cli.main\n"
+            "print(sorted({n.split('.')[0] for n in sys.modules} & {'mcap', 'matplotlib'}))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

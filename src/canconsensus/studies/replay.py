@@ -66,7 +66,6 @@ from canconsensus.network.dbc import build_database, check_database, read_dbc
 from canconsensus.network.ids import SYNC_ID, MessageClass
 from canconsensus.network.traffic import PEAK_WINDOW_S, TrafficMeter, as_sent
 from canconsensus.network.wire import data_frame_bits, message_frame_bits
-from canconsensus.plugins.mcap_log import read_attachments
 from canconsensus.report.run_folder import previous_run_files, remove_stale_outputs
 from canconsensus.scenario.model import Scenario, error_key, load_scenario
 from canconsensus.studies.logs import LOG_SUFFIXES, Damage, LogStream, read_log
@@ -563,6 +562,8 @@ def replay(
         _check_not_a_run_folder(Path(out_dir))
     attachments: dict[str, bytes] = {}
     if stream.format == "mcap":
+        from canconsensus.plugins.mcap_log import read_attachments  # mcap: only here
+
         try:
             attachments = read_attachments(p)
         except Exception as exc:  # best effort on a damaged file

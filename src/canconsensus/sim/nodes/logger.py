@@ -19,7 +19,6 @@ from canconsensus.network.codec import Decoded
 from canconsensus.network.ids import SYNC_ID
 from canconsensus.network.socketcan import receive_drops
 from canconsensus.network.traffic import Clock, TrafficMeter
-from canconsensus.plugins.mcap_log import McapWriter
 from canconsensus.sim.logwriter import LogWriterProcess, check_distinct, open_writers
 from canconsensus.sim.nodes.base import BACKBONE, PLANT_BUS, Node
 
@@ -137,6 +136,13 @@ class LoggerNode(Node):
         ordered = sorted(events, key=lambda e: (e["t"], e["id"], e["node"]))
         if self.writer_process is not None:
             self.writer_process.faults(ordered, channel)
+        if not self.writers:
+            return
+        # Here, not at the top: the MCAP writer's module imports mcap (about 27 ms), which
+        # a process that writes no log of its own (every node of a run whose logs go to a
+        # writer process) need not pay.
+        from canconsensus.plugins.mcap_log import McapWriter
+
         for writer in self.writers:
             if isinstance(writer, McapWriter):
                 writer.write_events(channel, ordered)

@@ -12,7 +12,6 @@ from canconsensus.studies.logs.asc import read_asc
 from canconsensus.studies.logs.blf import read_blf
 from canconsensus.studies.logs.candump import read_candump
 from canconsensus.studies.logs.csv_trc import read_csv_trc
-from canconsensus.studies.logs.mcap_file import read_mcap
 from canconsensus.studies.logs.stream import LogStream
 
 #: Suffixes :func:`read_log` reads (lower case).
@@ -40,13 +39,21 @@ def read_log(path: str | Path) -> LogStream:
     if not p.is_file():  # the readers seek (MCAP, BLF) and replay reads a log twice
         raise LogFormatError(f"{p}: not a regular file (a FIFO or a device); give a log file")
     stream = LogStream(p, suffix[1:])
-    readers: dict[str, Callable[[Path, LogStream], Iterator[can.Message]]] = {
+    stream._gen = _reader(suffix)(p, stream)
+    return stream
+
+
+def _reader(suffix: str) -> Callable[[Path, LogStream], Iterator[can.Message]]:
+    if suffix == ".mcap":
+        # Imported here, not at the top: the MCAP reader imports mcap (about 27 ms), and
+        # every command imports this module through ``canconsensus replay``'s parser.
+        from canconsensus.studies.logs.mcap_file import read_mcap
+
+        return read_mcap
+    return {
         ".log": read_candump,
         ".asc": read_asc,
         ".blf": read_blf,
         ".csv": read_csv_trc,
         ".trc": read_csv_trc,
-        ".mcap": read_mcap,
-    }
-    stream._gen = readers[suffix](p, stream)
-    return stream
+    }[suffix]
