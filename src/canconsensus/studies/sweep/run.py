@@ -96,6 +96,7 @@ def run_sweep(
         print(banner, file=progress, flush=True)
     skipped = len(rows)
     failed: list[dict[str, Any]] = []
+    failed_ids: set[str] = set()
     bar = Progress(progress, len(resolved), skipped)
     if progress is not None and skipped:
         bar.show()
@@ -104,11 +105,12 @@ def run_sweep(
         # Called again for a point whose filing a Ctrl-C cut short: it must come out the
         # same. A row counts once its point file is written (results.json lists no row
         # that points/ has not kept).
-        if pid in rows or any(f["point_id"] == pid for f in failed):
+        if pid in rows or pid in failed_ids:
             return
         if row is None:
             message = str(exc).splitlines()[0] if exc is not None and str(exc) else repr(exc)
             failed.append({"point_id": pid, "error": f"{type(exc).__name__}: {message}"})
+            failed_ids.add(pid)
             bar.update(failed=True)
             return
         row["point_id"] = pid  # the id this machine gave it (a worker's may differ)
