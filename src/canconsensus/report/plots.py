@@ -135,22 +135,22 @@ def _against_leader(ax: plt.Axes, traj: Trajectory, values: np.ndarray, ylabel: 
 
 def _speeds(ax: plt.Axes, traj: Trajectory, title: str) -> None:
     _against_leader(ax, traj, traj.x2, "x2 (m/s)", "Speeds of the hanging points",
-                           error=False)
+                    error=False)
 
 
 def _speed_errors(ax: plt.Axes, traj: Trajectory, title: str) -> None:
     _against_leader(ax, traj, traj.x2, "x2_i - x2_0 (m/s)",
-                           "Speed errors against the leader", error=True)
+                    "Speed errors against the leader", error=True)
 
 
 def _position_errors(ax: plt.Axes, traj: Trajectory, title: str) -> None:
     _against_leader(ax, traj, traj.x1, "x1_i - x1_0 (m)",
-                           "Position errors against the leader", error=True)
+                    "Position errors against the leader", error=True)
 
 
 def _positions(ax: plt.Axes, traj: Trajectory, title: str) -> None:
     _against_leader(ax, traj, traj.x1, "x1 (m)", "Positions of the hanging points",
-                           error=False)
+                    error=False)
 
 
 #: The trajectory's figures (Figs. 4-9 analogues) by file name, in the order drawn.
