@@ -12,18 +12,15 @@ stays cheap::
 from __future__ import annotations
 
 import os
-from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING, Any
-
-try:
-    __version__ = version("canconsensus")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0+unknown"
 
 from canconsensus.compiled import PURE_PYTHON_ENV, prefer_source  # the standard library only
 
 if os.environ.get(PURE_PYTHON_ENV) == "1":  # a compiled install, run from its sources
     prefer_source()
+
+#: The installed distribution's version, looked up on first use (see ``__getattr__``).
+__version__: str
 
 if TYPE_CHECKING:
     from canconsensus.api import design, load_scenario, reference, replay, run, sweep
@@ -47,8 +44,23 @@ __all__ = ["ReplayResult", "RunResult", "Scenario", "TrafficSummary", "__version
            "load_scenario", "reference", "replay", "run", "sweep"]
 
 
+def _version() -> str:
+    # importlib.metadata takes some 65 ms to import: the console script imports this
+    # package before ``canconsensus.cli.entry`` can catch a Ctrl-C, and a notebook's
+    # ``import canconsensus`` need not pay it either.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("canconsensus")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree
+        return "0+unknown"
+
+
 def __getattr__(name: str) -> Any:
-    """The API on first use (PEP 562)."""
+    """``__version__`` and the API on first use (PEP 562)."""
+    if name == "__version__":
+        globals()[name] = value = _version()
+        return value
     module = _API.get(name)
     if module is None:
         raise AttributeError(f"module 'canconsensus' has no attribute {name!r}")
