@@ -773,23 +773,6 @@ def test_ctrl_c_while_the_command_still_imports_is_one_line(
     assert capsys.readouterr().err == "canconsensus: interrupted\n"
 
 
-def test_the_console_script_imports_little_before_entry_can_catch_a_ctrl_c() -> None:
-    """What the console script imports before ``entry()`` runs (``from canconsensus.cli
-    import entry``) is all a Ctrl-C can still interrupt with a traceback: the package and
-    a few modules of the standard library, not importlib.metadata (65 ms, for the version
-    string) or python-can."""
-    code = ("import json, sys\nbefore = set(sys.modules)\nfrom canconsensus.cli import entry\n"
-            "print(json.dumps(sorted(set(sys.modules) - before)))")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60, check=False)
-    assert proc.returncode == 0, proc.stderr
-    imported = json.loads(proc.stdout)
-    assert "canconsensus.cli" in imported
-    heavy = [name for name in imported if name == "importlib.metadata"
-             or name.split(".")[0] in ("can", "cantools", "numpy", "scipy")]
-    assert heavy == [], heavy
-
-
 def test_ctrl_c_while_the_run_folder_is_written_keeps_the_earlier_run_whole(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

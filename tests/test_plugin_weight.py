@@ -1,4 +1,5 @@
-"""The python-can plugins stay light (issue 14, item 5).
+"""The python-can plugins stay light (issue 14, item 5), and so does what every command
+imports before it can do anything.
 
 python-can loads every registered ``can.io.message_writer`` plugin on every
 ``can.Logger(...)`` call (and every ``can.io.message_reader`` plugin on every
@@ -189,13 +190,34 @@ def test_plugin_modules_import_light(tmp_path: Path) -> None:
     _assert_light(report, "import canconsensus{,.hub,.mcap_log,.timedbus,.wire}")
 
 
+
+def _imported_by(statement: str, tmp_path: Path) -> list[str]:
+    """The modules that ``statement`` imports in a fresh interpreter, beyond its start-up."""
+    code = ("import json, sys\nbefore = set(sys.modules)\n" + statement + "\n"
+            "print(json.dumps(sorted(set(sys.modules) - before)))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
 def test_the_command_line_imports_neither_mcap_nor_matplotlib(tmp_path: Path) -> None:
     """Every command (and every node process of a ``--processes`` run) imports the whole
     command line; mcap (about 27 ms) is for the processes that write or read MCAP, and
     matplotlib for those that draw."""
-    code = ("import sys, canconsensus.cli.main\n"
-            "print(sorted({n.split('.')[0] for n in sys.modules} & {'mcap', 'matplotlib'}))")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          cwd=tmp_path, timeout=120, check=False)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "[]"
+    imported = _imported_by("import canconsensus.cli.main", tmp_path)
+    assert sorted({n.split(".")[0] for n in imported} & {"mcap", "matplotlib"}) == []
+
+
+def test_the_console_script_imports_little_before_entry_can_catch_a_ctrl_c(
+    tmp_path: Path,
+) -> None:
+    """What the console script imports before ``entry()`` runs (``from canconsensus.cli
+    import entry``) is all a Ctrl-C can still interrupt with a traceback: the package and
+    a few modules of the standard library, not importlib.metadata (65 ms, for the version
+    string) or python-can."""
+    imported = _imported_by("from canconsensus.cli import entry", tmp_path)
+    assert "canconsensus.cli" in imported
+    heavy = [name for name in imported if name == "importlib.metadata"
+             or name.split(".")[0] in ("can", "cantools", "numpy", "scipy")]
+    assert heavy == [], heavy

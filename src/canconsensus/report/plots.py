@@ -161,6 +161,11 @@ TRAJECTORY_FIGURES: dict[str, Callable[[plt.Axes, Trajectory, str], None]] = dic
 ))
 
 
+def _page(sheet: Sheet | None) -> contextlib.AbstractContextManager[Sheet]:
+    """``sheet``, left open for its owner, or a new sheet that the ``with`` block closes."""
+    return contextlib.nullcontext(sheet) if sheet is not None else Sheet()
+
+
 def plot_trajectory(
     traj: Trajectory, out_dir: Path, title: str = "", only: Sequence[str] | None = None,
     sheet: Sheet | None = None,
@@ -169,7 +174,7 @@ def plot_trajectory(
     (``only``: these file names of :data:`TRAJECTORY_FIGURES`), drawn on ``sheet`` (by
     default one of their own)."""
     names = TRAJECTORY_FIGURES if only is None else only
-    with contextlib.nullcontext(sheet) if sheet is not None else Sheet() as page:
+    with _page(sheet) as page:
         paths = []
         for name in names:
             TRAJECTORY_FIGURES[name](page.axes(), traj, title)
@@ -188,7 +193,7 @@ def plot_bus_traffic(
     """Bits per second over time by message class, and the bus load: of each bus, given
     ``bits_by_bus`` of more than one (bits per window, as ``bits_by_class``), else of all
     the frames. Drawn on ``sheet`` (by default one of their own)."""
-    with contextlib.nullcontext(sheet) if sheet is not None else Sheet() as page:
+    with _page(sheet) as page:
         return _draw_bus_traffic(page, window_s, bits_by_class, bitrate, out_dir, bits_by_bus)
 
 
