@@ -82,3 +82,20 @@ def test_a_figure_that_sets_no_labels_or_grid_gets_none_from_the_one_before(
     with plots.Sheet() as sheet:
         plots.plot_trajectory(traj, tmp_path, "(paper)", only=["speeds.png"], sheet=sheet)
         assert bare(sheet, tmp_path / "used.png") == new
+
+
+def test_a_replays_figures_on_its_sheet_are_the_new_figures_byte_for_byte(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Its four figures, the traffic ones then the measured trajectory's, on one sheet."""
+    from canconsensus.studies.replay import replay
+
+    log = Path(__file__).parent / "data" / "replay" / "paper_0.5s.mcap"
+    replay(log, out_dir=tmp_path / "sheet")
+    monkeypatch.setattr(plots, "Sheet", NewFigures)
+    replay(log, out_dir=tmp_path / "new")
+    names = ["bits_per_second.png", "bus_load.png", "position_errors.png", "speeds.png"]
+    for name in names:
+        assert ((tmp_path / "sheet" / name).read_bytes()
+                == (tmp_path / "new" / name).read_bytes()), name
+    assert sorted(p.name for p in (tmp_path / "sheet").glob("*.png")) == names

@@ -39,6 +39,7 @@ decodes and measures about 2.3 to 2.8 times faster (CPU time) than
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -46,7 +47,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, Self
+from typing import TYPE_CHECKING, Any, NamedTuple, Self
 
 import can
 import cantools
@@ -72,6 +73,9 @@ from canconsensus.studies.logs import LOG_SUFFIXES, Damage, LogStream, read_log
 from canconsensus.studies.logs.candump import candump_records
 from canconsensus.studies.logs.stream import exc_line
 from canconsensus.studies.play import play
+
+if TYPE_CHECKING:  # matplotlib only when plotting
+    from canconsensus.report.plots import Sheet
 
 LOG = logging.getLogger(__name__)
 
@@ -628,39 +632,38 @@ def replay(
 
 
 def plot_replay(
-    meter: TrafficMeter, out_dir: Path, window_s: float | None = None
+    meter: TrafficMeter, out_dir: Path, window_s: float | None = None,
+    sheet: Sheet | None = None,
 ) -> list[Path]:
     """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay;
     the traffic figures on ``window_s`` windows (by default :func:`plot_window_s` of the
-    log's span)."""
+    log's span). All four are drawn on ``sheet`` (by default one of their own), as a
+    run's figures are."""
     # matplotlib only when plotting; canconsensus.report.plots selects the Agg backend.
     from canconsensus.report import plots
-
-    plt = plots.plt
-    plot_bus_traffic = plots.plot_bus_traffic
 
     if window_s is None:
         times = meter.frame_times()
         window_s = plot_window_s(float(times.max() - times[0]) if times.size else 0.0)
-    paths = list(plot_bus_traffic(window_s, meter.windowed(window_s),
-                                  meter.scenario.bitrate, out_dir,
-                                  meter.windowed_by_channel(window_s)))
-    t, x1, x2 = meter.sensor_arrays()
-    if not len(t):
-        return paths
-    followers = range(1, x1.shape[1])
-    for name, values, ylabel, title in (
-        ("position_errors.png", x1 - x1[:, :1], "x1_i - x1_0 (m)",
-         "Measured position errors against the leader"),
-        ("speeds.png", x2, "x2 (m/s)", "Measured speeds of the hanging points"),
-    ):
-        fig, ax = plt.subplots(figsize=(6, 3.2))
-        if name == "speeds.png":
-            ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
-        for i in followers:
-            ax.plot(t, values[:, i], lw=1, label=f"follower {i}")
-        ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        paths.append(plots.save_figure(fig, out_dir / name))
+    with contextlib.nullcontext(sheet) if sheet is not None else plots.Sheet() as page:
+        paths = plots.plot_bus_traffic(window_s, meter.windowed(window_s),
+                                       meter.scenario.bitrate, out_dir,
+                                       meter.windowed_by_channel(window_s), sheet=page)
+        t, x1, x2 = meter.sensor_arrays()
+        if not len(t):
+            return paths
+        for name, values, ylabel, title in (
+            ("position_errors.png", x1 - x1[:, :1], "x1_i - x1_0 (m)",
+             "Measured position errors against the leader"),
+            ("speeds.png", x2, "x2 (m/s)", "Measured speeds of the hanging points"),
+        ):
+            ax = page.axes()
+            if name == "speeds.png":
+                ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
+            for i in range(1, x1.shape[1]):
+                ax.plot(t, values[:, i], lw=1, label=f"follower {i}")
+            ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+            paths.append(page.save(out_dir / name))
     return paths
