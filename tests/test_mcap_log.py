@@ -763,13 +763,48 @@ def test_fast_decoded_json_writes_what_the_json_module_writes(tmp_path: Path) ->
                 msg = can.Message(arbitration_id=m.frame_id, is_extended_id=False,
                                   data=bytes(rnd.getrandbits(8) for _ in range(m.length)))
                 got = writer._decode(msg)
-                writer._decoded[m.frame_id] = dataclasses.replace(fast, fields=())
+                writer._decoded[m.frame_id] = dataclasses.replace(fast, fields=(),
+                                                                  raw_values=None)
                 want = writer._decode(msg)  # through the dict and the json module
                 writer._decoded[m.frame_id] = fast
                 assert got == want, m.name
-        # both kinds of signal were written: raw integers and converted (scaled) values
-        assert {conversion is None for entry in writer._decoded.values()
-                for _, _, conversion in entry.fields} == {True, False}
+        # both kinds of signal were written: raw integers and converted (scaled) values,
+        # and both kinds of message: all raw integers (one call) and not
+        entries = writer._decoded.values()
+        assert {conversion is None for entry in entries
+                for _, conversion in entry.fields} == {True, False}
+        assert {entry.raw_values is None for entry in entries} == {True, False}
+    finally:
+        writer.stop()
+
+
+def test_a_one_signal_message_and_a_percent_sign_in_a_name_write_what_json_writes(
+    tmp_path: Path
+) -> None:
+    """The template path holds for a message of one integer signal (one value, not a
+    tuple) and for signal names with ``%`` in them (escaped in the template)."""
+    import dataclasses
+
+    db = Database(messages=[
+        Message(frame_id=0x10, name="One", length=2, signals=[Signal("Level", 0, 16)]),
+        Message(frame_id=0x11, name="Pct", length=3, signals=[
+            Signal("Load%", 0, 8), Signal("%d", 8, 8, is_signed=True),
+            Signal("Ratio%s", 16, 8, conversion=BaseConversion.factory(scale=0.25))]),
+    ])
+    writer = McapWriter(tmp_path / "x.mcap", database=db)
+    try:
+        assert writer._decoded[0x10].raw_values is not None
+        for frame_id, data in ((0x10, b"\x34\x12"), (0x11, b"\x64\xff\x07")):
+            fast = writer._decoded[frame_id]
+            msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+            got = writer._decode(msg)
+            writer._decoded[frame_id] = dataclasses.replace(fast, fields=(), raw_values=None)
+            assert got == writer._decode(msg)
+            writer._decoded[frame_id] = fast
+        decoded = writer._decode(can.Message(arbitration_id=0x11, data=b"\x64\xff\x07",
+                                             is_extended_id=False))
+        assert decoded is not None
+        assert decoded[1] == b'{"Load%":100,"%d":-1,"Ratio%s":1.75}'
     finally:
         writer.stop()
 

@@ -1,4 +1,4 @@
-"""The compiled per-message pack and unpack (codec.SignalPacking) against cantools, over
+"""The compiled per-message pack and unpack (network.packing.SignalPacking) against cantools, over
 every message of the paper, CAN FD and SecOC DBCs, and the codec's whole frames against
 cantools' decode of them."""
 

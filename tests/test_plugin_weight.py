@@ -31,7 +31,7 @@ HEAVY = (
 )
 
 #: What a child reports (those of these names its script defines).
-_KEYS = ("loaded", "writer", "read_back", "reader_type", "bus_type", "bus_module")
+_KEYS = ("loaded", "writer", "read_back", "reader_type", "bus_type", "bus_module", "decoded")
 
 #: Appended to every child script: which of HEAVY it has loaded (the module or a submodule)
 #: and its results, as JSON.
@@ -72,6 +72,19 @@ read_back = [
 reader_type = type(reader).__name__
 reader.stop()
 """,
+    "logger_mcap_dbc": """
+import sys
+import can
+DBC = 'VERSION ""\\nBU_: A\\nBO_ 291 Gwcf: 2 A\\n SG_ Level : 0|16@1+ (1,0) [0|65535] "" A\\n'
+path = sys.argv[1] + "/x.mcap"
+logger = can.Logger(path, dbc_text=DBC)
+writer = type(logger).__name__
+logger.on_message_received(
+    can.Message(timestamp=1.5, arbitration_id=0x123, data=b"\\x34\\x12", is_extended_id=False)
+)
+decoded = logger.decoded_count
+logger.stop()
+""",
     "bus_timed": """
 import can
 bus = can.Bus(interface="timed", channel="a")
@@ -105,9 +118,10 @@ import canconsensus.network.wire
 }
 
 
-def _run_child(name: str, tmp_path: Path) -> dict[str, object]:
-    """Run one child script in a fresh interpreter; return its report."""
-    code = _CHILDREN[name] + _REPORT.format(heavy=HEAVY, keys=_KEYS)
+def _run_child(name: str, tmp_path: Path, heavy: tuple[str, ...] = HEAVY) -> dict[str, object]:
+    """Run one child script in a fresh interpreter; return its report (which of ``heavy``
+    it loaded, and its results)."""
+    code = _CHILDREN[name] + _REPORT.format(heavy=heavy, keys=_KEYS)
     proc = subprocess.run(
         [sys.executable, "-c", code, str(tmp_path)],
         capture_output=True,
@@ -162,6 +176,19 @@ def test_logger_mcap_is_light_and_reads_back(tmp_path: Path) -> None:
         assert summary.statistics.message_count == 1
         topics = [channel.topic for _, channel, _ in reader.iter_messages()]
     assert topics == ["/can/frames"]
+
+
+def test_logger_mcap_with_a_dbc_imports_cantools_but_nothing_of_the_simulation(
+    tmp_path: Path
+) -> None:
+    """Decoding the signals it logs takes cantools and our packing, never numpy, scipy or
+    the scenario and codec of a run: the run's log writer process starts lighter too."""
+    _require_entry_point("can.io.message_writer", ".mcap")
+    heavy = (*(h for h in HEAVY if h != "cantools"), "canconsensus.network.codec")
+    report = _run_child("logger_mcap_dbc", tmp_path, heavy)
+    assert report["writer"] == "McapWriter"
+    assert report["decoded"] == 1
+    _assert_light(report, 'can.Logger("x.mcap", dbc_text=...)')
 
 
 def test_timed_bus_does_not_import_heavy_modules(tmp_path: Path) -> None:

@@ -22,8 +22,8 @@ cleanly and records what happened in :attr:`McapReader.damaged`.
 
 python-can imports this module for *every* ``can.Logger(...)`` and ``can.LogReader(...)``
 call, whatever the file suffix, so it imports nothing heavy at module level: cantools only
-when a DBC is given as path or text, and :class:`canconsensus.network.codec.SignalPacking` (which
-brings numpy and the scenario code with it) only when decoded channels are registered.
+when a DBC is given (as a path or text, or its :class:`~canconsensus.network.packing.
+SignalPacking` when decoded channels are registered), and never numpy or the scenario.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import io
 import json
 import logging
 import math
+import operator
 import struct
 import threading
 import time
@@ -39,7 +40,7 @@ from collections.abc import Callable, Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from json.encoder import encode_basestring_ascii
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, BinaryIO, cast
+from typing import IO, TYPE_CHECKING, Any, BinaryIO, Self, cast
 
 import can
 from can.io.generic import BinaryIOMessageReader, BinaryIOMessageWriter
@@ -50,7 +51,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 if TYPE_CHECKING:
-    from canconsensus.network.codec import SignalPacking
+    from canconsensus.network.packing import SignalPacking
 
 try:  # optional: chunk compression
     import zstandard
@@ -236,7 +237,9 @@ _FRAME_JSON = (
     '"is_rx":%s}'
 )
 _JSON_BOOL = ("false", "true")
-_PADDING = (0,) * _CLASSIC_PAYLOAD
+_PADDING = bytes(_CLASSIC_PAYLOAD)
+#: A byte's JSON text by its value: str() of each of a payload's bytes, looked up
+_BYTE_TEXT = tuple(map(str, range(256))).__getitem__
 
 
 def _frame_json(msg: can.Message) -> bytes:
@@ -244,14 +247,14 @@ def _frame_json(msg: can.Message) -> bytes:
     timestamp = float(msg.timestamp)
     if not math.isfinite(timestamp):  # the json module's own error
         return _dumps(frame_to_json(msg))
-    data = list(msg.data)
+    data: bytes | bytearray = msg.data
     if len(data) < _CLASSIC_PAYLOAD:
-        data.extend(_PADDING[len(data):])
+        data = bytes(data) + _PADDING[len(data):]
     channel = "" if msg.channel is None else str(msg.channel)
     return (_FRAME_JSON % (
         float.__repr__(timestamp), int(msg.arbitration_id), _JSON_BOOL[bool(msg.is_extended_id)],
         _JSON_BOOL[bool(msg.is_error_frame)], _JSON_BOOL[bool(msg.is_remote_frame)],
-        int(msg.dlc), ",".join(map(str, data)), encode_basestring_ascii(channel),
+        int(msg.dlc), ",".join(map(_BYTE_TEXT, data)), encode_basestring_ascii(channel),
         _JSON_BOOL[bool(msg.is_fd)], _JSON_BOOL[bool(msg.bitrate_switch)],
         _JSON_BOOL[bool(msg.error_state_indicator)], _JSON_BOOL[bool(msg.is_rx)],
     )).encode()
@@ -291,16 +294,41 @@ class _DecodedChannel:
     ``packing`` (plain little-endian integer signals) reads the raw values
     without cantools' general decoder; cantools' own per-signal conversions
     then scale them, exactly as ``Message.decode(decode_choices=False)`` does.
-    When the names are unique, ``fields`` write the JSON: each signal's ``"name":``, its
-    name and its conversion, None for an integer signal's identity conversion, whose
-    value is the raw integer itself (most of ours).
+    When the names are unique, ``template`` writes the JSON (``_dumps`` of the decoded
+    signals, byte for byte) from ``fields``: each signal's name and its conversion, None
+    for an integer signal's identity conversion, whose value is the raw integer itself
+    (``%d`` in the template; the others' ``%s`` takes :func:`_json_number`). ``raw_values``
+    takes the values of a message whose every signal is such an integer (most of ours)
+    from the unpacked dict in one call.
     """
 
     message: Any  # cantools.database.can.Message
     channel_id: int
     packing: SignalPacking | None = None
     conversions: tuple[tuple[str, Any], ...] = ()
-    fields: tuple[tuple[str, str, Any], ...] = ()
+    fields: tuple[tuple[str, Any], ...] = ()
+    template: str = ""
+    raw_values: Callable[[Mapping[str, int]], Any] | None = None
+
+    @classmethod
+    def of(cls, message: Any, channel_id: int, packing: SignalPacking | None) -> Self:
+        """The channel of ``message``, with its template where its signals' names are
+        unique (else the dict keeps the last of a name: the general path)."""
+        if packing is None:
+            return cls(message, channel_id)
+        signals = message.signals
+        conversions = tuple((sig.name, sig.conversion) for sig in signals)
+        names = [sig.name for sig in signals]
+        if not signals or len(set(names)) != len(names):
+            return cls(message, channel_id, packing, conversions)
+        fields = tuple((sig.name, None if _is_integer_identity(sig) else sig.conversion)
+                       for sig in signals)
+        template = "{" + ",".join(
+            encode_basestring_ascii(name).replace("%", "%%") + (":%d" if conv is None else ":%s")
+            for name, conv in fields) + "}"
+        integers = all(conv is None for _, conv in fields)
+        return cls(message, channel_id, packing, conversions, fields, template,
+                   operator.itemgetter(*names) if integers else None)
 
 
 def _load_database(
@@ -495,9 +523,7 @@ class McapWriter(BinaryIOMessageWriter):
 
     def _register_decoded_channels(self, db: Any) -> None:
         """One JSON channel per DBC message, cached by arbitration id."""
-        from canconsensus.network.codec import (
-            SignalPacking,  # heavy (numpy, scenario): only with a DBC
-        )
+        from canconsensus.network.packing import SignalPacking  # cantools: only with a DBC
 
         for message in db.messages:
             signals = {
@@ -525,17 +551,9 @@ class McapWriter(BinaryIOMessageWriter):
                     "is_extended": str(bool(message.is_extended_frame)).lower(),
                 },
             )
-            packed = SignalPacking.fits(message)
-            names = [sig.name for sig in message.signals]
-            unique = len(set(names)) == len(names)  # else the dict keeps the last of a name
-            self._decoded[int(message.frame_id)] = _DecodedChannel(
-                message, channel_id,
-                SignalPacking(message) if packed else None,
-                tuple((sig.name, sig.conversion) for sig in message.signals) if packed else (),
-                tuple((encode_basestring_ascii(sig.name) + ":", sig.name,
-                       None if _is_integer_identity(sig) else sig.conversion)
-                      for sig in message.signals) if packed and unique else (),
-            )
+            packing = SignalPacking(message) if SignalPacking.fits(message) else None
+            self._decoded[int(message.frame_id)] = _DecodedChannel.of(message, channel_id,
+                                                                      packing)
 
     def write_events(
         self, topic: str, events: Sequence[Mapping[str, Any]], *, time_key: str = "t"
@@ -606,12 +624,14 @@ class McapWriter(BinaryIOMessageWriter):
             if len(data) < entry.packing.length:
                 return None  # as cantools: a frame too short for its message
             raw = entry.packing.unpack(data)
+            if entry.raw_values is not None:  # one value (not a tuple) for one signal
+                return entry.channel_id, (entry.template % entry.raw_values(raw)).encode()
             if entry.fields:
-                return entry.channel_id, ("{" + ",".join([
-                    key + (int.__repr__(raw[name]) if conversion is None else _json_number(
-                        _finite_or_none(conversion.raw_to_scaled(raw[name], False))))
-                    for key, name, conversion in entry.fields
-                ]) + "}").encode()
+                return entry.channel_id, (entry.template % tuple([
+                    raw[name] if conversion is None else _json_number(
+                        _finite_or_none(conversion.raw_to_scaled(raw[name], False)))
+                    for name, conversion in entry.fields
+                ])).encode()
             values = {name: conversion.raw_to_scaled(raw[name], False)
                       for name, conversion in entry.conversions}
             return entry.channel_id, _dumps({k: _finite_or_none(v) for k, v in values.items()})
