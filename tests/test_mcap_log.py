@@ -573,6 +573,68 @@ def test_damaged_bytes_never_raise_from_iteration(
     assert len(got) <= 400
 
 
+@functools.cache
+def _finished_file() -> bytes:
+    """Bytes of a finished 600-frame recording with decoded channels, in small chunks."""
+    buf = io.BytesIO()
+    message = Message(frame_id=0x123, name="Gwcf", length=4, signals=[
+        Signal("Speed", start=0, length=16), Signal("Mode", start=16, length=8)])
+    writer = McapWriter(buf, database=Database(messages=[message]), chunk_size=4096,
+                        flush_interval=None)
+    for i, frame in enumerate(make_frames(600, seed=9)):
+        if i % 3 == 0:
+            frame.arbitration_id, frame.is_extended_id, frame.dlc = 0x123, False, 4
+            frame.data = bytearray(bytes([i % 256, 1, 2, 3]))
+        writer.on_message_received(frame)
+    writer._writer.finish()  # the summary, without closing buf
+    return buf.getvalue()
+
+
+def _frames_both_ways(data: bytes) -> tuple[list[tuple[Any, ...]], ...]:
+    """Each frame's fields and the damage (None or not) as our reader reads ``data``, then
+    as it reads it through mcap's own stream and chunk readers."""
+    out = []
+    for fast in (True, False):
+        reader = McapReader(io.BytesIO(data))
+        reader._fast_records = fast
+        frames = [(m.timestamp, m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data),
+                   m.channel) for m in reader]
+        out.append([*frames, ("damaged", reader.damaged is not None, reader.frames_skipped)])
+    return out[0], out[1]
+
+
+def test_the_fast_readers_read_what_mcaps_readers_read() -> None:
+    """Whole, and cut anywhere: the same frames and the same damage, record for record."""
+    data = _finished_file()
+    fast, stock = _frames_both_ways(data)
+    assert fast == stock
+    assert fast[-1] == ("damaged", False, 0)
+    assert len(fast) == 601
+    for cut in range(0, len(data), max(1, len(data) // 97)):
+        fast, stock = _frames_both_ways(data[:cut])
+        assert fast == stock, cut
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    cut=st.floats(min_value=0.0, max_value=1.0),
+    flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=3),
+)
+def test_on_damaged_bytes_the_fast_readers_lose_no_frame_mcaps_readers_read(
+    cut: float, flips: list[tuple[float, int]]
+) -> None:
+    """Every frame mcap's readers give of damaged bytes, ours give too, in the same order.
+    Ours may give more: a damaged message index, which they skip whole, throws mcap's off
+    the records after it."""
+    data = bytearray(_finished_file())
+    for where, xor in flips:
+        data[min(len(data) - 1, int(where * len(data)))] ^= xor
+    fast, stock = _frames_both_ways(bytes(data[: int(cut * len(data))]))
+    assert fast[:len(stock) - 1] == stock[:-1]
+    if not flips:
+        assert fast == stock
+
+
 # --------------------------------------------------------------------------------------
 # interoperability with the reference TypeScript implementation
 # --------------------------------------------------------------------------------------

@@ -1,23 +1,33 @@
-"""A faster chunk builder for mcap's :class:`~mcap.writer.Writer` (mcap 1.x).
+"""Faster chunks for mcap's :class:`~mcap.writer.Writer` and :class:`~mcap.stream_reader.
+StreamReader` (mcap 1.x): a chunk builder for writing, a chunk reader and a stream reader
+for reading.
 
-Written by hand because mcap writes each record field by field and gives no batch API;
-the bytes are the same (``tests/test_mcap_log.py`` compares whole files written with
-this builder and with mcap's own). It plugs into a private part of mcap, so
-:mod:`.mcap_log` imports it only where it can (an ImportError leaves mcap's builder).
+Written by hand because mcap writes and reads each record field by field (a struct call
+and a buffer read or write per field) and gives no batch API; the bytes written are the
+same (``tests/test_mcap_log.py`` compares whole files written with this builder and with
+mcap's own), and so are the records read. It plugs into private parts of mcap, so
+:mod:`.mcap_log` imports it only where it can (an ImportError leaves mcap's own).
 """
 
 from __future__ import annotations
 
 import itertools
 import struct
+from io import BytesIO
+from typing import Any
 
 from mcap._chunk_builder import ChunkBuilder
-from mcap.data_stream import RecordBuilder
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
-from mcap.records import Message, MessageIndex
+from mcap.records import Channel, Chunk, McapRecord, Message, MessageIndex, Schema
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap.writer import Writer
 
-__all__ = ["FastChunkBuilder", "MessageAppender", "use_fast_chunks"]
+__all__ = [
+    "FastChunkBuilder", "IndexSkippingStreamReader", "MessageAppender", "read_chunk",
+    "use_fast_chunks",
+]
 
 # mcap's Writer writes a message record field by field (a struct.pack, a buffer write and,
 # for its length, a seek back per field) and its message index entry by entry: with two
@@ -117,3 +127,66 @@ def use_fast_chunks(writer: Writer) -> MessageAppender | None:
     fast = FastChunkBuilder()
     setattr(writer, attribute, fast)
     return MessageAppender(writer, fast)
+
+
+# -- reading --------------------------------------------------------------------------
+
+RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+MESSAGE_FIELDS_READ = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
+
+
+def read_chunk(chunk: Chunk, validate_crc: bool = False) -> list[McapRecord]:
+    """The records in ``chunk``, as mcap's ``breakup_chunk`` gives them: its messages,
+    channels and schemas, in order (other records skipped), all of them or an error.
+
+    A message record is read with one unpack; channels and schemas by mcap's own
+    readers. A record that runs past the chunk's data raises mcap's ``EndOfFile``, as
+    mcap's reader of the chunk's stream does. Each record ends where its length says
+    (mcap reads on from where a channel's or schema's fields end: the same in any file
+    whose lengths are right).
+    """
+    stream, size = get_chunk_data_stream(chunk, validate_crc=validate_crc)  # decompressed
+    data = stream.read(size) if size else b""
+    records: list[McapRecord] = []
+    pos = 0
+    while pos < size:
+        if pos + 9 > size:
+            raise EndOfFile()
+        opcode, length = RECORD_HEADER.unpack_from(data, pos)
+        start = pos + 9
+        pos = start + length
+        if pos > size:
+            raise EndOfFile()
+        if opcode == Opcode.MESSAGE:
+            if length < MESSAGE_FIELDS:
+                raise EndOfFile()
+            channel_id, sequence, log_time, publish_time = MESSAGE_FIELDS_READ.unpack_from(
+                data, start)
+            records.append(Message(channel_id=channel_id, sequence=sequence, log_time=log_time,
+                                   publish_time=publish_time,
+                                   data=data[start + MESSAGE_FIELDS:pos]))
+        elif opcode == Opcode.CHANNEL:
+            records.append(Channel.read(ReadDataStream(BytesIO(data[start:pos]))))
+        elif opcode == Opcode.SCHEMA:
+            records.append(Schema.read(ReadDataStream(BytesIO(data[start:pos]))))
+    return records
+
+
+class IndexSkippingStreamReader(StreamReader):
+    """mcap's stream reader, giving each message index record without its entries.
+
+    mcap reads a message index entry by entry (two 8-byte reads each): in a log of two
+    records a frame, a third of a sequential read. A reader that iterates the file in
+    order does not need them; the record's bytes are still read (and checked by the data
+    section's CRC), in one read.
+    """
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        if opcode != Opcode.MESSAGE_INDEX or length < 2:  # shorter: mcap's own error
+            return super()._read_record(opcode, length)
+        stream: ReadDataStream = self._stream
+        channel_id = stream.read2()
+        if len(stream.read(length - 2)) < length - 2:  # cut short: as mcap stops, here
+            raise EndOfFile()
+        return MessageIndex(channel_id=channel_id, records=[])
+

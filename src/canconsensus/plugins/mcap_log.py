@@ -756,9 +756,23 @@ def _check_chunk(chunk: Chunk) -> None:
             )
 
 
-def _iter_records(counter: _CountingReader, *, validate_crcs: bool) -> Generator[Any, None, None]:
-    """Top-level records, with chunks checked and expanded into their inner records."""
-    stream = StreamReader(
+def _fast_reading() -> tuple[type[StreamReader], Callable[..., list[Any]]]:
+    """The stream reader and chunk reader of :mod:`.mcap_chunks`, where this mcap has the
+    private parts they use, else mcap's own (the same records, more slowly)."""
+    try:
+        from canconsensus.plugins.mcap_chunks import IndexSkippingStreamReader, read_chunk
+    except ImportError:  # mcap without its private modules
+        return StreamReader, breakup_chunk
+    return IndexSkippingStreamReader, read_chunk
+
+
+def _iter_records(
+    counter: _CountingReader, *, validate_crcs: bool, fast: bool = True
+) -> Generator[Any, None, None]:
+    """Top-level records, with chunks checked and expanded into their inner records
+    (``fast``: through :func:`_fast_reading`'s readers)."""
+    reader, chunk_records = _fast_reading() if fast else (StreamReader, breakup_chunk)
+    stream = reader(
         counter,  # type: ignore[arg-type]
         emit_chunks=True,
         validate_crcs=validate_crcs,
@@ -767,7 +781,7 @@ def _iter_records(counter: _CountingReader, *, validate_crcs: bool) -> Generator
     for record in stream.records:
         if isinstance(record, Chunk):
             _check_chunk(record)
-            yield from breakup_chunk(record, validate_crc=validate_crcs)
+            yield from chunk_records(record, validate_crc=validate_crcs)
         else:
             yield record
 
@@ -805,6 +819,9 @@ class McapReader(BinaryIOMessageReader):
         #: Frames on the frame channel that could not be parsed (skipped).
         self.frames_skipped = 0
 
+    #: Read through :mod:`.mcap_chunks`' readers (False: mcap's own, as the tests compare).
+    _fast_records = True
+
     def _is_frame_channel(self, channel: Channel, schemas: Mapping[int, Schema]) -> bool:
         if self.topic is not None:
             return channel.topic == self.topic
@@ -824,7 +841,8 @@ class McapReader(BinaryIOMessageReader):
         stall_limit = _RECORD_SIZE_LIMIT // 31 + 1
         stalled = 0
         last_count = -1
-        records = _iter_records(counter, validate_crcs=self.validate_crcs)
+        records = _iter_records(counter, validate_crcs=self.validate_crcs,
+                                fast=self._fast_records)
         while True:
             try:
                 record = next(records)
