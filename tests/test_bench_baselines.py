@@ -96,3 +96,22 @@ def test_cpu_ticks_read_the_machines_steal(bench) -> None:
     assert 0 <= stolen_0 <= all_0
     assert stolen_0 <= stolen_1
     assert all_0 <= all_1
+
+
+def test_the_mcap_baselines_write_and_read_the_same_frames(bench, short, tmp_path) -> None:
+    """The MCAP read baseline (mcap's own record readers) gives every frame ours gives, and
+    the write sides write every frame they are given."""
+    from canconsensus.network.dbc import build_database
+
+    log = tmp_path / "run.log"
+    run_cosim(short, log_paths=[log])
+    frames = list(can.LogReader(str(log)))
+    bench.write_log(tmp_path / "w.mcap", frames, database=build_database(short))
+    bench.write_log(tmp_path / "w.log", frames)
+    assert len(list(can.LogReader(str(tmp_path / "w.log")))) == len(frames)
+    ours = bench.read_mcap(tmp_path / "w.mcap")
+    theirs = bench.read_mcap(tmp_path / "w.mcap", mcaps_own=True)
+    assert [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in ours] == [
+        (m.timestamp, m.arbitration_id, bytes(m.data)) for m in theirs]
+    assert len(ours) == len(frames) > 0
+

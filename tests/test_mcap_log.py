@@ -806,6 +806,79 @@ def test_fast_frame_json_writes_what_the_json_module_writes() -> None:
             _frame_json(can.Message(timestamp=bad, arbitration_id=1))
 
 
+def _message_fields(msg: can.Message) -> tuple[Any, ...]:
+    return (msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+            msg.is_error_frame, msg.channel, msg.dlc, bytes(msg.data), msg.is_fd,
+            msg.bitrate_switch, msg.error_state_indicator, msg.is_rx)
+
+
+def _both_readings(data: bytes) -> tuple[Any, Any]:
+    """What ``frame_from_record`` and the json module's way give of ``data``: the message's
+    fields, or the type of the error."""
+    from canconsensus.plugins.mcap_log import frame_from_record
+
+    out = []
+    for read in (lambda: frame_from_record(data, 7),
+                 lambda: frame_from_json(json.loads(data), 7)):
+        try:
+            out.append(_message_fields(read()))
+        except Exception as exc:  # the reader's caller skips these frames
+            out.append(type(exc))
+    return out[0], out[1]
+
+
+def test_a_frame_record_reads_as_its_json_does() -> None:
+    """Our writer's frame JSON, read without the json module, is every field the json
+    module's reading gives; and JSON of any other shape (a foreign writer's) reads, or
+    fails, as the json module's reading does."""
+    from canconsensus.plugins.mcap_log import _FRAME_RECORD, _frame_json
+
+    frames = [*make_frames(300, seed=6),
+              can.Message(timestamp=1.5, arbitration_id=0x7FF, data=bytes(range(64)), is_fd=True,
+                          bitrate_switch=True, error_state_indicator=True, channel="fd 1"),
+              can.Message(timestamp=2.0, is_error_frame=True, channel=0),
+              can.Message(timestamp=1e-7, arbitration_id=5, is_remote_frame=True, dlc=3,
+                          is_rx=False),
+              can.Message(timestamp=-0.0, arbitration_id=1, data=b"", channel="a"),
+              can.Message(timestamp=123456789.123456789, arbitration_id=0x1FFFFFFF,
+                          is_extended_id=True, data=b"\xff" * 8)]
+    for msg in frames:
+        data = _frame_json(msg)
+        assert _FRAME_RECORD.fullmatch(data) is not None, data
+        fast, slow = _both_readings(data)
+        assert fast == slow, data
+    base = _frame_json(can.Message(timestamp=1.5, arbitration_id=0x12, data=b"\x01\x02",
+                                   is_extended_id=False, channel="can0")).decode()
+    variants = [
+        base.replace('"id":18', '"id":018'),  # no leading zeros in JSON: an error
+        base.replace('"dlc":2', '"dlc":02'),
+        base.replace('"dlc":2', '"dlc":2.0'),
+        base.replace('"timestamp":1.5', '"timestamp":1.5e3'),
+        base.replace('"timestamp":1.5', '"timestamp":NaN'),
+        base.replace('"timestamp":1.5', '"timestamp":15'),
+        base.replace('"timestamp":1.5', '"timestamp":01.5'),
+        base.replace('"data":[1,2,0,0,0,0,0,0]', '"data":[1,2,300]'),  # 300 beyond dlc
+        base.replace('"data":[1,2,0,0,0,0,0,0]', '"data":[1,300]'),
+        base.replace('"data":[1,2,0,0,0,0,0,0]', '"data":[]'),
+        base.replace('"data":[1,2,0,0,0,0,0,0]', '"data":[1.0,2]'),
+        base.replace('"channel":"can0"', '"channel":""'),
+        base.replace('"channel":"can0"', '"channel":"c\\u00e4n"'),
+        base.replace('"channel":"can0"', '"channel":"c\x01n"'),
+        base.replace('"channel":"can0"', '"channel":"cän"'),
+        base.replace('"is_fd":false', '"is_fd":1'),
+        base.replace('"is_rtr":false', '"is_rtr":true'),
+        base.replace(",", ", "),
+        base + " ",
+        "\ufeff" + base,
+        base.replace('"is_rx":true', '"is_rx":true,"is_rx":false'),
+        '{"id":1,"dlc":0}',
+        base[:-1],
+    ]
+    for text in variants:
+        fast, slow = _both_readings(text.encode())
+        assert fast == slow, text
+
+
 def test_fast_decoded_json_writes_what_the_json_module_writes(tmp_path: Path) -> None:
     """The decoded signals' JSON of the paper's DBC is what ``_dumps`` of their dict gives
     (integer signals written straight from their raw values, scaled ones converted)."""

@@ -208,14 +208,52 @@ def bench_cosim(repeats: int) -> dict[str, Any]:
     }
 
 
+def write_log(path: Path, frames: Sequence[can.Message], **kwargs: Any) -> None:
+    """``frames`` through ``can.Logger(path, **kwargs)``, as the log writer process writes."""
+    logger = can.Logger(str(path), **kwargs)
+    try:
+        for msg in frames:
+            logger.on_message_received(msg)
+    finally:
+        logger.stop()
+
+
+def read_mcap(path: Path, *, mcaps_own: bool = False) -> list[can.Message]:
+    """The frames of an MCAP log through our reader (``mcaps_own``: through mcap's own stream
+    and chunk readers beneath it, as before the faster ones)."""
+    from canconsensus.plugins.mcap_log import McapReader
+
+    reader = McapReader(path)
+    reader._fast_records = not mcaps_own
+    return list(reader)
+
+
 def bench_logging(repeats: int) -> dict[str, Any]:
+    """The run with its two logs against the run without; then the MCAP writer against
+    python-can's candump writer, and the MCAP reader against the same reader on mcap's own
+    record readers, on the paper run's frames."""
+    from canconsensus.network.dbc import build_database
+
     paper = load_scenario("paper")
     with tempfile.TemporaryDirectory() as tmp:
         logs = [Path(tmp) / "run.log", Path(tmp) / "run.mcap"]
         t_logged, t_bare = median_times(
             [lambda: run_cosim(paper, log_paths=logs), lambda: run_cosim(paper)], repeats)
+        frames = list(can.LogReader(str(logs[0])))
+        db = build_database(paper)
+        t_mcap, t_candump = median_times(
+            [lambda: write_log(Path(tmp) / "w.mcap", frames, database=db),
+             lambda: write_log(Path(tmp) / "w.log", frames)], repeats)
+        t_read, t_read_mcaps = median_times(
+            [lambda: read_mcap(logs[1]), lambda: read_mcap(logs[1], mcaps_own=True)], repeats)
     return {"logging_overhead": t_logged / t_bare,
-            "seconds": {"with_log_and_mcap": t_logged, "without_logs": t_bare}}
+            # our MCAP writer (a frame and its decoded signals) / python-can's candump writer
+            "mcap_write_vs_candump_write": t_mcap / t_candump,
+            # our MCAP reader / the same on mcap's own stream and chunk readers
+            "mcap_read_vs_mcap_readers": t_read / t_read_mcaps,
+            "seconds": {"with_log_and_mcap": t_logged, "without_logs": t_bare,
+                        "mcap_write": t_mcap, "candump_write": t_candump,
+                        "mcap_read": t_read, "mcap_read_mcaps_readers": t_read_mcaps}}
 
 
 def bench_scaling(repeats: int) -> dict[str, Any]:

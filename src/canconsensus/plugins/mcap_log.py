@@ -33,6 +33,7 @@ import json
 import logging
 import math
 import operator
+import re
 import struct
 import threading
 import time
@@ -68,6 +69,7 @@ __all__ = [
     "McapReader",
     "McapWriter",
     "frame_from_json",
+    "frame_from_record",
     "frame_to_json",
     "read_attachments",
     "read_metadata",
@@ -202,6 +204,49 @@ def frame_from_json(obj: Mapping[str, Any], log_time: int | None = None) -> can.
         bitrate_switch=bool(obj.get("bitrate_switch", False)),
         error_state_indicator=bool(obj.get("error_state_indicator", False)),
         is_rx=bool(obj.get("is_rx", True)),
+        check=False,
+    )
+
+
+# The frame JSON our writer writes (``_FRAME_JSON``), matched as a whole: a reader takes
+# each field from its bytes, which costs about half of json.loads and the dict. Only JSON
+# that means exactly what it says matches (numbers without leading zeros, printable ASCII
+# in the channel, no spaces); anything else, a foreign writer's JSON among it, goes
+# through the json module as before.
+_INT = rb"(0|[1-9][0-9]*)"
+_FLAG = rb"(true|false)"
+_FRAME_RECORD = re.compile(
+    rb'\{"timestamp":(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?),"id":' + _INT
+    + rb',"is_extended":' + _FLAG + rb',"is_error":' + _FLAG + rb',"is_rtr":' + _FLAG
+    + rb',"dlc":' + _INT + rb',"data":\[((?:0|[1-9][0-9]*)(?:,(?:0|[1-9][0-9]*))*)?\]'
+    + rb',"channel":"([ !#-\[\]-~]*)","is_fd":' + _FLAG + rb',"bitrate_switch":' + _FLAG
+    + rb',"error_state_indicator":' + _FLAG + rb',"is_rx":' + _FLAG + rb"\}"
+)
+
+
+def frame_from_record(data: bytes, log_time: int | None = None) -> can.Message:
+    """``frame_from_json(json.loads(data), log_time)``: a frame channel's message, read
+    without the json module where it is the JSON our writer writes."""
+    match = _FRAME_RECORD.fullmatch(data)
+    if match is None:
+        return frame_from_json(json.loads(data), log_time)
+    timestamp, ident, ext, err, rtr, dlc, payload, channel, fd, brs, esi, rx = match.groups()
+    size = int(dlc)
+    remote = rtr == b"true"
+    return can.Message(
+        timestamp=float(timestamp),
+        arbitration_id=int(ident),
+        is_extended_id=ext == b"true",
+        is_remote_frame=remote,
+        is_error_frame=err == b"true",
+        channel=channel.decode("ascii") or None,
+        dlc=size,
+        data=b"" if remote or payload is None else bytes(
+            [int(x) for x in payload.split(b",")[:size]]),
+        is_fd=fd == b"true",
+        bitrate_switch=brs == b"true",
+        error_state_indicator=esi == b"true",
+        is_rx=rx == b"true",
         check=False,
     )
 
@@ -876,7 +921,7 @@ class McapReader(BinaryIOMessageReader):
                 if record.channel_id not in frame_channels:
                     continue
                 try:
-                    msg = frame_from_json(json.loads(record.data), record.log_time)
+                    msg = frame_from_record(record.data, record.log_time)
                 except (ValueError, KeyError, TypeError, AttributeError):
                     self.frames_skipped += 1
                     continue
