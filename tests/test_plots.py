@@ -84,18 +84,35 @@ def test_a_figure_that_sets_no_labels_or_grid_gets_none_from_the_one_before(
         assert bare(sheet, tmp_path / "used.png") == new
 
 
-def test_a_replays_figures_on_its_sheet_are_the_new_figures_byte_for_byte(
+def test_a_replays_figures_are_the_new_figures_byte_for_byte(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Its four figures, the traffic ones then the measured trajectory's, on one sheet."""
-    from canconsensus.studies.replay import replay
+    """Its four figures, the traffic ones then the measured trajectory's, as the replay
+    draws them (in its plot pool's processes) are those of ``plot_replay`` in this
+    process, on one sheet and on new figures."""
+    from canconsensus.network.traffic import TrafficMeter
+    from canconsensus.report.plot_pool import PlotPool
+    from canconsensus.studies import replay as replay_module
 
+    meters: list[TrafficMeter] = []
+    ask = replay_module._ask_for_figures
+
+    def spy(pool: PlotPool, meter: TrafficMeter, out: Path) -> None:
+        meters.append(meter)
+        ask(pool, meter, out)
+
+    monkeypatch.setattr(replay_module, "_ask_for_figures", spy)
     log = Path(__file__).parent / "data" / "replay" / "paper_0.5s.mcap"
-    replay(log, out_dir=tmp_path / "sheet")
-    monkeypatch.setattr(plots, "Sheet", NewFigures)
-    replay(log, out_dir=tmp_path / "new")
+    summary = replay_module.replay(log, out_dir=tmp_path / "pool")
     names = ["bits_per_second.png", "bus_load.png", "position_errors.png", "speeds.png"]
+    assert [Path(p).name for p in summary["plots"]] == names
+    (meter,) = meters
+    for folder in ("sheet", "new"):
+        (tmp_path / folder).mkdir()
+    replay_module.plot_replay(meter, tmp_path / "sheet")
+    with NewFigures() as sheet:
+        replay_module.plot_replay(meter, tmp_path / "new", sheet=sheet)
     for name in names:
-        assert ((tmp_path / "sheet" / name).read_bytes()
-                == (tmp_path / "new" / name).read_bytes()), name
-    assert sorted(p.name for p in (tmp_path / "sheet").glob("*.png")) == names
+        want = (tmp_path / "new" / name).read_bytes()
+        assert (tmp_path / "pool" / name).read_bytes() == want, name
+        assert (tmp_path / "sheet" / name).read_bytes() == want, name

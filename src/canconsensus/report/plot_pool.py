@@ -35,7 +35,11 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from canconsensus.consensus.trajectory import Trajectory
-from canconsensus.report.figure_files import TRAFFIC_FIGURE_FILES, TRAJECTORY_FIGURE_FILES
+from canconsensus.report.figure_files import (
+    MEASURED_FIGURE_FILES,
+    TRAFFIC_FIGURE_FILES,
+    TRAJECTORY_FIGURE_FILES,
+)
 
 if TYPE_CHECKING:  # matplotlib: only in the processes that draw
     from canconsensus.report.plots import Sheet
@@ -94,6 +98,17 @@ def _traffic_figures(
 
     return plot_bus_traffic(window_s, bits_by_class, bitrate, out_dir, bits_by_bus,
                             sheet=sheet)
+
+
+def _measured_figures(
+    t: Any, x1: Any, x2: Any, out_dir: Path, names: Sequence[str] | None = None,
+    *, sheet: Sheet | None = None,
+) -> list[Path]:
+    """A replay's measured-trajectory figures ``names`` (all of :data:`~canconsensus.
+    report.figure_files.MEASURED_FIGURE_FILES` by default)."""
+    from canconsensus.report.plots import plot_measured
+
+    return plot_measured(t, x1, x2, out_dir, only=names, sheet=sheet)
 
 
 class FigureTask(NamedTuple):
@@ -238,8 +253,21 @@ class PlotPool:
         if self._pool is None:
             self._drawn += _trajectory_figures(traj, out_dir, title)
             return
-        tasks = [FigureTask(_trajectory_figures, (traj, out_dir, title, (name,)))
-                 for name in TRAJECTORY_FIGURE_FILES]
+        self._submit_each([FigureTask(_trajectory_figures, (traj, out_dir, title, (name,)))
+                           for name in TRAJECTORY_FIGURE_FILES])
+
+    def measured(self, t: Any, x1: Any, x2: Any, out_dir: Path) -> None:
+        """Draw a replay's measured-trajectory figures (:func:`~canconsensus.report.plots.
+        plot_measured`: ``t``, and ``x1``, ``x2`` by agent)."""
+        if self._pool is None:
+            self._drawn += _measured_figures(t, x1, x2, out_dir)
+            return
+        self._submit_each([FigureTask(_measured_figures, (t, x1, x2, out_dir, (name,)))
+                           for name in MEASURED_FIGURE_FILES])
+
+    def _submit_each(self, tasks: Sequence[FigureTask]) -> None:
+        """The last figures asked for, with those pending: the drawing starts."""
+        assert self._pool is not None
         if self._fork:  # one job: the worker and its forks share every figure asked for
             self._submit_pending(tasks)
             return

@@ -14,10 +14,15 @@ import numpy as np
 from matplotlib.figure import SubplotParams
 
 from canconsensus.consensus.trajectory import Trajectory
-from canconsensus.report.figure_files import TRAFFIC_FIGURE_FILES, TRAJECTORY_FIGURE_FILES
+from canconsensus.report.figure_files import (
+    MEASURED_FIGURE_FILES,
+    TRAFFIC_FIGURE_FILES,
+    TRAJECTORY_FIGURE_FILES,
+)
 
 __all__ = [
-    "TRAJECTORY_FIGURES", "Sheet", "plot_bus_traffic", "plot_trajectory", "save_figure",
+    "TRAJECTORY_FIGURES", "Sheet", "plot_bus_traffic", "plot_measured", "plot_trajectory",
+    "save_figure",
 ]
 
 #: The size of every figure of a run, in inches, and its pixels per inch in the PNG.
@@ -237,3 +242,33 @@ def _draw_bus_traffic(
         ax.grid(alpha=0.3)
         paths.append(page.save(out_dir / load_file))
     return paths
+
+
+def plot_measured(
+    t: np.ndarray, x1: np.ndarray, x2: np.ndarray, out_dir: Path,
+    only: Sequence[str] | None = None, sheet: Sheet | None = None,
+) -> list[Path]:
+    """A replay's figures of what its SENSOR frames measured (``t``, and ``x1``, ``x2`` by
+    agent, the leader first): the followers' position errors against the leader and the
+    speeds (``only``: these file names of :data:`MEASURED_FIGURE_FILES`), drawn on
+    ``sheet`` (by default one of their own)."""
+    errors, speeds = MEASURED_FIGURE_FILES
+    figures = {
+        errors: (x1 - x1[:, :1], "x1_i - x1_0 (m)", "Measured position errors against the leader"),
+        speeds: (x2, "x2 (m/s)", "Measured speeds of the hanging points"),
+    }
+    with _page(sheet) as page:
+        paths = []
+        for name in MEASURED_FIGURE_FILES if only is None else only:
+            values, ylabel, title = figures[name]
+            ax = page.axes()
+            if name == speeds:
+                ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
+            for i in range(1, x1.shape[1]):
+                ax.plot(t, values[:, i], lw=1, label=f"follower {i}")
+            ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+            paths.append(page.save(out_dir / name))
+        return paths
+

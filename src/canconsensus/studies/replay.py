@@ -67,6 +67,7 @@ from canconsensus.network.dbc import build_database, check_database, read_dbc
 from canconsensus.network.ids import SYNC_ID, MessageClass
 from canconsensus.network.traffic import PEAK_WINDOW_S, TrafficMeter, as_sent
 from canconsensus.network.wire import data_frame_bits, message_frame_bits
+from canconsensus.report.plot_pool import PlotPool
 from canconsensus.report.run_folder import previous_run_files, remove_stale_outputs
 from canconsensus.scenario.model import Scenario, error_key, load_scenario
 from canconsensus.studies.logs import LOG_SUFFIXES, Damage, LogStream, read_log
@@ -575,60 +576,96 @@ def replay(
     sc, scenario_source = _scenario_for(p, attachments, scenario)
     sc = _at_bitrate(sc, bitrate, data_bitrate)
     choice = _database_for(p, attachments, dbc, sc)
-    meter = TrafficMeter(sc, _codec_for(choice, sc))
-    tally = _Tally()
-    started = time.perf_counter()
-    _measure(p, stream, meter, tally)
-    elapsed = time.perf_counter() - started
-    damage = stream.damage
-    if meter.frames == 0:
-        note = f": {damage.note()}" if damage is not None else ""
-        raise LogFormatError(f"{p}: no CAN frames could be read{note}")
-    # The figures that depend on the scenario (bitrates, SecOC's share of a payload, the
-    # accuracy) are the built-in paper's for a log that names none, whatever the run was:
-    # the summary says so (and the command's headline).
-    assumed = scenario is None and SCENARIO_ATTACHMENT not in attachments
-    span = _check_time_span(p, meter)
-    summary: dict[str, Any] = {
-        "mode": "replay",
-        "source": str(p),
-        "format": stream.format,
-        "scenario": sc.name,
-        "scenario_source": scenario_source,
-        "scenario_assumed": assumed,
-        "dbc_source": choice.source,
-        "foreign_dbc": choice.foreign,
-        "damaged": damage is not None,
-        "damage": damage.as_dict() if damage is not None else None,
-        "damage_note": damage.note() if damage is not None else None,
-    }
-    summary.update(meter.summary())
-    # A log is written in order of reception; frames stamped earlier than the frame before
-    # them on their channel (a log spliced or sorted by hand) make the windows and the step
-    # filing unreliable: say how many.
-    summary["timestamps_backwards"] = meter.timestamps_backwards
-    summary["log_span_s"] = span  # from the first frame, as --play times it
-    breakdown = _wire_breakdown(choice.db, tally, meter)
-    summary["by_message"] = {k: v.as_dict() for k, v in breakdown.by_message.items()}
-    summary["by_sender"] = {k: v.as_dict() for k, v in breakdown.by_sender.items()}
-    summary["unknown_frame_ids"] = list(breakdown.unknown_ids)
-    summary["elapsed_s"] = elapsed
-    summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
-    if out_dir is not None:
-        out = Path(out_dir)
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise CanConsensusError(f"{out}: cannot create output folder: {exc}") from None
-        previous = previous_run_files(out)
-        written = plot_replay(meter, out) if plots else []
-        if plots:
-            summary["plots"] = [str(x) for x in written]
-        summary["files"] = sorted({p.name for p in written} | {"summary.json"})
-        write_json(out / "summary.json", summary)
-        # a rerun with --no-plots into the same folder: the earlier log's plots go
-        remove_stale_outputs(out, previous, [*written, out / "summary.json"])
-    return summary
+    # a worker imports matplotlib while the log is read, and the figures are drawn beside
+    # this process (plot_replay's, the same files)
+    with PlotPool() if out_dir is not None and plots else contextlib.nullcontext() as pool:
+        meter = TrafficMeter(sc, _codec_for(choice, sc))
+        tally = _Tally()
+        started = time.perf_counter()
+        _measure(p, stream, meter, tally)
+        elapsed = time.perf_counter() - started
+        damage = stream.damage
+        if meter.frames == 0:
+            note = f": {damage.note()}" if damage is not None else ""
+            raise LogFormatError(f"{p}: no CAN frames could be read{note}")
+        # The figures that depend on the scenario (bitrates, SecOC's share of a payload, the
+        # accuracy) are the built-in paper's for a log that names none, whatever the run was:
+        # the summary says so (and the command's headline).
+        assumed = scenario is None and SCENARIO_ATTACHMENT not in attachments
+        span = _check_time_span(p, meter)
+        summary: dict[str, Any] = {
+            "mode": "replay",
+            "source": str(p),
+            "format": stream.format,
+            "scenario": sc.name,
+            "scenario_source": scenario_source,
+            "scenario_assumed": assumed,
+            "dbc_source": choice.source,
+            "foreign_dbc": choice.foreign,
+            "damaged": damage is not None,
+            "damage": damage.as_dict() if damage is not None else None,
+            "damage_note": damage.note() if damage is not None else None,
+        }
+        summary.update(meter.summary())
+        # A log is written in order of reception; frames stamped earlier than the frame before
+        # them on their channel (a log spliced or sorted by hand) make the windows and the step
+        # filing unreliable: say how many.
+        summary["timestamps_backwards"] = meter.timestamps_backwards
+        summary["log_span_s"] = span  # from the first frame, as --play times it
+        breakdown = _wire_breakdown(choice.db, tally, meter)
+        summary["by_message"] = {k: v.as_dict() for k, v in breakdown.by_message.items()}
+        summary["by_sender"] = {k: v.as_dict() for k, v in breakdown.by_sender.items()}
+        summary["unknown_frame_ids"] = list(breakdown.unknown_ids)
+        summary["elapsed_s"] = elapsed
+        summary["frames_per_second_decoded"] = meter.frames / elapsed if elapsed > 0 else None
+        if out_dir is not None:
+            out = Path(out_dir)
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise CanConsensusError(f"{out}: cannot create output folder: {exc}") from None
+            previous = previous_run_files(out)
+            written: list[Path] = []
+            if pool is not None:
+                _ask_for_figures(pool, meter, out)
+                written = pool.paths()
+            if plots:
+                summary["plots"] = [str(x) for x in written]
+            summary["files"] = sorted({p.name for p in written} | {"summary.json"})
+            write_json(out / "summary.json", summary)
+            # a rerun with --no-plots into the same folder: the earlier log's plots go
+            remove_stale_outputs(out, previous, [*written, out / "summary.json"])
+        return summary
+
+
+class _ReplayFigures(NamedTuple):
+    """What a replay's figures show, taken from its meter."""
+
+    window_s: float
+    bits_by_class: dict[str, list[int]]
+    bitrate: float
+    bits_by_bus: dict[str, list[int]]  # drawn where there are two buses or more
+    t: np.ndarray  # the SENSOR frames' steps, and what they measured by agent:
+    x1: np.ndarray
+    x2: np.ndarray
+
+
+def _replay_figures(meter: TrafficMeter, window_s: float | None) -> _ReplayFigures:
+    if window_s is None:
+        times = meter.frame_times()
+        window_s = plot_window_s(float(times.max() - times[0]) if times.size else 0.0)
+    t, x1, x2 = meter.sensor_arrays()
+    return _ReplayFigures(window_s, meter.windowed(window_s), meter.scenario.bitrate,
+                          meter.windowed_by_channel(window_s), t, x1, x2)
+
+
+def _ask_for_figures(pool: PlotPool, meter: TrafficMeter, out_dir: Path) -> None:
+    """A replay's figures to ``pool``: the traffic figures, and the measured trajectory's
+    where the log has SENSOR frames."""
+    figs = _replay_figures(meter, None)
+    pool.bus_traffic(figs.window_s, figs.bits_by_class, figs.bitrate, out_dir, figs.bits_by_bus)
+    if len(figs.t):
+        pool.measured(figs.t, figs.x1, figs.x2, out_dir)
 
 
 def plot_replay(
@@ -638,32 +675,15 @@ def plot_replay(
     """bits_per_second.png, bus_load.png, position_errors.png and speeds.png of a replay;
     the traffic figures on ``window_s`` windows (by default :func:`plot_window_s` of the
     log's span). All four are drawn on ``sheet`` (by default one of their own), as a
-    run's figures are."""
+    run's figures are. (:func:`replay` draws them in a :class:`~canconsensus.report.
+    plot_pool.PlotPool`'s processes, the same files.)"""
     # matplotlib only when plotting; canconsensus.report.plots selects the Agg backend.
     from canconsensus.report import plots
 
-    if window_s is None:
-        times = meter.frame_times()
-        window_s = plot_window_s(float(times.max() - times[0]) if times.size else 0.0)
+    figs = _replay_figures(meter, window_s)
     with contextlib.nullcontext(sheet) if sheet is not None else plots.Sheet() as page:
-        paths = plots.plot_bus_traffic(window_s, meter.windowed(window_s),
-                                       meter.scenario.bitrate, out_dir,
-                                       meter.windowed_by_channel(window_s), sheet=page)
-        t, x1, x2 = meter.sensor_arrays()
-        if not len(t):
-            return paths
-        for name, values, ylabel, title in (
-            ("position_errors.png", x1 - x1[:, :1], "x1_i - x1_0 (m)",
-             "Measured position errors against the leader"),
-            ("speeds.png", x2, "x2 (m/s)", "Measured speeds of the hanging points"),
-        ):
-            ax = page.axes()
-            if name == "speeds.png":
-                ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
-            for i in range(1, x1.shape[1]):
-                ax.plot(t, values[:, i], lw=1, label=f"follower {i}")
-            ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-            paths.append(page.save(out_dir / name))
+        paths = plots.plot_bus_traffic(figs.window_s, figs.bits_by_class, figs.bitrate,
+                                       out_dir, figs.bits_by_bus, sheet=page)
+        if len(figs.t):
+            paths += plots.plot_measured(figs.t, figs.x1, figs.x2, out_dir, sheet=page)
     return paths
