@@ -615,6 +615,18 @@ def test_the_fast_readers_read_what_mcaps_readers_read() -> None:
         assert fast == stock, cut
 
 
+def test_an_mcap_without_the_private_parts_is_read_by_its_own_readers(
+    monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Where the faster readers cannot plug in (no mcap_chunks: an mcap without its
+    private modules), mcap's own readers read the same frames."""
+    data = _finished_file()
+    want = _frames_both_ways(data)[1]
+    with monkeypatch.context() as patch:
+        patch.setitem(sys.modules, "canconsensus.plugins.mcap_chunks", None)  # ImportError
+        assert _frames_both_ways(data)[0] == want
+
+
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     cut=st.floats(min_value=0.0, max_value=1.0),

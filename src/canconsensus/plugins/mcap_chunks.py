@@ -182,9 +182,10 @@ class IndexSkippingStreamReader(StreamReader):
     """
 
     def _read_record(self, opcode: int, length: int) -> Any:
-        if opcode != Opcode.MESSAGE_INDEX or length < 2:  # shorter: mcap's own error
+        stream = getattr(self, "_stream", None)  # mcap 1.x's: else mcap's own reading
+        if (opcode != Opcode.MESSAGE_INDEX or length < 2  # shorter: mcap's own error
+                or not isinstance(stream, ReadDataStream)):
             return super()._read_record(opcode, length)
-        stream: ReadDataStream = self._stream
         channel_id = stream.read2()
         if len(stream.read(length - 2)) < length - 2:  # cut short: as mcap stops, here
             raise EndOfFile()
