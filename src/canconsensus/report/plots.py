@@ -125,13 +125,14 @@ def _quantization_error(ax: plt.Axes, traj: Trajectory, title: str) -> None:
     ax.legend(fontsize=7)
 
 
-def _against_leader(ax: plt.Axes, traj: Trajectory, values: np.ndarray, ylabel: str,
+def _against_leader(ax: plt.Axes, t: np.ndarray, values: np.ndarray, ylabel: str,
                     title: str, *, error: bool) -> None:
-    """Each follower's trace (``error``: minus the leader's), the leader's dashed."""
+    """Each follower's trace (``values`` by agent, the leader first; ``error``: minus the
+    leader's), the leader's dashed."""
     if not error:
-        ax.plot(traj.t, values[:, 0], "k--", lw=1, label="leader")
-    for i in range(1, traj.agents):
-        ax.plot(traj.t, values[:, i] - values[:, 0] if error else values[:, i], lw=1,
+        ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
+    for i in range(1, values.shape[1]):
+        ax.plot(t, values[:, i] - values[:, 0] if error else values[:, i], lw=1,
                 label=f"follower {i}")
     ax.set(xlabel="t (s)", ylabel=ylabel, title=title)
     ax.grid(alpha=0.3)
@@ -139,22 +140,22 @@ def _against_leader(ax: plt.Axes, traj: Trajectory, values: np.ndarray, ylabel: 
 
 
 def _speeds(ax: plt.Axes, traj: Trajectory, title: str) -> None:
-    _against_leader(ax, traj, traj.x2, "x2 (m/s)", "Speeds of the hanging points",
+    _against_leader(ax, traj.t, traj.x2, "x2 (m/s)", "Speeds of the hanging points",
                     error=False)
 
 
 def _speed_errors(ax: plt.Axes, traj: Trajectory, title: str) -> None:
-    _against_leader(ax, traj, traj.x2, "x2_i - x2_0 (m/s)",
+    _against_leader(ax, traj.t, traj.x2, "x2_i - x2_0 (m/s)",
                     "Speed errors against the leader", error=True)
 
 
 def _position_errors(ax: plt.Axes, traj: Trajectory, title: str) -> None:
-    _against_leader(ax, traj, traj.x1, "x1_i - x1_0 (m)",
+    _against_leader(ax, traj.t, traj.x1, "x1_i - x1_0 (m)",
                     "Position errors against the leader", error=True)
 
 
 def _positions(ax: plt.Axes, traj: Trajectory, title: str) -> None:
-    _against_leader(ax, traj, traj.x1, "x1 (m)", "Positions of the hanging points",
+    _against_leader(ax, traj.t, traj.x1, "x1 (m)", "Positions of the hanging points",
                     error=False)
 
 
@@ -254,21 +255,14 @@ def plot_measured(
     ``sheet`` (by default one of their own)."""
     errors, speeds = MEASURED_FIGURE_FILES
     figures = {
-        errors: (x1 - x1[:, :1], "x1_i - x1_0 (m)", "Measured position errors against the leader"),
-        speeds: (x2, "x2 (m/s)", "Measured speeds of the hanging points"),
+        errors: (x1, "x1_i - x1_0 (m)", "Measured position errors against the leader", True),
+        speeds: (x2, "x2 (m/s)", "Measured speeds of the hanging points", False),
     }
     with _page(sheet) as page:
         paths = []
         for name in MEASURED_FIGURE_FILES if only is None else only:
-            values, ylabel, title = figures[name]
-            ax = page.axes()
-            if name == speeds:
-                ax.plot(t, values[:, 0], "k--", lw=1, label="leader")
-            for i in range(1, x1.shape[1]):
-                ax.plot(t, values[:, i], lw=1, label=f"follower {i}")
-            ax.set(xlabel="t (s)", ylabel=ylabel, title=f"{title} (replay)")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+            values, ylabel, title, error = figures[name]
+            _against_leader(page.axes(), t, values, ylabel, f"{title} (replay)", error=error)
             paths.append(page.save(out_dir / name))
         return paths
 
