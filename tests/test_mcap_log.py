@@ -557,18 +557,25 @@ def _unfinished_file() -> bytes:
         return buf.getvalue()  # before stop() writes the summary (and closes buf)
 
 
+#: Where a file is cut (its share kept), and which bytes are flipped (where, by what XOR).
+CUTS = st.floats(min_value=0.0, max_value=1.0)
+FLIPS = st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=3)
+
+
+def _damaged(original: bytes, cut: float, flips: list[tuple[float, int]]) -> bytes:
+    """``original`` with ``flips`` applied, then cut to its ``cut`` share."""
+    data = bytearray(original)
+    for where, xor in flips:
+        data[min(len(data) - 1, int(where * len(data)))] ^= xor
+    return bytes(data[: int(cut * len(data))])
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    cut=st.floats(min_value=0.0, max_value=1.0),
-    flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=3),
-)
+@given(cut=CUTS, flips=FLIPS)
 def test_damaged_bytes_never_raise_from_iteration(
     cut: float, flips: list[tuple[float, int]]
 ) -> None:
-    data = bytearray(_unfinished_file())
-    for where, xor in flips:
-        data[min(len(data) - 1, int(where * len(data)))] ^= xor
-    got, damaged = _read_with_timeout(bytes(data[: int(cut * len(data))]))
+    got, damaged = _read_with_timeout(_damaged(_unfinished_file(), cut, flips))
     assert damaged is not None  # never complete: no footer
     assert len(got) <= 400
 
@@ -628,20 +635,14 @@ def test_an_mcap_without_the_private_parts_is_read_by_its_own_readers(
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    cut=st.floats(min_value=0.0, max_value=1.0),
-    flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=3),
-)
+@given(cut=CUTS, flips=FLIPS)
 def test_on_damaged_bytes_the_fast_readers_lose_no_frame_mcaps_readers_read(
     cut: float, flips: list[tuple[float, int]]
 ) -> None:
     """Every frame mcap's readers give of damaged bytes, ours give too, in the same order.
     Ours may give more: a damaged message index, which they skip whole, throws mcap's off
     the records after it."""
-    data = bytearray(_finished_file())
-    for where, xor in flips:
-        data[min(len(data) - 1, int(where * len(data)))] ^= xor
-    fast, stock = _frames_both_ways(bytes(data[: int(cut * len(data))]))
+    fast, stock = _frames_both_ways(_damaged(_finished_file(), cut, flips))
     assert fast[:len(stock) - 1] == stock[:-1]
     if not flips:
         assert fast == stock
