@@ -6,13 +6,16 @@ and the consensus of the section 5 example under zooming.
 
 from __future__ import annotations
 
+import csv
 import math
 from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from canconsensus.consensus.metrics import consensus_metrics
+from canconsensus.consensus.trajectory import Trajectory
 from canconsensus.consensus.zoom import HOLD, ZOOM_IN
 from canconsensus.scenario.model import Scenario, load_scenario
 from canconsensus.sim.reference import SimResult, run_reference
@@ -124,6 +127,48 @@ def test_trajectory_shape(paper_run: SimResult, paper: Scenario) -> None:
     assert tr.agents == agents
     np.testing.assert_array_equal(tr.t, np.arange(steps) * paper.control_period_s)
     assert paper_run.mode == "reference"
+
+
+def _csv_row_by_row(tr: Trajectory, path: Path) -> None:
+    """trajectory.csv as it was written before its columns were taken off at once: each
+    number a NumPy scalar, then ``repr(float(...))``."""
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(tr.header())
+        for r in range(len(tr.t)):
+            row: list[object] = [repr(float(tr.t[r])), repr(float(tr.k[r]))]
+            for i in range(tr.agents):
+                row += [repr(float(tr.x1[r, i])), repr(float(tr.x2[r, i])),
+                        repr(float(tr.u[r, i])), repr(float(tr.qu[r, i]))]
+            row += [int(tr.beta[r]), int(tr.phase[r])]
+            w.writerow(row)
+
+
+def test_trajectory_csv_is_the_row_by_row_file_and_reads_back_exactly(
+    paper_run: SimResult, tmp_path: Path
+) -> None:
+    """The paper run's trajectory.csv, and one of awkward numbers (signed zeros, NaN,
+    infinities, subnormals, float32 and integer columns), byte for byte the file written
+    number by number; the paper run's numbers read back as they were."""
+    odd = Trajectory.empty(6, 2)
+    values = [-0.0, math.nan, math.inf, -math.inf, 5e-324, 1 / 3]
+    odd.t[:] = values
+    odd.k = np.array(values, dtype=np.float32)  # a column of another float type
+    odd.x1[:, 1] = values[::-1]
+    odd.u = np.arange(12).reshape(6, 2)  # and one of integers
+    odd.beta[:] = [0, 1, -1, 2**40, 3, 0]
+    for name, tr in (("paper", paper_run.trajectory), ("odd", odd)):
+        tr.write_csv(tmp_path / f"{name}.csv")
+        _csv_row_by_row(tr, tmp_path / f"{name}_rows.csv")
+        assert (tmp_path / f"{name}.csv").read_bytes() == (
+            tmp_path / f"{name}_rows.csv").read_bytes(), name
+    tr = paper_run.trajectory
+    with (tmp_path / "paper.csv").open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    table = np.array([[float(x) for x in row] for row in rows[1:]])
+    np.testing.assert_array_equal(table[:, 0], tr.t)
+    np.testing.assert_array_equal(table[:, 2::4][:, :tr.agents], tr.x1)
+    np.testing.assert_array_equal(table[:, -2], tr.beta)
 
 
 def test_initial_state(paper_run: SimResult, paper: Scenario) -> None:

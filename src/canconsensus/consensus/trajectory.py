@@ -55,17 +55,20 @@ class Trajectory:
         return [*cols, "beta", "zoom_phase"]
 
     def write_csv(self, path: Path) -> None:
-        """Write with ``repr`` floats, so reading back gives the very same numbers."""
+        """Write with ``repr`` floats, so reading back gives the very same numbers.
+
+        Column by column: ``tolist()`` takes a column's numbers off its array at once,
+        where taking each off as a NumPy scalar cost a third of the writing (the paper
+        run's 54,000 numbers); ``float()`` of each gives the same ``repr`` as before.
+        """
+        columns = [self.t, self.k]
+        for i in range(self.agents):
+            columns += [self.x1[:, i], self.x2[:, i], self.u[:, i], self.qu[:, i]]
+        text = [list(map(float.__repr__, map(float, column.tolist()))) for column in columns]
         with path.open("w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(self.header())
-            for r in range(len(self.t)):
-                row: list[object] = [repr(float(self.t[r])), repr(float(self.k[r]))]
-                for i in range(self.agents):
-                    row += [repr(float(self.x1[r, i])), repr(float(self.x2[r, i])),
-                            repr(float(self.u[r, i])), repr(float(self.qu[r, i]))]
-                row += [int(self.beta[r]), int(self.phase[r])]
-                w.writerow(row)
+            w.writerows(zip(*text, self.beta.tolist(), self.phase.tolist(), strict=True))
 
     def equal(self, other: Trajectory) -> bool:
         """Bit-for-bit equality of every recorded array."""
