@@ -48,11 +48,17 @@ class Trajectory:
     def agents(self) -> int:
         return int(self.x1.shape[1])
 
-    def header(self) -> list[str]:
-        cols = ["t", "k"]
+    def _float_columns(self) -> list[tuple[str, Array]]:
+        """trajectory.csv's float columns by name, in its order (beta and zoom_phase,
+        integers, follow them)."""
+        columns = [("t", self.t), ("k", self.k)]
         for i in range(self.agents):
-            cols += [f"x1_{i}", f"x2_{i}", f"u_{i}", f"qu_{i}"]
-        return [*cols, "beta", "zoom_phase"]
+            columns += [(f"x1_{i}", self.x1[:, i]), (f"x2_{i}", self.x2[:, i]),
+                        (f"u_{i}", self.u[:, i]), (f"qu_{i}", self.qu[:, i])]
+        return columns
+
+    def header(self) -> list[str]:
+        return [*(name for name, _ in self._float_columns()), "beta", "zoom_phase"]
 
     def write_csv(self, path: Path) -> None:
         """Write with ``repr`` floats, so reading back gives the very same numbers.
@@ -61,10 +67,8 @@ class Trajectory:
         where taking each off as a NumPy scalar cost a third of the writing (the paper
         run's 54,000 numbers); ``float()`` of each gives the same ``repr`` as before.
         """
-        columns = [self.t, self.k]
-        for i in range(self.agents):
-            columns += [self.x1[:, i], self.x2[:, i], self.u[:, i], self.qu[:, i]]
-        text = [list(map(float.__repr__, map(float, column.tolist()))) for column in columns]
+        text = [list(map(float.__repr__, map(float, column.tolist())))
+                for _, column in self._float_columns()]
         with path.open("w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(self.header())
