@@ -144,7 +144,14 @@ uml_pid=$!
 tail -n +1 -f --pid="$uml_pid" "$x/out" &
 tail_pid=$!
 if [ "$timeout_s" -gt 0 ]; then
-  ( sleep "$timeout_s"; [ -e "$x/rc" ] || { echo timeout > "$x/timed_out"; kill -TERM "$uml_pid" 2>/dev/null; } ) &
+  # The watchdog keeps none of the caller's output open (a pipe into `tail` would wait for
+  # it) and takes its sleep with it when it is stopped, so nothing outlives the script.
+  (
+    trap 'kill "$nap" 2>/dev/null; exit 0' TERM
+    sleep "$timeout_s" & nap=$!
+    wait "$nap"
+    [ -e "$x/rc" ] || { echo timeout > "$x/timed_out"; kill -TERM "$uml_pid" 2>/dev/null; }
+  ) < /dev/null > /dev/null 2>&1 &
   watchdog=$!
 fi
 wait "$uml_pid" 2>/dev/null || true
