@@ -201,6 +201,7 @@ def test_secoc_in_a_scenario_needs_can_fd() -> None:
 
 
 @pytest.mark.parametrize("followers", [14, 15, 30])
+@pytest.mark.slow
 def test_secoc_numbers_every_frame_of_the_plants_step(followers: int) -> None:
     """The plant sends a SYNC and a SENSOR per agent each step: past 14 followers that is more
     than 16 frames, and a 4-bit frame counter in the freshness value ran out at step 0."""

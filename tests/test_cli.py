@@ -97,6 +97,7 @@ PAPER = (
          "followers 2 cannot be reached from the leader"),
     ],
 )
+@pytest.mark.slow
 def test_bad_scenario_is_one_line(tmp_path: Path, content: str, expected: str) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(content)
@@ -141,6 +142,7 @@ def test_log_writer_failure_is_reported(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="the pool forks its drawing processes on Linux")
+@pytest.mark.slow
 def test_plot_pool_forks_one_worker_that_draws_every_figure_with_its_child(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -189,6 +191,7 @@ def test_plot_pool_shares_weigh_the_traffic_task_double() -> None:
             for share in shares] == [4, 4]
 
 
+@pytest.mark.slow
 def test_plot_pool_draws_what_plot_trajectory_draws(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -144,6 +144,7 @@ def test_scenario_folder_is_named_as_a_folder(
     assert f"{tmp_path}: is a folder, not a scenario file" in line
 
 
+@pytest.mark.slow
 def test_a_scenario_from_a_fifo_or_process_substitution_is_read(tmp_path: Path) -> None:
     """A scenario on a FIFO, or the shell's <(...) (a /dev/fd path), is read as cat reads
     it: the same design as from the file."""
@@ -168,6 +169,7 @@ def test_a_scenario_from_a_fifo_or_process_substitution_is_read(tmp_path: Path) 
     assert writer.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_a_reader_that_stops_early_is_no_error(tmp_path: Path) -> None:
     """`canconsensus design paper | head -1`: no error line, the exit status of SIGPIPE.
     The reader here (true) has closed its end long before the interpreter has started."""
@@ -227,6 +229,7 @@ def test_a_hardware_bus_without_a_channel_asks_for_c(tmp_path: Path,
      "bus (can.plant_io = 'shared'); set can.plant_io = 'separate' for a second"),
     (["--processes", "--plant-channel", "vcan1"], "--plant-channel vcan1: paper.toml puts"),
 ])
+@pytest.mark.slow
 def test_a_flag_that_does_nothing_here_is_refused(
     tmp_path: Path, main_line: MainLine, args: list[str], expected: str
 ) -> None:
@@ -478,6 +481,7 @@ def test_node_bad_bus_names_the_bus(main_line: MainLine) -> None:
 
 # On a kernel with SocketCAN too (tools/vcan_vm.sh): a socket left open fails it there.
 @pytest.mark.socketcan
+@pytest.mark.slow
 def test_replay_damaged_mcap_is_one_line(one_line: OneLine, tmp_path: Path) -> None:
     # McapReader's own warning came on top of the error line before.
     path = tmp_path / "cut.mcap"
@@ -703,6 +707,7 @@ def test_a_toml_file_nested_too_deeply_is_one_line(
     assert line.endswith(f"{deep}: not valid TOML: nested too deeply"), line
 
 
+@pytest.mark.slow
 def test_a_node_gives_up_after_its_start_timeout(main_line: MainLine) -> None:
     """--start-timeout S: no first frame within S seconds (here 1, below the 30 s idle
     timeout, which used to win) is one line, exit 1."""
@@ -713,11 +718,12 @@ def test_a_node_gives_up_after_its_start_timeout(main_line: MainLine) -> None:
 
 
 @pytest.mark.parametrize("paced", [(), ("--realtime",)], ids=["unpaced", "paced"])
+@pytest.mark.slow
 def test_a_logger_that_never_hears_a_frame_leaves_its_log_files_alone(
     main_line: MainLine, tmp_path: Path, paced: tuple[str, ...]
 ) -> None:
     """`node logger --log FILE` on a silent bus gives up after --start-timeout; the files it
-    was given, an earlier capture, are as they were (they used to be emptied at its start).
+    was given, an earlier capture, are as they were (not emptied at its start).
     Paced, its writer opens the files before the run, under staging names: gone too."""
     logs = {tmp_path / "keep.log": b"(0.000000) can0 080#0000 R\n",
             tmp_path / "keep.mcap": b"an earlier capture"}
@@ -773,6 +779,7 @@ def test_ctrl_c_while_the_command_still_imports_is_one_line(
     assert capsys.readouterr().err == "canconsensus: interrupted\n"
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_the_run_folder_is_written_keeps_the_earlier_run_whole(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

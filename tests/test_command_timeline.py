@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -20,6 +22,7 @@ def _timeline(*args: str) -> dict:
     return json.loads(proc.stdout)
 
 
+@pytest.mark.slow
 def test_every_phase_of_a_run_with_logs_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "run"
     report = _timeline("paper", "--duration", "1", "--out", str(out))
@@ -43,6 +46,7 @@ def test_every_phase_of_a_run_with_logs_and_plots(tmp_path: Path) -> None:
     assert report["least_wall_s"] >= report["cpu_s"]["this_process"]
 
 
+@pytest.mark.slow
 def test_phases_a_run_without_plots_does_not_have(tmp_path: Path) -> None:
     report = _timeline("single", "--duration", "1", "--no-plots", "--bus", "timed",
                        "--out", str(tmp_path / "run"))

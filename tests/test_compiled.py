@@ -129,6 +129,7 @@ def test_pure_python_switch_imports_the_sources() -> None:
     assert _python(code, pure=True) == "0"
 
 
+@pytest.mark.slow
 def test_version_says_whether_the_hot_path_is_compiled() -> None:
     code = "from canconsensus.cli.main import main; main(['--version'])"
     expected = "compiled (mypyc" if compiled_modules() else "pure Python"

@@ -91,6 +91,7 @@ def test_separate_plant_bus_keeps_backbone_apart(paper_short: Scenario) -> None:
 
 
 @pytest.mark.parametrize("fd", [False, True])
+@pytest.mark.slow
 def test_separate_plant_bus_load_is_the_busiest_bus(paper_short: Scenario, fd: bool) -> None:
     """Two buses, each with its own bitrate's worth of time: the headline load is the
     busier one's (the plant bus: a SENSOR per agent and a CMD per follower each step),
@@ -221,6 +222,7 @@ def test_two_timed_segments_share_one_clock(paper_short: Scenario, tmp_path) -> 
 
 
 @pytest.mark.parametrize("bus", ["virtual", "timed"])
+@pytest.mark.slow
 def test_a_run_freezes_the_callers_heap_and_gives_it_back(paper_short: Scenario,
                                                           bus: str) -> None:
     """The run keeps what the process held out of the collector's reach while it runs, and

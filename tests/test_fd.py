@@ -91,6 +91,7 @@ def test_data_bitrate_without_fd_is_one_clear_error() -> None:
     (["--fd", "--data-bitrate", "0"],
      "--data-bitrate 0 (sets can.data_bitrate of paper.toml): must be an integer in"),
 ])
+@pytest.mark.slow
 def test_a_bad_data_bitrate_flag_names_the_flag(
     argv: list[str], line: str, tmp_path: Any, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -162,6 +163,7 @@ def test_run_fd_on_the_timed_bus_and_replay_its_logs(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("fmt", ["asc", "blf", "csv"])
+@pytest.mark.slow
 def test_fd_frames_survive_every_log_format(tmp_path: Path, fmt: str) -> None:
     live = run_folder(tmp_path / "run", "--fd", "--log-format", fmt)
     frames = read_all(tmp_path / "run" / f"run.{fmt}")
@@ -208,6 +210,7 @@ def test_a_wide_id_marked_standard_counts_as_the_extended_frame_it_must_be() -> 
 
 
 @pytest.mark.multiprocess
+@pytest.mark.slow
 def test_fd_with_one_process_per_node_equals_the_one_process_run(tmp_path: Path) -> None:
     """--fd reaches every node process (the scenario file they read says so)."""
     one = run_folder(tmp_path / "one", "--fd")

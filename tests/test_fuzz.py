@@ -220,6 +220,7 @@ def test_frames_off_the_bus_never_break_a_node(
 
 @FUZZ
 @given(blob=st.binary(max_size=600), suffix=st.sampled_from([".log", ".asc", ".blf", ".mcap"]))
+@pytest.mark.slow
 def test_garbage_logs_end_in_a_clear_error_or_a_partial_result(
     tmp_path: Path, blob: bytes, suffix: str
 ) -> None:

@@ -123,6 +123,7 @@ def test_own_frames_come_back_only_when_asked(hub: str) -> None:
         b.shutdown()
 
 
+@pytest.mark.slow
 def test_buses_of_different_names_share_nothing(hub: str) -> None:
     a, b, c = _bus(hub, "one"), _bus(hub, "one"), _bus(hub, "two")
     try:
@@ -136,6 +137,7 @@ def test_buses_of_different_names_share_nothing(hub: str) -> None:
             bus.shutdown()
 
 
+@pytest.mark.slow
 def test_the_hub_applies_the_filters_given_at_open_and_later(hub: str) -> None:
     a = _bus(hub)
     b = _bus(hub, can_filters=[{"can_id": 0x10, "can_mask": 0x7FF, "extended": False}])
@@ -329,6 +331,7 @@ def test_a_bus_whose_hub_ends_says_so() -> None:
         a.shutdown()
 
 
+@pytest.mark.slow
 def test_the_hub_process_carries_frames_between_processes(tmp_path: object) -> None:
     script = (
         "import sys, can\n"
@@ -381,6 +384,7 @@ def test_the_hub_listens_on_ipv6_loopback_too() -> None:
         thread.join(5)
 
 
+@pytest.mark.slow
 def test_the_hub_command_serves_until_interrupted(tmp_path: object) -> None:
     import signal
 
@@ -523,6 +527,7 @@ def test_a_bad_timed_bus_is_one_line(text: str, why: str,
     assert why in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_the_hub_command_makes_a_timed_bus_and_refuses_a_bad_one() -> None:
     bad = subprocess.run([sys.executable, "-m", "canconsensus", "hub", "--timed", "seg=fast"],
                          capture_output=True, text=True, timeout=60, check=False)
@@ -546,6 +551,7 @@ def test_the_hub_command_makes_a_timed_bus_and_refuses_a_bad_one() -> None:
 # --- what a review of the hub found (each failed before its fix) ---------------------
 
 
+@pytest.mark.slow
 def test_a_bus_shut_down_right_after_a_burst_loses_none_of_it() -> None:
     """Closed with frames from the hub unread, a socket resets its connection, and what
     it sent that the hub had not read yet was lost (up to half a burst)."""
@@ -601,6 +607,7 @@ def test_a_frame_that_comes_with_the_hubs_answer_is_not_held_back() -> None:
     b'["seg"]\n',
 ], ids=["nested", "infinity", "float-id", "string-id-timed", "int-extended", "fd-string",
         "not-an-object"])
+@pytest.mark.slow
 def test_a_hostile_hello_is_refused_and_the_hub_goes_on(timed_hub: str, hello: bytes) -> None:
     a, b = _bus(timed_hub, "slow"), _bus(timed_hub)
     try:
@@ -626,6 +633,7 @@ def test_a_hostile_hello_is_refused_and_the_hub_goes_on(timed_hub: str, hello: b
     b'[{"can_id": 1.0, "can_mask": 2047}]',
     b'{"can_id": 1}',
 ])
+@pytest.mark.slow
 def test_hostile_filters_close_only_their_client(
     timed_hub: str, body: bytes, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -687,6 +695,7 @@ def test_the_hubs_stderr_goes_to_a_file_not_a_pipe(tmp_path: Path) -> None:
                                "fd=True") for line in lines)
 
 
+@pytest.mark.slow
 def test_the_hub_takes_so_many_clients_and_drops_a_silent_connection(
     monkeypatch: pytest.MonkeyPatch
 ) -> None:

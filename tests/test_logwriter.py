@@ -79,8 +79,8 @@ def test_a_log_given_as_a_symlink_is_written_where_it_points(
     paper: Scenario, tmp_path: Path
 ) -> None:
     """Opened at the start, a symlinked log is staged beside its target and replaces the
-    target, as a log opened at the first frame writes through the link (the link itself
-    used to be replaced by a regular file, the target left as it was)."""
+    target, as a log opened at the first frame writes through the link (rather than the
+    link being replaced by a regular file and the target left as it was)."""
     target = tmp_path / "real.log"
     target.write_bytes(b"an earlier capture\n")
     link = tmp_path / "link.log"

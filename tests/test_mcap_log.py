@@ -610,6 +610,7 @@ def _frames_both_ways(data: bytes) -> tuple[list[tuple[Any, ...]], ...]:
     return out[0], out[1]
 
 
+@pytest.mark.slow
 def test_the_fast_readers_read_what_mcaps_readers_read() -> None:
     """Whole, and cut anywhere: the same frames and the same damage, record for record."""
     data = _finished_file()

@@ -40,6 +40,7 @@ def _on_new_figures(traj: Trajectory, out: Path) -> None:
                                sheet=sheet)
 
 
+@pytest.mark.slow
 def test_every_figure_on_a_used_sheet_is_the_new_figures_byte_for_byte(
     traj: Trajectory, tmp_path: Path
 ) -> None:
@@ -84,6 +85,7 @@ def test_a_figure_that_sets_no_labels_or_grid_gets_none_from_the_one_before(
         assert bare(sheet, tmp_path / "used.png") == new
 
 
+@pytest.mark.slow
 def test_a_replays_figures_are_the_new_figures_byte_for_byte(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -172,6 +172,7 @@ def _frames_a_follower_gets(plant: can.BusABC, follower: can.BusABC) -> list[int
     return got
 
 
+@pytest.mark.slow
 def test_remote_server_forwards_a_node_only_the_frames_it_listens_to(paper: Scenario) -> None:
     """python-can-remote filters on its server only by the bus request's filters: a node's
     remote bus opens with its acceptance filters, so what it ignores never crosses the
@@ -193,6 +194,7 @@ def test_remote_server_forwards_a_node_only_the_frames_it_listens_to(paper: Scen
     assert got == [SYNC_ID, SENSOR_BASE + 1]
 
 
+@pytest.mark.slow
 def test_the_hub_forwards_a_node_only_the_frames_it_listens_to(paper: Scenario) -> None:
     """The hub takes a node's filters from Node.install_filters (set_filters), as SocketCAN
     and the timed bus do, and applies them itself: what a node ignores never crosses its

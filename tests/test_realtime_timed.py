@@ -38,6 +38,7 @@ def paced_run(out: Path, *flags: str) -> dict[str, object]:
     # python-can-remote server on 127.0.0.1 hosts
     (("--processes",), "processes/timed"),
 ], ids=["classic", "fd", "processes"])
+@pytest.mark.slow
 def test_a_paced_timed_run_is_a_bandwidth_limited_bus_on_the_wall_clock(
     tmp_path: Path, flags: tuple[str, ...], mode: str
 ) -> None:
@@ -80,6 +81,7 @@ def test_processes_on_the_timed_bus_need_realtime(tmp_path: Path,
     assert "needs --realtime" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_paced_timed_run_takes_bus_faults(tmp_path: Path) -> None:
     """A babbling node on the wall-clock segment: its frames win arbitration for their
     interval, and the run goes on after it."""

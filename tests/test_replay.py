@@ -710,6 +710,7 @@ def test_stray_timestamp_is_one_clear_error(tmp_path: Path) -> None:
         replay(path)
 
 
+@pytest.mark.slow
 def test_a_long_gap_costs_memory_per_frame_not_per_window(tmp_path: Path) -> None:
     """Two frames eleven days apart took 2.4 GB and 75 s: every 0.1 s window of the span,
     empty or not, held a Python int per class. The peak needs only the windows with frames,
@@ -871,6 +872,7 @@ def test_cli(run: dict[str, Any], tmp_path: Path, via_module: bool) -> None:
     assert "bus load" in line
 
 
+@pytest.mark.slow
 def test_cli_reports_damage(run: dict[str, Any], tmp_path: Path) -> None:
     raw = run["paths"]["log"].read_bytes()
     path = tmp_path / "cut.log"
@@ -915,6 +917,7 @@ def test_a_sync_of_a_past_step_does_not_move_the_step(run: dict[str, Any], tmp_p
     assert damaged["final_position_error"] == original["final_position_error"]
 
 
+@pytest.mark.slow
 def test_replay_windows_by_channel_add_up_to_all(tmp_path: Path) -> None:
     """A two-bus log (plant I/O apart): the meter's windows per channel, which the bus load
     figure draws, add up to its windows by class, window by window."""

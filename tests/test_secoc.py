@@ -451,6 +451,7 @@ def test_forged_frames_against_a_24_bit_mac() -> None:
     assert forged_accepted(24, 100_000, seed=2024) == 0
 
 
+@pytest.mark.slow
 def test_forgery_rate_of_a_16_bit_mac() -> None:
     trials, p = 1_000_000, 2.0 ** -16  # 15.26 expected
     low, high = binom.interval(0.9999, trials, p)

@@ -550,6 +550,7 @@ def test_dask_local_cluster_matches_serial(paper, tmp_path: Path) -> None:
     assert len(list((tmp_path / "dask" / "points").glob("*.json"))) == 3
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_one_line(paper, tmp_path: Path, monkeypatch) -> None:
     if not HAVE_DASK:
         pytest.skip("dask.distributed not installed (pip install 'canconsensus[dask]')")

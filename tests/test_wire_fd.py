@@ -406,6 +406,7 @@ def check_against_reference(
     return ref
 
 
+@pytest.mark.slow
 def test_seeded_random_frames_all_dlcs() -> None:
     rng = random.Random(20240611)
     lengths = list(range(65))
