@@ -1,10 +1,10 @@
 """A python-can interface that joins processes on one bus through a loopback hub.
 
-python-can's ``virtual`` bus lives in one process. To share it between processes,
-``canconsensus run --processes`` used to host it in a python-can-remote server, which
-on the paper's 1,000 frames a second took about a core of its own: two threads per
-client, a deep copy of every frame per receiver and websocket framing (measured in
-docs/benchmarks.md). On two cores that left the nodes too little to keep their periods.
+python-can's ``virtual`` bus lives in one process. A python-can-remote server can share
+it between processes, but on the paper's 1,000 frames a second it takes about a core of
+its own: two threads per client, a deep copy of every frame per receiver and websocket
+framing (measured in docs/performance.md). On two cores that leaves the nodes too little
+to keep their periods.
 The hub (:mod:`canconsensus.plugins.hub_server`) does only what the virtual bus does,
 in one thread: each frame a client sends goes to every other client on its channel
 (and back to the sender if it asked for its own messages) whose acceptance filters
