@@ -33,7 +33,8 @@ def _has_vcan0() -> str | None:
     try:
         s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
     except OSError as exc:
-        return f"this kernel has no SocketCAN ({exc.strerror})"
+        return (f"this kernel has no SocketCAN ({exc.strerror}); run them in a guest "
+                "that has it: tools/vcan_vm.sh .venv/bin/python -m pytest -m socketcan")
     try:
         s.bind(("vcan0",))
     except OSError:
@@ -89,6 +90,7 @@ def test_cli_processes_writes_outputs(tmp_path: Path) -> None:
     assert "nodes" not in json.loads((out / "summary.json").read_text())["files"]
 
 
+@pytest.mark.socketcan
 @pytest.mark.skipif(VCAN_MISSING is not None, reason=str(VCAN_MISSING))
 def test_vcan0_in_process_equals_reference(paper: Scenario) -> None:
     scenario = paper.with_overrides(duration_s=1.0)
@@ -96,6 +98,7 @@ def test_vcan0_in_process_equals_reference(paper: Scenario) -> None:
     assert result.trajectory.equal(run_reference(scenario).trajectory)
 
 
+@pytest.mark.socketcan
 @pytest.mark.skipif(VCAN_MISSING is not None, reason=str(VCAN_MISSING))
 def test_vcan0_processes_equal_reference(tmp_path: Path, paper: Scenario) -> None:
     scenario = paper.with_overrides(duration_s=1.0)
