@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib.util
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -13,6 +17,8 @@ from canconsensus.scenario.model import Scenario, load_scenario
 OneLine = Callable[[str], str]
 #: main()'s arguments -> (exit code, the one line it wrote to stderr)
 MainLine = Callable[..., tuple[int, str]]
+#: a script's path -> the script as a module
+LoadScript = Callable[[Path], ModuleType]
 
 
 def _one_line(err: str) -> str:
@@ -50,3 +56,25 @@ def paper() -> Scenario:
 @pytest.fixture(scope="session")
 def paper_short(paper: Scenario) -> Scenario:
     return paper.with_overrides(duration_s=3.0)
+
+
+@pytest.fixture(scope="session")
+def load_script() -> Iterator[LoadScript]:
+    """A script of the repository (tools/*.py, setup.py) as module ``canconsensus_STEM``,
+    not run as ``__main__``. It stays in sys.modules, where dataclasses look up the module
+    of their annotations, until the session ends."""
+    loaded: list[str] = []
+
+    def load(path: Path) -> ModuleType:
+        spec = importlib.util.spec_from_file_location(f"canconsensus_{path.stem}", path)
+        assert spec is not None
+        assert spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module
+        loaded.append(spec.name)
+        spec.loader.exec_module(module)
+        return module
+
+    yield load
+    for name in loaded:
+        sys.modules.pop(name, None)

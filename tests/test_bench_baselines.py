@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import can
 import pytest
@@ -12,19 +12,15 @@ import pytest
 from canconsensus.scenario.model import load_scenario
 from canconsensus.sim.lockstep import run_cosim
 
+if TYPE_CHECKING:
+    from conftest import LoadScript
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("canconsensus_bench", ROOT / "tools" / "bench.py")
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules[spec.name]
+def bench(load_script: LoadScript) -> ModuleType:
+    return load_script(ROOT / "tools" / "bench.py")
 
 
 @pytest.fixture(scope="module")

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    from conftest import LoadScript
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "bench_table.py"
@@ -18,15 +20,8 @@ OUTPUTS = ROOT / "docs" / "bench"
 
 
 @pytest.fixture(scope="module")
-def bench_table() -> Iterator[ModuleType]:
-    spec = importlib.util.spec_from_file_location("canconsensus_bench_table", TOOL)
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules[spec.name]
+def bench_table(load_script: LoadScript) -> ModuleType:
+    return load_script(TOOL)
 
 
 def _outputs() -> tuple[dict, dict]:

@@ -7,16 +7,18 @@ time on a wheel built the way ``pip install .`` builds it, where the comparison 
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
+from typing import TYPE_CHECKING
 
 import pytest
 
 from canconsensus.compiled import HOT_PATH, PURE_PYTHON_ENV, compiled_modules
+
+if TYPE_CHECKING:
+    from conftest import LoadScript
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -35,32 +37,22 @@ def _python(code: str, *, pure: bool) -> str:
                           check=True, env=_env(pure=pure), timeout=120).stdout.strip()
 
 
-def _load(path: Path) -> ModuleType:
-    """A build script as a module, not run as ``__main__`` (setup() itself does not run)."""
-    spec = importlib.util.spec_from_file_location(f"canconsensus_{path.stem}", path)
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_setup_compiles_the_listed_modules() -> None:
+def test_setup_compiles_the_listed_modules(load_script: LoadScript) -> None:
     """setup.py reads HOT_PATH from compiled.py; every entry names a module with a source."""
-    assert tuple(_load(ROOT / "setup.py").hot_path()) == HOT_PATH
+    assert tuple(load_script(ROOT / "setup.py").hot_path()) == HOT_PATH
     for name in HOT_PATH:
         assert (ROOT / "src" / (name.replace(".", "/") + ".py")).exists(), name
 
 
 def test_a_wheel_build_asks_for_what_mypyc_type_checks_against(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, load_script: LoadScript
 ) -> None:
     """tools/build_backend.py: mypy and every runtime dependency for a wheel build (pip's
     isolated environment has nothing else), neither with CANCONSENSUS_MYPYC=0."""
     import tomllib
 
     pytest.importorskip("setuptools")
-    backend = _load(ROOT / "tools" / "build_backend.py")
+    backend = load_script(ROOT / "tools" / "build_backend.py")
     # setuptools' own answer runs setup.py; ours is what it adds
     monkeypatch.setattr(backend.build_meta, "get_requires_for_build_wheel", lambda _: [])
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))["project"][
@@ -73,13 +65,15 @@ def test_a_wheel_build_asks_for_what_mypyc_type_checks_against(
     assert not set(dependencies) & set(backend.get_requires_for_build_wheel())
 
 
-def test_a_failed_compile_leaves_the_pure_python_package(tmp_path: Path) -> None:
+def test_a_failed_compile_leaves_the_pure_python_package(
+    tmp_path: Path, load_script: LoadScript
+) -> None:
     """The build step that compiles: an extension that does not compile (here, on purpose)
     is a warning, and no extension of the set is left for the wheel."""
     pytest.importorskip("setuptools")
     from setuptools import Distribution, Extension
 
-    setup = _load(ROOT / "setup.py")
+    setup = load_script(ROOT / "setup.py")
     setup.MODE = "auto"  # as a plain pip install (CI's CANCONSENSUS_MYPYC=1 would raise)
     good = tmp_path / "good.c"
     good.write_text('#include <Python.h>\nstatic struct PyModuleDef m = {PyModuleDef_HEAD_INIT, '
@@ -97,13 +91,15 @@ def test_a_failed_compile_leaves_the_pure_python_package(tmp_path: Path) -> None
     assert not [p for p in (tmp_path / "lib").rglob("*") if p.is_file()]
 
 
-def test_a_build_takes_away_the_extensions_an_earlier_build_left(tmp_path: Path) -> None:
+def test_a_build_takes_away_the_extensions_an_earlier_build_left(
+    tmp_path: Path, load_script: LoadScript
+) -> None:
     """build/lib keeps what earlier builds put there: a shim of a module no longer compiled
     (or every extension, in a pure build) must not reach the wheel, where it would import
     a shared library that lacks it."""
     import sysconfig
 
-    setup = _load(ROOT / "setup.py")
+    setup = load_script(ROOT / "setup.py")
     suffix = sysconfig.get_config_var("EXT_SUFFIX")
     lib = tmp_path / "lib"
     files = {name: lib / name for name in (
