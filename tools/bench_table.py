@@ -136,8 +136,9 @@ def cell(out: dict[str, Any], key: str) -> str:
         return ", ".join(f"{number(v)} s" for v in value.values())
     if key == "realtime_steal_share":
         return f"{100 * value:.2g}%"
-    if key.endswith("_max_ms") and key.replace("_max_ms", "_p50_ms") in out:
-        return f"{number(value)} (p50 {number(out[key.replace('_max_ms', '_p50_ms')])})"
+    p50 = key.removesuffix("_max_ms") + "_p50_ms"
+    if key.endswith("_max_ms") and p50 in out:
+        return f"{number(value)} (p50 {number(out[p50])})"
     return number(value)
 
 
