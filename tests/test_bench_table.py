@@ -57,6 +57,10 @@ def test_cells(bench_table: ModuleType) -> None:
     assert bench_table.cell(out, "s") == "0.05 s, 0.25 s"
     with pytest.raises(bench_table.BenchTableError, match=r"no key x\.y"):
         bench_table.cell(out, "x.y")
+    with pytest.raises(bench_table.BenchTableError, match=r"'s a is not a number: '1'"):
+        bench_table.cell({"a": "1"}, "a")
+    with pytest.raises(bench_table.BenchTableError, match=r"'s s\.3 is not a number: None"):
+        bench_table.cell({"s": {"3": None}}, "s")
 
 
 def test_a_bad_output_is_one_line(tmp_path: Path) -> None:
@@ -66,3 +70,9 @@ def test_a_bad_output_is_one_line(tmp_path: Path) -> None:
                           capture_output=True, text=True, check=False)
     assert proc.returncode == 1
     assert proc.stderr == "bench_table: the bench output has no key cosim_vs_raw_virtual\n"
+    bad.write_text("{")
+    proc = subprocess.run([sys.executable, str(TOOL), str(bad), str(bad)],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 1
+    assert proc.stderr.startswith(f"bench_table: {bad}: not a tools/bench.py output: ")
+    assert len(proc.stderr.splitlines()) == 1

@@ -130,15 +130,22 @@ def lookup(out: dict[str, Any], key: str) -> Any:
     return value
 
 
+def figure(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise BenchTableError(f"the bench output's {key} is not a number: {value!r}")
+    return value
+
+
 def cell(out: dict[str, Any], key: str) -> str:
     value = lookup(out, key)
     if isinstance(value, dict):
-        return ", ".join(f"{number(v)} s" for v in value.values())
+        return ", ".join(f"{number(figure(v, f'{key}.{k}'))} s" for k, v in value.items())
+    value = figure(value, key)
     if key == "realtime_steal_share":
         return f"{100 * value:.2g}%"
     p50 = key.removesuffix("_max_ms") + "_p50_ms"
     if key.endswith("_max_ms") and p50 in out:
-        return f"{number(value)} (p50 {number(out[p50])})"
+        return f"{number(value)} (p50 {number(figure(out[p50], p50))})"
     return number(value)
 
 
@@ -167,13 +174,18 @@ def main() -> int:
     parser.add_argument("--write", action="store_true", help=f"put the table into {PAGE.name}")
     args = parser.parse_args()
     try:
-        outs = [json.loads(p.read_text(encoding="utf-8")) for p in (args.pure, args.compiled)]
+        outs = []
+        for path in (args.pure, args.compiled):
+            try:
+                outs.append(json.loads(path.read_text(encoding="utf-8")))
+            except json.JSONDecodeError as exc:
+                raise BenchTableError(f"{path}: not a tools/bench.py output: {exc}") from exc
         text = table(*outs)
         if args.write:
             write(PAGE, text)
         else:
             sys.stdout.write(text)
-    except (OSError, ValueError) as exc:  # json.JSONDecodeError and BenchTableError too
+    except (OSError, BenchTableError) as exc:
         print(f"bench_table: {exc}", file=sys.stderr)
         return 1
     return 0
