@@ -26,6 +26,9 @@ def test_no_command_is_a_usage_error() -> None:
     proc = harness("--timeout", "soon", "true", timeout=30)
     assert proc.returncode == 2
     assert "--timeout takes whole seconds, not 'soon'" in proc.stderr
+    proc = harness("--timeout", timeout=30)
+    assert proc.returncode == 2
+    assert proc.stderr == "vcan_vm: --timeout needs seconds\n"
 
 
 @pytest.mark.slow

@@ -25,8 +25,10 @@ mem=2000M
 timeout_s=0
 while [ $# -gt 0 ]; do
   case "$1" in
-    --mem) mem="${2:?--mem needs a size such as 2000M}"; shift 2 ;;
-    --timeout) timeout_s="${2:?--timeout needs seconds}"; shift 2 ;;
+    --mem) [ $# -gt 1 ] || { echo "vcan_vm: --mem needs a size such as 2000M" >&2; exit 2; }
+      mem="$2"; shift 2 ;;
+    --timeout) [ $# -gt 1 ] || { echo "vcan_vm: --timeout needs seconds" >&2; exit 2; }
+      timeout_s="$2"; shift 2 ;;
     --) shift; break ;;
     -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     -*) echo "vcan_vm: unknown option $1 (see --help)" >&2; exit 2 ;;
